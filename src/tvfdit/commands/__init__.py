@@ -1,0 +1,1 @@
+"""CLI commands of the core package (one module per command)."""

@@ -1,0 +1,432 @@
+"""Configs and presets.
+
+One frozen dataclass per component; each module is built from its own config. ``__post_init__``
+rejects bad values and names them. Presets are plain Python objects (:data:`PRESETS`).
+
+Glossary of shape letters used across the package: B batch, T frames, C cameras, P patches per
+image, L text tokens, N condition tokens, H chunk length, A action dim, D width.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+Weights = Literal["random", "pretrained"]
+Activation = Literal["leaky_gelu", "gelu", "silu"]
+
+_ACTIVATIONS = ("leaky_gelu", "gelu", "silu")
+_WEIGHTS = ("random", "pretrained")
+
+
+class ConfigError(ValueError):
+    """A config value is invalid; the message names the field and the fix."""
+
+
+def _check(cond: bool, msg: str) -> None:
+    if not cond:
+        raise ConfigError(msg)
+
+
+def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        hint = difflib.get_close_matches(str(value), choices, n=1)
+        extra = f" Did you mean {hint[0]!r}?" if hint else ""
+        raise ConfigError(f"{name}={value!r} is not one of {list(choices)}.{extra}")
+
+
+def _check_heads(name: str, width: int, heads: int) -> None:
+    _check(width > 0 and heads > 0, f"{name}: width and heads must be positive, got {width}, {heads}")
+    _check(width % heads == 0, f"{name}: width {width} is not divisible by {heads} heads")
+
+
+# --------------------------------------------------------------------------------------------
+# Encoders (frozen)
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DinoV3Config:
+    """DINOv3 ViT through timm. ``model_kwargs`` override the timm architecture (``tiny`` preset)."""
+
+    model_name: str = "vit_small_patch16_dinov3"
+    hub_id: str = "timm/vit_small_patch16_dinov3.lvd1689m"
+    image_size: int = 224
+    model_kwargs: tuple[tuple[str, Any], ...] = ()
+
+    def __post_init__(self) -> None:
+        _check(self.image_size % 16 == 0, f"DinoV3Config.image_size={self.image_size} must be a multiple of 16")
+
+
+@dataclass(frozen=True)
+class Siglip2Config:
+    """SigLIP2 through transformers ``SiglipModel``.
+
+    The architecture fields describe ``google/siglip2-base-patch16-224`` and are used to build the
+    model for ``weights="random"``; pretrained weights bring their own config. ``use_vision`` /
+    ``use_text`` select which towers the policy keeps.
+    """
+
+    hub_id: str = "google/siglip2-base-patch16-224"
+    use_vision: bool = True
+    use_text: bool = True
+    image_size: int = 224
+    patch_size: int = 16
+    vision_width: int = 768
+    vision_layers: int = 12
+    vision_heads: int = 12
+    vision_ffn: int = 3072
+    text_width: int = 768
+    text_layers: int = 12
+    text_heads: int = 12
+    text_ffn: int = 3072
+    vocab_size: int = 256000
+    text_length: int = 64
+
+    def __post_init__(self) -> None:
+        _check(self.use_vision or self.use_text, "Siglip2Config: use_vision and use_text are both False")
+        _check(
+            self.image_size % self.patch_size == 0,
+            f"Siglip2Config.image_size={self.image_size} must be a multiple of patch_size={self.patch_size}",
+        )
+        _check_heads("Siglip2Config vision", self.vision_width, self.vision_heads)
+        _check_heads("Siglip2Config text", self.text_width, self.text_heads)
+        _check(self.vocab_size >= 512, "Siglip2Config.vocab_size must be >= 512 (byte tokenizer needs 259 ids)")
+
+
+@dataclass(frozen=True)
+class SmolLM2Config:
+    """SmolLM2 (``LlamaForCausalLM``) hidden states as the text tower (baseline ii)."""
+
+    hub_id: str = "HuggingFaceTB/SmolLM2-135M"
+    width: int = 576
+    layers: int = 30
+    heads: int = 9
+    kv_heads: int = 3
+    ffn: int = 1536
+    vocab_size: int = 49152
+    text_length: int = 64
+
+    def __post_init__(self) -> None:
+        _check_heads("SmolLM2Config", self.width, self.heads)
+        _check(self.heads % self.kv_heads == 0, "SmolLM2Config: heads must be a multiple of kv_heads")
+        _check(self.vocab_size >= 512, "SmolLM2Config.vocab_size must be >= 512")
+
+
+@dataclass(frozen=True)
+class SmolVLM2Config:
+    """SmolVLM2 (``SmolVLMForConditionalGeneration``) as the whole VL encoder (baseline i)."""
+
+    hub_id: str = "HuggingFaceTB/SmolVLM2-256M-Video-Instruct"
+    image_size: int = 512
+    patch_size: int = 16
+    scale_factor: int = 4
+    vision_width: int = 768
+    vision_layers: int = 12
+    vision_heads: int = 12
+    vision_ffn: int = 3072
+    text_width: int = 576
+    text_layers: int = 30
+    text_heads: int = 9
+    text_kv_heads: int = 3
+    text_ffn: int = 1536
+    vocab_size: int = 49280
+    image_token_id: int = 49190
+    text_length: int = 64
+
+    def __post_init__(self) -> None:
+        grid = self.image_size // self.patch_size
+        _check(self.image_size % self.patch_size == 0, "SmolVLM2Config.image_size must be a multiple of patch_size")
+        _check(grid % self.scale_factor == 0, "SmolVLM2Config: patch grid must be divisible by scale_factor")
+        _check(self.image_token_id < self.vocab_size, "SmolVLM2Config.image_token_id must be < vocab_size")
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    """The frozen vision-language encoders.
+
+    TVF-DiT: ``dinov3`` + ``siglip2`` (vision and text). Baseline (ii): ``dinov3`` + ``smollm2``.
+    Baseline (i): ``smolvlm2`` alone (replaces encoders and adapter).
+    """
+
+    weights: Weights = "random"
+    dinov3: DinoV3Config | None = field(default_factory=DinoV3Config)
+    siglip2: Siglip2Config | None = field(default_factory=Siglip2Config)
+    smollm2: SmolLM2Config | None = None
+    smolvlm2: SmolVLM2Config | None = None
+
+    def __post_init__(self) -> None:
+        _check_choice("EncoderConfig.weights", self.weights, _WEIGHTS)
+        if self.smolvlm2 is not None:
+            _check(
+                self.dinov3 is None and self.siglip2 is None and self.smollm2 is None,
+                "EncoderConfig: smolvlm2 replaces the whole VL encoder; set dinov3, siglip2 and smollm2 to None",
+            )
+            return
+        has_vision = self.dinov3 is not None or (self.siglip2 is not None and self.siglip2.use_vision)
+        _check(has_vision, "EncoderConfig: no vision tower (set dinov3 or siglip2 with use_vision=True)")
+        siglip_text = self.siglip2 is not None and self.siglip2.use_text
+        _check(
+            siglip_text != (self.smollm2 is not None),
+            "EncoderConfig: exactly one text tower is needed (siglip2 with use_text=True, or smollm2)",
+        )
+        if self.dinov3 is not None and self.siglip2 is not None and self.siglip2.use_vision:
+            p_dino = self.dinov3.image_size // 16
+            p_sig = self.siglip2.image_size // self.siglip2.patch_size
+            _check(
+                p_dino == p_sig,
+                f"EncoderConfig: DINOv3 gives a {p_dino}x{p_dino} patch grid and SigLIP2 {p_sig}x{p_sig}; "
+                "their tokens are concatenated per patch, so the grids must match",
+            )
+
+    @property
+    def is_smolvlm(self) -> bool:
+        return self.smolvlm2 is not None
+
+    @property
+    def text_length(self) -> int:
+        if self.smolvlm2 is not None:
+            return self.smolvlm2.text_length
+        if self.smollm2 is not None:
+            return self.smollm2.text_length
+        assert self.siglip2 is not None
+        return self.siglip2.text_length
+
+
+# --------------------------------------------------------------------------------------------
+# Trainable parts
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class AdapterConfig:
+    """Projections + GatedRMS + pre-norm decoder blocks (text queries, image keys/values)."""
+
+    width: int = 512
+    heads: int = 8
+    ffn: int = 2048
+    layers: int = 8
+    activation: Activation = "leaky_gelu"
+    leaky_slope: float = 0.01
+    dropout: float = 0.0
+
+    def __post_init__(self) -> None:
+        _check_heads("AdapterConfig", self.width, self.heads)
+        _check(self.layers >= 0, f"AdapterConfig.layers={self.layers} must be >= 0")
+        _check_choice("AdapterConfig.activation", self.activation, _ACTIVATIONS)
+        _check(0.0 <= self.dropout < 1.0, f"AdapterConfig.dropout={self.dropout} must be in [0, 1)")
+
+
+@dataclass(frozen=True)
+class ActionExpertConfig:
+    """DiT with AdaLN-Zero; blocks ``0, cross_every, 2*cross_every, ...`` also cross-attend."""
+
+    width: int = 512
+    heads: int = 8
+    ffn: int = 2048
+    layers: int = 8
+    cross_every: int = 2
+    time_embed_dim: int = 256
+    activation: Activation = "leaky_gelu"
+    leaky_slope: float = 0.01
+    dropout: float = 0.0
+
+    def __post_init__(self) -> None:
+        _check_heads("ActionExpertConfig", self.width, self.heads)
+        _check(self.layers >= 1, f"ActionExpertConfig.layers={self.layers} must be >= 1")
+        _check(self.cross_every >= 1, f"ActionExpertConfig.cross_every={self.cross_every} must be >= 1")
+        _check(self.time_embed_dim % 2 == 0, "ActionExpertConfig.time_embed_dim must be even")
+        _check_choice("ActionExpertConfig.activation", self.activation, _ACTIVATIONS)
+        _check(0.0 <= self.dropout < 1.0, f"ActionExpertConfig.dropout={self.dropout} must be in [0, 1)")
+
+    @property
+    def cross_blocks(self) -> tuple[int, ...]:
+        return tuple(i for i in range(self.layers) if i % self.cross_every == 0)
+
+
+@dataclass(frozen=True)
+class FlowConfig:
+    """Flow matching, pi0 convention (tau=1 noise, tau=0 data)."""
+
+    num_steps: int = 10
+    beta_a: float = 1.5
+    beta_b: float = 1.0
+    time_scale: float = 0.999
+    time_offset: float = 0.001
+
+    def __post_init__(self) -> None:
+        _check(self.num_steps >= 1, f"FlowConfig.num_steps={self.num_steps} must be >= 1")
+        _check(self.beta_a > 0 and self.beta_b > 0, "FlowConfig: beta_a and beta_b must be positive")
+        _check(
+            0 <= self.time_offset and self.time_offset + self.time_scale <= 1.0 + 1e-9,
+            "FlowConfig: time_offset + time_scale must lie in [0, 1]",
+        )
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """A whole TVF-DiT policy.
+
+    ``image_size`` is what the cameras deliver (H, W); the encoders resize to their own resolution.
+    """
+
+    name: str = "paper"
+    cameras: tuple[str, ...] = ("top", "left_wrist", "right_wrist")
+    n_frames: int = 3
+    frame_stride: int = 1
+    image_size: tuple[int, int] = (224, 224)
+    action_dim: int = 14
+    chunk_size: int = 32
+    state_dim: int = 0
+    normalization: Literal["soft_minmax", "quantile"] = "soft_minmax"
+    norm_margin: float = 0.01
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    adapter: AdapterConfig = field(default_factory=AdapterConfig)
+    expert: ActionExpertConfig = field(default_factory=ActionExpertConfig)
+    flow: FlowConfig = field(default_factory=FlowConfig)
+
+    def __post_init__(self) -> None:
+        _check(len(self.cameras) >= 1, "PolicyConfig.cameras is empty")
+        _check(len(set(self.cameras)) == len(self.cameras), f"PolicyConfig.cameras has duplicates: {self.cameras}")
+        _check(self.n_frames >= 1, f"PolicyConfig.n_frames={self.n_frames} must be >= 1")
+        _check(self.frame_stride >= 1, f"PolicyConfig.frame_stride={self.frame_stride} must be >= 1")
+        _check(len(self.image_size) == 2 and min(self.image_size) > 0, "PolicyConfig.image_size must be (H, W)")
+        _check(self.action_dim >= 1, f"PolicyConfig.action_dim={self.action_dim} must be >= 1")
+        _check(self.chunk_size >= 1, f"PolicyConfig.chunk_size={self.chunk_size} must be >= 1")
+        _check(self.state_dim >= 0, f"PolicyConfig.state_dim={self.state_dim} must be >= 0 (0 = no state token)")
+        _check_choice("PolicyConfig.normalization", self.normalization, ("soft_minmax", "quantile"))
+        _check(0 <= self.norm_margin < 0.5, f"PolicyConfig.norm_margin={self.norm_margin} must be in [0, 0.5)")
+        if not self.encoder.is_smolvlm:
+            _check(
+                self.adapter.width == self.expert.width,
+                f"adapter.width={self.adapter.width} must equal expert.width={self.expert.width} "
+                "(the adapter's tokens are the expert's cross-attention keys/values)",
+            )
+
+    @property
+    def cond_width(self) -> int:
+        return self.adapter.width if not self.encoder.is_smolvlm else self.expert.width
+
+    def replace(self, **changes: Any) -> PolicyConfig:
+        """A copy with some top-level fields changed (``encoder=...``, ``chunk_size=...``)."""
+        return dataclasses.replace(self, **changes)
+
+    def with_weights(self, weights: str) -> PolicyConfig:
+        return self.replace(encoder=dataclasses.replace(self.encoder, weights=weights))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
+        return _from_dict(cls, data)
+
+
+def _from_dict(cls: type, data: Any) -> Any:
+    """Rebuild a (nested) frozen dataclass from ``dataclasses.asdict`` output; unknown keys are errors."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"expected a mapping for {cls.__name__}, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    kwargs = {}
+    for key, value in data.items():
+        if key not in names:
+            hint = difflib.get_close_matches(key, names, n=1)
+            extra = f" Did you mean {hint[0]!r}?" if hint else ""
+            raise ConfigError(f"unknown field {key!r} in {cls.__name__}.{extra}")
+        kwargs[key] = _convert(hints[key], value)
+    return cls(**kwargs)
+
+
+def _convert(tp: Any, value: Any) -> Any:
+    if value is None:
+        return None
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        for arg in typing.get_args(tp):
+            if arg is type(None):
+                continue
+            return _convert(arg, value)
+    if dataclasses.is_dataclass(tp):
+        return _from_dict(tp, value)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], v) for v in value)
+        return tuple(_convert(a, v) for a, v in zip(args, value)) if args else tuple(value)
+    return value
+
+
+# --------------------------------------------------------------------------------------------
+# Presets
+# --------------------------------------------------------------------------------------------
+
+
+def _paper() -> PolicyConfig:
+    return PolicyConfig(name="paper")
+
+
+def _tiny() -> PolicyConfig:
+    """Same classes as ``paper`` at small width/depth and 112 px: for tests and CPU runs."""
+    return PolicyConfig(
+        name="tiny",
+        image_size=(112, 112),
+        encoder=EncoderConfig(
+            dinov3=DinoV3Config(
+                image_size=112, model_kwargs=(("embed_dim", 192), ("depth", 4), ("num_heads", 3))
+            ),
+            siglip2=Siglip2Config(
+                image_size=112,
+                vision_width=128,
+                vision_layers=2,
+                vision_heads=2,
+                vision_ffn=256,
+                text_width=128,
+                text_layers=2,
+                text_heads=2,
+                text_ffn=256,
+                vocab_size=1024,
+                text_length=16,
+            ),
+        ),
+        adapter=AdapterConfig(width=128, heads=4, ffn=512, layers=2),
+        expert=ActionExpertConfig(width=128, heads=4, ffn=512, layers=4, time_embed_dim=64),
+    )
+
+
+def _smolvlm2() -> PolicyConfig:
+    """Baseline (i): SmolVLM2-256M replaces DINOv3, SigLIP2 and the adapter."""
+    return PolicyConfig(
+        name="smolvlm2",
+        encoder=EncoderConfig(dinov3=None, siglip2=None, smolvlm2=SmolVLM2Config()),
+    )
+
+
+def _dinov3_smollm2() -> PolicyConfig:
+    """Baseline (ii): SmolLM2-135M replaces SigLIP2; DINOv3 patch tokens alone are keys/values."""
+    return PolicyConfig(
+        name="dinov3-smollm2",
+        encoder=EncoderConfig(siglip2=None, smollm2=SmolLM2Config()),
+    )
+
+
+PRESETS: dict[str, typing.Callable[[], PolicyConfig]] = {
+    "paper": _paper,
+    "tiny": _tiny,
+    "smolvlm2": _smolvlm2,
+    "dinov3-smollm2": _dinov3_smollm2,
+}
+
+
+def get_preset(name: str, weights: str | None = None) -> PolicyConfig:
+    """The preset ``name`` (``paper``, ``tiny``, ``smolvlm2``, ``dinov3-smollm2``)."""
+    if name not in PRESETS:
+        hint = difflib.get_close_matches(name, list(PRESETS), n=1)
+        extra = f" Did you mean {hint[0]!r}?" if hint else ""
+        raise ConfigError(f"unknown preset {name!r}; known presets: {list(PRESETS)}.{extra}")
+    cfg = PRESETS[name]()
+    return cfg.with_weights(weights) if weights is not None else cfg
