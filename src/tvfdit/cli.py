@@ -23,7 +23,9 @@ def build_parser() -> argparse.ArgumentParser:
     for name in _COMMAND_MODULES:
         importlib.import_module(name).register(sub)
     if _BENCH_MODULES:
-        bench = sub.add_parser("bench", help="benchmarks: " + ", ".join(m.rsplit(".", 1)[-1] for m in _BENCH_MODULES))
+        bench = sub.add_parser(
+            "bench", help="benchmarks: " + ", ".join(m.rsplit(".", 1)[-1] for m in _BENCH_MODULES)
+        )
         bench_sub = bench.add_subparsers(dest="bench", metavar="BENCH", required=True)
         for name in _BENCH_MODULES:
             importlib.import_module(name).register_bench(bench_sub)

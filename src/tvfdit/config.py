@@ -59,7 +59,9 @@ class DinoV3Config:
     model_kwargs: tuple[tuple[str, Any], ...] = ()
 
     def __post_init__(self) -> None:
-        _check(self.image_size % 16 == 0, f"DinoV3Config.image_size={self.image_size} must be a multiple of 16")
+        _check(
+            self.image_size % 16 == 0, f"DinoV3Config.image_size={self.image_size} must be a multiple of 16"
+        )
 
 
 @dataclass(frozen=True)
@@ -95,7 +97,9 @@ class Siglip2Config:
         )
         _check_heads("Siglip2Config vision", self.vision_width, self.vision_heads)
         _check_heads("Siglip2Config text", self.text_width, self.text_heads)
-        _check(self.vocab_size >= 512, "Siglip2Config.vocab_size must be >= 512 (byte tokenizer needs 259 ids)")
+        _check(
+            self.vocab_size >= 512, "Siglip2Config.vocab_size must be >= 512 (byte tokenizer needs 259 ids)"
+        )
 
 
 @dataclass(frozen=True)
@@ -140,7 +144,10 @@ class SmolVLM2Config:
 
     def __post_init__(self) -> None:
         grid = self.image_size // self.patch_size
-        _check(self.image_size % self.patch_size == 0, "SmolVLM2Config.image_size must be a multiple of patch_size")
+        _check(
+            self.image_size % self.patch_size == 0,
+            "SmolVLM2Config.image_size must be a multiple of patch_size",
+        )
         _check(grid % self.scale_factor == 0, "SmolVLM2Config: patch grid must be divisible by scale_factor")
         _check(self.image_token_id < self.vocab_size, "SmolVLM2Config.image_token_id must be < vocab_size")
 
@@ -262,7 +269,7 @@ class FlowConfig:
         _check(self.num_steps >= 1, f"FlowConfig.num_steps={self.num_steps} must be >= 1")
         _check(self.beta_a > 0 and self.beta_b > 0, "FlowConfig: beta_a and beta_b must be positive")
         _check(
-            0 <= self.time_offset and self.time_offset + self.time_scale <= 1.0 + 1e-9,
+            self.time_offset >= 0 and self.time_offset + self.time_scale <= 1.0 + 1e-9,
             "FlowConfig: time_offset + time_scale must lie in [0, 1]",
         )
 
@@ -291,15 +298,24 @@ class PolicyConfig:
 
     def __post_init__(self) -> None:
         _check(len(self.cameras) >= 1, "PolicyConfig.cameras is empty")
-        _check(len(set(self.cameras)) == len(self.cameras), f"PolicyConfig.cameras has duplicates: {self.cameras}")
+        _check(
+            len(set(self.cameras)) == len(self.cameras),
+            f"PolicyConfig.cameras has duplicates: {self.cameras}",
+        )
         _check(self.n_frames >= 1, f"PolicyConfig.n_frames={self.n_frames} must be >= 1")
         _check(self.frame_stride >= 1, f"PolicyConfig.frame_stride={self.frame_stride} must be >= 1")
-        _check(len(self.image_size) == 2 and min(self.image_size) > 0, "PolicyConfig.image_size must be (H, W)")
+        _check(
+            len(self.image_size) == 2 and min(self.image_size) > 0, "PolicyConfig.image_size must be (H, W)"
+        )
         _check(self.action_dim >= 1, f"PolicyConfig.action_dim={self.action_dim} must be >= 1")
         _check(self.chunk_size >= 1, f"PolicyConfig.chunk_size={self.chunk_size} must be >= 1")
-        _check(self.state_dim >= 0, f"PolicyConfig.state_dim={self.state_dim} must be >= 0 (0 = no state token)")
+        _check(
+            self.state_dim >= 0, f"PolicyConfig.state_dim={self.state_dim} must be >= 0 (0 = no state token)"
+        )
         _check_choice("PolicyConfig.normalization", self.normalization, ("soft_minmax", "quantile"))
-        _check(0 <= self.norm_margin < 0.5, f"PolicyConfig.norm_margin={self.norm_margin} must be in [0, 0.5)")
+        _check(
+            0 <= self.norm_margin < 0.5, f"PolicyConfig.norm_margin={self.norm_margin} must be in [0, 0.5)"
+        )
         if not self.encoder.is_smolvlm:
             _check(
                 self.adapter.width == self.expert.width,

@@ -38,7 +38,9 @@ def bounds_from_stats(
     lo = torch.as_tensor(np.asarray(stats[lo_key], dtype=np.float64))
     hi = torch.as_tensor(np.asarray(stats[hi_key], dtype=np.float64))
     if lo.shape != hi.shape or lo.ndim != 1:
-        raise ValueError(f"statistics {lo_key!r}/{hi_key!r} must be 1-D of equal length, got {lo.shape}, {hi.shape}")
+        raise ValueError(
+            f"statistics {lo_key!r}/{hi_key!r} must be 1-D of equal length, got {lo.shape}, {hi.shape}"
+        )
     if not (torch.isfinite(lo).all() and torch.isfinite(hi).all()):
         raise ValueError(f"statistics {lo_key!r}/{hi_key!r} contain NaN or inf")
     if (hi < lo).any():

@@ -1,0 +1,125 @@
+"""Frozen vision-language encoders: DINOv3, SigLIP2, and the baselines SmolLM2 / SmolVLM2."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from tvfdit.config import EncoderConfig
+from tvfdit.encoders.dinov3 import DinoV3Encoder
+from tvfdit.encoders.hub import PretrainedWeightsError, resolve_pretrained
+from tvfdit.encoders.preprocess import to_unit_float
+from tvfdit.encoders.siglip2 import Siglip2TextEncoder, Siglip2VisionEncoder, build_siglip2
+from tvfdit.encoders.smollm2 import SmolLM2TextEncoder
+from tvfdit.encoders.smolvlm2 import SmolVLM2Encoder
+from tvfdit.encoders.tokenizer import ByteTokenizer, HFTokenizer
+
+__all__ = [
+    "ByteTokenizer",
+    "DinoV3Encoder",
+    "HFTokenizer",
+    "PretrainedWeightsError",
+    "Siglip2TextEncoder",
+    "Siglip2VisionEncoder",
+    "SmolLM2TextEncoder",
+    "SmolVLM2Encoder",
+    "VisionLanguageEncoders",
+    "resolve_pretrained",
+]
+
+
+class VisionLanguageEncoders(nn.Module):
+    """All frozen encoders of a policy, built from an :class:`EncoderConfig`.
+
+    TVF-DiT / baseline (ii): :meth:`encode_images` (per image, DINOv3 and SigLIP2 patch tokens
+    concatenated per patch) and :meth:`encode_text`. Baseline (i): :meth:`encode_joint` (SmolVLM2).
+    ``saved`` is the ``encoders/`` folder of a policy checkpoint: the architecture and tokenizers come
+    from there and the weights from the checkpoint (no download).
+    """
+
+    def __init__(self, cfg: EncoderConfig, saved: Path | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg
+        w = cfg.weights
+        sub = (lambda name: saved / name) if saved is not None else (lambda name: None)
+        # timm: model name + kwargs fix the architecture, so a saved policy needs no extra files for it
+        dino_weights = "random" if saved is not None else w
+        self.dinov3 = DinoV3Encoder(cfg.dinov3, dino_weights) if cfg.dinov3 is not None else None
+        self.siglip2_vision, self.siglip2_text = (None, None)
+        if cfg.siglip2 is not None:
+            self.siglip2_vision, self.siglip2_text = build_siglip2(cfg.siglip2, w, sub("siglip2"))
+        self.smollm2 = SmolLM2TextEncoder(cfg.smollm2, w, sub("smollm2")) if cfg.smollm2 is not None else None
+        self.smolvlm2 = (
+            SmolVLM2Encoder(cfg.smolvlm2, w, sub("smolvlm2")) if cfg.smolvlm2 is not None else None
+        )
+
+        towers = self.vision_towers
+        self.vision_dim = sum(t.out_dim for t in towers)
+        self.num_patches = towers[0].num_patches if towers else 0
+        if any(t.num_patches != self.num_patches for t in towers):
+            raise ValueError(
+                f"vision towers disagree on patches per image: {[t.num_patches for t in towers]}"
+            )
+        text = self.text_tower
+        self.text_dim = text.out_dim if text is not None else 0
+        self.text_length = text.length if text is not None else 0
+
+    @property
+    def vision_towers(self) -> list[nn.Module]:
+        return [t for t in (self.dinov3, self.siglip2_vision) if t is not None]
+
+    @property
+    def text_tower(self) -> nn.Module | None:
+        return self.siglip2_text if self.siglip2_text is not None else self.smollm2
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    @torch.no_grad()
+    def encode_images(self, images: torch.Tensor) -> torch.Tensor:
+        """uint8 (N, 3, H, W) -> (N, P, Dv) with Dv = 384 + 768 for TVF-DiT (in the encoders' dtype)."""
+        images = images.to(self.device)
+        resized: dict[int, torch.Tensor] = {}
+        feats = []
+        for tower in self.vision_towers:
+            size = tower.cfg.image_size
+            if size not in resized:  # both towers at 224 px: resize once
+                resized[size] = to_unit_float(images, size)
+            feats.append(tower(resized[size]))
+        return torch.cat(feats, dim=-1)  # (N, P, Dv)
+
+    @torch.no_grad()
+    def encode_text(self, prompts: list[str]) -> torch.Tensor:
+        """B prompts -> (B, L, Dt)."""
+        return self.text_tower(list(prompts))
+
+    @torch.no_grad()
+    def encode_joint(self, images: torch.Tensor, prompts: list[str]) -> torch.Tensor:
+        """SmolVLM2: uint8 (B, M, 3, H, W) + prompts -> (B, N, D)."""
+        return self.smolvlm2(images.to(self.device), list(prompts))
+
+    def save_extras(self, path: Path) -> None:
+        """Architecture configs and tokenizers of the transformers towers (weights go in the state dict)."""
+        if self.siglip2_vision is not None or self.siglip2_text is not None:
+            d = path / "siglip2"
+            d.mkdir(parents=True, exist_ok=True)
+            tower = self.siglip2_text or self.siglip2_vision
+            tower.hf_config.save_pretrained(str(d))
+            if self.siglip2_text is not None and isinstance(self.siglip2_text.tokenizer, HFTokenizer):
+                self.siglip2_text.tokenizer.save(d)
+        for name in ("smollm2", "smolvlm2"):
+            enc = getattr(self, name)
+            if enc is not None:
+                (path / name).mkdir(parents=True, exist_ok=True)
+                enc.save_extras(path / name)
+
+    def parameter_counts(self) -> dict[str, int]:
+        names = ("dinov3", "siglip2_vision", "siglip2_text", "smollm2", "smolvlm2")
+        return {
+            n: sum(p.numel() for p in getattr(self, n).parameters())
+            for n in names
+            if getattr(self, n) is not None
+        }

@@ -1,0 +1,113 @@
+"""SigLIP2 through transformers ``SiglipModel``: vision ``last_hidden_state`` and the text tower.
+
+``google/siglip2-base-patch16-224`` is a fixed-resolution SigLIP-class checkpoint (``Siglip2Model`` is
+only for the NaFlex variants), so it loads into ``SiglipModel``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from tvfdit.config import Siglip2Config
+from tvfdit.encoders.frozen import FrozenModule
+from tvfdit.encoders.hub import resolve_pretrained
+from tvfdit.encoders.preprocess import HALF_MEAN, HALF_STD, normalize_image
+from tvfdit.encoders.tokenizer import ByteTokenizer, HFTokenizer
+
+
+def siglip_config(cfg: Siglip2Config):
+    """The transformers ``SiglipConfig`` that ``cfg`` describes (for random weights)."""
+    from transformers import SiglipConfig
+
+    return SiglipConfig(
+        text_config={
+            "vocab_size": cfg.vocab_size,
+            "hidden_size": cfg.text_width,
+            "intermediate_size": cfg.text_ffn,
+            "num_hidden_layers": cfg.text_layers,
+            "num_attention_heads": cfg.text_heads,
+            "max_position_embeddings": cfg.text_length,
+            # the ids of ByteTokenizer, the tokenizer of random text towers
+            "pad_token_id": ByteTokenizer.pad_id,
+            "bos_token_id": None,
+            "eos_token_id": ByteTokenizer.eos_id,
+        },
+        vision_config={
+            "hidden_size": cfg.vision_width,
+            "intermediate_size": cfg.vision_ffn,
+            "num_hidden_layers": cfg.vision_layers,
+            "num_attention_heads": cfg.vision_heads,
+            "image_size": cfg.image_size,
+            "patch_size": cfg.patch_size,
+        },
+    )
+
+
+def load_siglip(cfg: Siglip2Config, weights: str, saved: Path | None = None):
+    """``(SiglipModel, tokenizer)``: pretrained, random, or the skeleton of a saved policy checkpoint."""
+    from transformers import SiglipConfig, SiglipModel
+
+    if saved is not None:  # our checkpoint: architecture + tokenizer saved beside the weights
+        model = SiglipModel(SiglipConfig.from_pretrained(str(saved)))
+        tok = (
+            HFTokenizer.from_dir(saved, cfg.text_length)
+            if (saved / "tokenizer_config.json").exists()
+            else None
+        )
+    elif weights == "pretrained":
+        local = resolve_pretrained(cfg.hub_id, component="SigLIP2")
+        model = SiglipModel.from_pretrained(str(local))
+        tok = HFTokenizer.from_dir(local, cfg.text_length)
+    else:
+        model = SiglipModel(siglip_config(cfg))
+        tok = None
+    return model, tok or ByteTokenizer(cfg.text_length)
+
+
+class Siglip2VisionEncoder(FrozenModule):
+    """(N, 3, S, S) in [0, 1] -> (N, P, 768): ``last_hidden_state`` before the pooling head."""
+
+    def __init__(self, cfg: Siglip2Config, vision_model, hf_config) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.model = vision_model
+        self.hf_config = hf_config
+        self.out_dim = int(hf_config.vision_config.hidden_size)
+        self.image_size = int(hf_config.vision_config.image_size)
+        self.num_patches = (self.image_size // int(hf_config.vision_config.patch_size)) ** 2
+        self.freeze()
+
+    @torch.no_grad()
+    def forward(self, x01: torch.Tensor) -> torch.Tensor:
+        x = normalize_image(x01, HALF_MEAN, HALF_STD).to(self.dtype)
+        return self.model(pixel_values=x).last_hidden_state
+
+
+class Siglip2TextEncoder(FrozenModule):
+    """prompts -> (B, L, 768) text tower ``last_hidden_state``, padded to L = 64 (no attention mask, as
+    SigLIP was trained)."""
+
+    def __init__(self, cfg: Siglip2Config, text_model, hf_config, tokenizer) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.model = text_model
+        self.hf_config = hf_config
+        self.tokenizer = tokenizer
+        self.out_dim = int(hf_config.text_config.hidden_size)
+        self.length = cfg.text_length
+        self.freeze()
+
+    @torch.no_grad()
+    def forward(self, prompts: list[str]) -> torch.Tensor:
+        ids = self.tokenizer(prompts)["input_ids"].to(self.device)
+        return self.model(input_ids=ids).last_hidden_state  # (B, L, Dt)
+
+
+def build_siglip2(cfg: Siglip2Config, weights: str, saved: Path | None = None):
+    """``(vision encoder or None, text encoder or None)`` as ``cfg.use_vision`` / ``cfg.use_text`` ask."""
+    model, tok = load_siglip(cfg, weights, saved)
+    vision = Siglip2VisionEncoder(cfg, model.vision_model, model.config) if cfg.use_vision else None
+    text = Siglip2TextEncoder(cfg, model.text_model, model.config, tok) if cfg.use_text else None
+    return vision, text

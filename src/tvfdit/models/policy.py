@@ -1,0 +1,275 @@
+"""``TVFDiTPolicy``: frozen encoders + adapter + DiT action expert, trained by flow matching.
+
+The observation and batch dictionaries are documented in :mod:`tvfdit.models.inputs`. The policy owns
+its action normalisation (soft min-max bounds as buffers): ``compute_loss`` takes actions in robot
+units and ``sample_actions`` returns them in robot units.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from tvfdit import flow
+from tvfdit.config import PolicyConfig
+from tvfdit.encoders import VisionLanguageEncoders
+from tvfdit.layers import GatedRMSNorm
+from tvfdit.models import inputs
+from tvfdit.models.action_expert import ActionExpert
+from tvfdit.models.adapter import Adapter
+from tvfdit.normalize import MissingStatisticError, bounds_from_stats, normalize, unnormalize
+
+CHECKPOINT_FORMAT = "tvfdit-policy"
+CHECKPOINT_VERSION = 1
+
+
+class TVFDiTPolicy(nn.Module):
+    def __init__(self, config: PolicyConfig, *, _saved_encoders: Path | None = None) -> None:
+        super().__init__()
+        self.config = config
+        cfg = config
+        self.encoders = VisionLanguageEncoders(cfg.encoder, saved=_saved_encoders)
+        d = cfg.cond_width
+        if cfg.encoder.is_smolvlm:  # baseline (i): VLM hidden states projected to the expert's width
+            self.adapter = None
+            self.cond_proj = nn.Sequential(nn.Linear(self.encoders.smolvlm2.out_dim, d), GatedRMSNorm(d))
+        else:
+            enc = self.encoders
+            self.adapter = Adapter(cfg.adapter, enc.vision_dim, enc.text_dim, len(cfg.cameras), cfg.n_frames)
+            self.cond_proj = None
+        self.state_proj = nn.Linear(cfg.state_dim, d) if cfg.state_dim else None
+        self.expert = ActionExpert(cfg.expert, cfg.action_dim, cfg.chunk_size)
+        self.register_buffer("action_low", torch.full((cfg.action_dim,), float("nan")))
+        self.register_buffer("action_high", torch.full((cfg.action_dim,), float("nan")))
+        self.stats: dict[str, list[float]] = {}
+
+    # ------------------------------------------------------------------ normalisation
+    def set_normalization(self, stats: Mapping[str, Any]) -> None:
+        """Action statistics of the training set (``min``/``max``, or ``q01``/``q99`` for quantile mode)."""
+        low, high = bounds_from_stats(stats, self.config.normalization, self.config.norm_margin)
+        if low.numel() != self.config.action_dim:
+            raise ValueError(
+                f"action statistics have {low.numel()} dims, the policy has action_dim={self.config.action_dim}"
+            )
+        self.action_low.copy_(low)
+        self.action_high.copy_(high)
+        self.stats = {k: np.asarray(v, dtype=np.float64).tolist() for k, v in stats.items()}
+
+    @property
+    def has_normalization(self) -> bool:
+        return bool(torch.isfinite(self.action_low).all() and torch.isfinite(self.action_high).all())
+
+    def _bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        if not self.has_normalization:
+            raise MissingStatisticError(
+                "the policy has no action normalisation statistics: call policy.set_normalization(stats) with "
+                "the training set's action statistics (min/max) before training, or load a trained checkpoint"
+            )
+        return self.action_low.float(), self.action_high.float()
+
+    # ------------------------------------------------------------------ conditioning
+    @property
+    def device(self) -> torch.device:
+        return self.action_low.device
+
+    def encode_images(self, images: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """{camera: uint8 (B, T, 3, H, W)} -> frozen features (B, T, C, P, Dv)."""
+        b = inputs.check_images(images, self.config)
+        t, c = self.config.n_frames, len(self.config.cameras)
+        stacked = torch.stack([images[cam] for cam in self.config.cameras], dim=2)  # (B, T, C, 3, H, W)
+        feats = self.encoders.encode_images(stacked.flatten(0, 2))  # (B*T*C, P, Dv)
+        return feats.view(b, t, c, *feats.shape[1:])
+
+    def encode_prompts(self, prompts: list[str]) -> torch.Tensor:
+        """B prompts -> frozen text features (B, L, Dt)."""
+        return self.encoders.encode_text(prompts)
+
+    def condition(self, obs: Mapping[str, Any]) -> torch.Tensor:
+        """Condition tokens (B, N, D) of an observation (or a batch with cached features)."""
+        cfg = self.config
+        if cfg.encoder.is_smolvlm:
+            b = inputs.check_images(obs.get("images"), cfg)
+            prompts = inputs.check_prompts(obs.get("prompt"), b)
+            stacked = torch.stack([obs["images"][cam] for cam in cfg.cameras], dim=2).flatten(
+                1, 2
+            )  # (B, T*C, 3, H, W)
+            hidden = self.encoders.encode_joint(stacked, prompts)
+            cond = self.cond_proj(hidden.to(self.cond_proj[0].weight.dtype))
+        else:
+            enc = self.encoders
+            if "vision_features" in obs:
+                b = inputs.check_features(obs, cfg, enc.vision_dim, enc.text_dim)
+                vision = obs["vision_features"].to(self.device)
+            else:
+                b = inputs.check_images(obs.get("images"), cfg)
+                vision = self.encode_images(obs["images"])
+            if "text_features" in obs:
+                text = obs["text_features"].to(self.device)
+            else:
+                text = self.encode_prompts(inputs.check_prompts(obs.get("prompt"), b))
+            cond = self.adapter(vision, text)  # (B, L, D)
+        state = inputs.check_state(obs, cfg, cond.shape[0])
+        if state is not None:
+            token = self.state_proj(state.to(self.device, cond.dtype)).unsqueeze(1)  # (B, 1, D)
+            cond = torch.cat([cond, token], dim=1)
+        return cond
+
+    # ------------------------------------------------------------------ training
+    def compute_loss(
+        self, batch: Mapping[str, Any], generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """Flow-matching loss (fp32 scalar) over the valid steps, and metrics."""
+        cfg = self.config
+        b = inputs.batch_size_of(batch, cfg)
+        actions, pad = inputs.check_actions(batch, cfg, b)
+        low, high = self._bounds()
+        target_actions = normalize(actions.to(self.device).float(), low, high)  # (B, H, A) in [-1, 1]
+        noise = torch.randn(target_actions.shape, generator=generator, device=_gen_device(generator))
+        noise = noise.to(self.device)
+        tau = flow.sample_time(
+            b,
+            beta_a=cfg.flow.beta_a,
+            beta_b=cfg.flow.beta_b,
+            scale=cfg.flow.time_scale,
+            offset=cfg.flow.time_offset,
+            generator=generator,
+        ).to(self.device)
+        x_tau = flow.interpolate(target_actions, noise, tau)
+        u = flow.velocity_target(target_actions, noise)
+        v = self.expert(x_tau, tau, cond=self.condition(batch))
+        loss = flow.masked_mse(v, u, pad.to(self.device) if pad is not None else None)
+        return loss, {"loss": float(loss.detach())}
+
+    # ------------------------------------------------------------------ inference
+    @torch.no_grad()
+    def sample_actions(
+        self,
+        observation: Mapping[str, Any],
+        generator: torch.Generator | None = None,
+        num_steps: int | None = None,
+    ) -> torch.Tensor:
+        """Action chunk (B, H, A) float32 in robot units: 10 Euler steps from noise.
+
+        The condition (encoders + adapter) and the cross-attention keys/values are computed once and
+        reused by every denoising step.
+        """
+        cfg = self.config
+        low, high = self._bounds()
+        cond = self.condition(observation)
+        kv = self.expert.precompute_kv(cond)
+        b = cond.shape[0]
+        noise = torch.randn(
+            (b, cfg.chunk_size, cfg.action_dim), generator=generator, device=_gen_device(generator)
+        )
+        x = flow.euler_sample(
+            lambda x_t, tau: self.expert(x_t, tau, kv=kv).float(),
+            noise.to(self.device),
+            num_steps or cfg.flow.num_steps,
+        )
+        return unnormalize(x.float(), low, high)
+
+    # ------------------------------------------------------------------ bookkeeping
+    def parameter_counts(self) -> dict[str, dict[str, int]]:
+        """Parameters per component, split into trainable and frozen."""
+        parts: dict[str, nn.Module] = {n: getattr(self.encoders, n) for n in self.encoders.parameter_counts()}
+        if self.adapter is not None:
+            parts["adapter"] = self.adapter
+        if self.cond_proj is not None:
+            parts["cond_proj"] = self.cond_proj
+        if self.state_proj is not None:
+            parts["state_proj"] = self.state_proj
+        parts["action_expert"] = self.expert
+        out = {}
+        for name, mod in parts.items():
+            ps = list(mod.parameters())
+            out[name] = {
+                "total": sum(p.numel() for p in ps),
+                "trainable": sum(p.numel() for p in ps if p.requires_grad),
+                "frozen": sum(p.numel() for p in ps if not p.requires_grad),
+            }
+        out["total"] = {k: sum(v[k] for v in out.values()) for k in ("total", "trainable", "frozen")}
+        return out
+
+    def save_pretrained(self, path: str | os.PathLike) -> Path:
+        """Write ``config.json``, ``model.safetensors``, ``normalization.json`` and the encoders' configs and
+        tokenizers to ``path``, atomically: a crash mid-write leaves any previous checkpoint there intact."""
+        from safetensors.torch import save_model
+
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+        try:
+            meta = {
+                "format": CHECKPOINT_FORMAT,
+                "version": CHECKPOINT_VERSION,
+                "encoder_weights": self.config.encoder.weights,
+                "policy": self.config.to_dict(),
+            }
+            (tmp / "config.json").write_text(json.dumps(meta, indent=2))
+            (tmp / "normalization.json").write_text(json.dumps({"action": self.stats}, indent=2))
+            save_model(self, str(tmp / "model.safetensors"))
+            self.encoders.save_extras(tmp / "encoders")
+            _replace_dir(tmp, path)
+        finally:
+            if tmp.exists():
+                shutil.rmtree(tmp, ignore_errors=True)
+        return path
+
+    @classmethod
+    def from_pretrained(
+        cls, path: str | os.PathLike, device: str | torch.device | None = None
+    ) -> TVFDiTPolicy:
+        """Load a checkpoint written by :meth:`save_pretrained` (never downloads anything)."""
+        from safetensors.torch import load_model
+
+        path = Path(path)
+        cfg_file = path / "config.json"
+        if not cfg_file.is_file():
+            raise FileNotFoundError(f"{path} is not a tvfdit checkpoint: {cfg_file.name} is missing")
+        meta = json.loads(cfg_file.read_text())
+        if meta.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"{cfg_file}: not a tvfdit policy checkpoint (format={meta.get('format')!r})")
+        if int(meta.get("version", 0)) > CHECKPOINT_VERSION:
+            raise ValueError(
+                f"{cfg_file}: checkpoint version {meta['version']} is newer than this tvfdit; upgrade"
+            )
+        config = PolicyConfig.from_dict(meta["policy"])
+        policy = cls(config, _saved_encoders=path / "encoders")
+        weights = path / "model.safetensors"
+        if not weights.is_file():
+            raise FileNotFoundError(f"{path}: model.safetensors is missing")
+        missing, unexpected = load_model(policy, str(weights), strict=False)
+        if missing or unexpected:
+            raise ValueError(
+                f"{weights}: does not match the architecture in config.json "
+                f"(missing {list(missing)[:5]}, unexpected {list(unexpected)[:5]})"
+            )
+        norm_file = path / "normalization.json"
+        if norm_file.is_file():
+            policy.stats = json.loads(norm_file.read_text()).get("action", {})
+        policy.eval()
+        return policy.to(device) if device is not None else policy
+
+
+def _gen_device(generator: torch.Generator | None) -> torch.device:
+    return generator.device if generator is not None else torch.device("cpu")
+
+
+def _replace_dir(src: Path, dst: Path) -> None:
+    """Move the finished directory ``src`` to ``dst``, replacing an old ``dst`` only after ``src`` is complete."""
+    if not dst.exists():
+        os.replace(src, dst)
+        return
+    old = dst.with_name(f".{dst.name}.old-{os.getpid()}")
+    os.replace(dst, old)
+    os.replace(src, dst)
+    shutil.rmtree(old, ignore_errors=True)
