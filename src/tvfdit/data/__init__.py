@@ -1,0 +1,1 @@
+"""Data: LeRobotDataset v3 read/write, ALOHA HDF5 import, training samples, statistics."""

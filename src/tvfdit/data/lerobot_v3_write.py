@@ -1,0 +1,267 @@
+"""Write a LeRobotDataset v3.0 (the layout lerobot 0.6 writes) without the lerobot package.
+
+::
+
+    w = LeRobotV3Writer(out, fps=50, features={"observation.images.cam_high": video_feature(480, 640),
+                                                "action": vector_feature(14)})
+    w.add_episode({"observation.images.cam_high": frames, "action": actions}, task="transfer the cube.")
+    w.finalize()
+
+Episodes go back to back into ``data/chunk-XXX/file-XXX.parquet`` (one row group per episode) and
+``videos/<camera>/chunk-XXX/file-XXX.mp4``; a new file starts once one passes its size limit.
+Statistics (per episode in ``meta/episodes``, over the dataset in ``meta/stats.json``) are exact.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from tvfdit.data import v3_format as fmt
+from tvfdit.data.errors import LengthMismatchError, MissingFeatureError, NonFiniteValueError
+from tvfdit.data.stats import FeatureStats, ImageStats, stats_to_json
+from tvfdit.data.video import VideoEncoding, VideoWriter
+
+_FRAME_BATCH = 64  # frames read at a time from an array-like (e.g. an h5py dataset)
+
+
+def video_feature(height: int, width: int) -> dict[str, Any]:
+    """A camera feature: RGB frames ``(height, width, 3)`` stored as video."""
+    return {"dtype": "video", "shape": [height, width, 3], "names": ["height", "width", "channels"]}
+
+
+def vector_feature(dim: int, names: Sequence[str] | None = None, dtype: str = "float32") -> dict[str, Any]:
+    """A 1-D numeric feature of ``dim`` values per frame (action, state)."""
+    names = list(names) if names is not None else None
+    if names is not None and len(names) != dim:
+        raise ValueError(f"vector_feature: {len(names)} names for dim {dim}")
+    return {"dtype": dtype, "shape": [dim], "names": names}
+
+
+class LeRobotV3Writer:
+    """Builds a v3.0 dataset in ``root`` episode by episode; call :meth:`finalize` at the end."""
+
+    def __init__(
+        self,
+        root: str | Path,
+        fps: int,
+        features: Mapping[str, Mapping[str, Any]],
+        *,
+        robot_type: str | None = None,
+        encoding: VideoEncoding | None = None,
+        overwrite: bool = False,
+        data_files_size_mb: float = fmt.DATA_FILES_SIZE_MB,
+        video_files_size_mb: float = fmt.VIDEO_FILES_SIZE_MB,
+    ) -> None:
+        self.root = Path(root)
+        if self.root.exists() and any(self.root.iterdir()):
+            if not overwrite:
+                raise FileExistsError(
+                    f"{self.root} exists and is not empty; pass overwrite=True or another path"
+                )
+            shutil.rmtree(self.root)
+        self.fps, self.robot_type = int(fps), robot_type
+        self.encoding = encoding or VideoEncoding()
+        clash = [k for k in features if k in fmt.DEFAULT_FEATURES]
+        if clash:
+            raise ValueError(f"features {clash} are written by the writer itself; leave them out")
+        self.features: dict[str, dict[str, Any]] = {k: dict(f) for k, f in features.items()}
+        for _k, f in self.features.items():
+            if fmt.is_video(f):
+                h, w, _ = f["shape"]
+                f["info"] = self.encoding.info(h, w, self.fps)
+            else:
+                fmt.arrow_type(f)  # rejects unsupported shapes now, not after an hour of encoding
+        self._cams = [k for k, f in self.features.items() if fmt.is_video(f)]
+        self._data_limit = data_files_size_mb * 1024**2
+        self._video_limit = video_files_size_mb * 1024**2
+        self._schema = pa.schema(
+            [
+                (k, fmt.arrow_type(f))
+                for k, f in {**self.features, **fmt.DEFAULT_FEATURES}.items()
+                if not fmt.is_video(f)
+            ],
+            metadata=fmt.hf_schema_metadata({**self.features, **fmt.DEFAULT_FEATURES}),
+        )
+        self._tasks: dict[str, int] = {}
+        self._episodes: list[dict[str, Any]] = []
+        self._stats: dict[str, FeatureStats | ImageStats] = {}
+        self._n_frames = 0
+        self._data: tuple[pq.ParquetWriter, int, float] | None = None  # writer, file number, bytes
+        self._n_data_files = 0
+        self._videos: dict[str, tuple[VideoWriter, int]] = {}
+        self._n_video_files = dict.fromkeys(self._cams, 0)
+
+    # ---------------------------------------------------------------------------------- episodes
+    def add_episode(self, data: Mapping[str, Any], task: str | Sequence[str]) -> int:
+        """Append one episode; returns its index.
+
+        ``data[key]``: ``(L, H, W, 3)`` uint8 for cameras (any array-like that slices, e.g. h5py),
+        ``(L, D)`` for vector features. ``task``: one string, or one per frame.
+        """
+        ep = len(self._episodes)
+        missing = [k for k in self.features if k not in data]
+        if missing:
+            raise MissingFeatureError(f"episode {ep} lacks features {missing}; it has {sorted(data)}")
+        extra = [k for k in data if k not in self.features]
+        if extra:
+            raise MissingFeatureError(f"episode {ep} has {extra}, which are not declared in features")
+        length = len(next(iter(data.values())))
+        for k in self.features:
+            if len(data[k]) != length:
+                raise LengthMismatchError(f"episode {ep}: {k!r} has {len(data[k])} frames, expected {length}")
+        if length == 0:
+            raise ValueError(f"episode {ep} is empty")
+        tasks = [task] * length if isinstance(task, str) else list(task)
+        if len(tasks) != length:
+            raise LengthMismatchError(f"episode {ep}: {len(tasks)} tasks for {length} frames")
+        task_index = np.array([self._tasks.setdefault(t, len(self._tasks)) for t in tasks], dtype=np.int64)
+
+        for k in self._cams:
+            first, (h, w, _) = np.asarray(data[k][:1]), self.features[k]["shape"]
+            if first.dtype != np.uint8 or first.shape[1:] != (h, w, 3):
+                raise ValueError(
+                    f"episode {ep}, camera {k!r}: expected uint8 frames (L, {h}, {w}, 3), "
+                    f"got {first.dtype} (L, {', '.join(map(str, first.shape[1:]))})"
+                )
+
+        row: dict[str, Any] = {"episode_index": ep, "tasks": list(dict.fromkeys(tasks)), "length": length}
+        columns = self._columns(data, ep, length, task_index)
+        row.update(self._write_data(columns, length))
+        ep_stats = {k: self._video(k, data[k], row, ep) for k in self._cams}
+        for k, v in columns.items():
+            ep_stats[k] = FeatureStats()
+            ep_stats[k].update(v)
+        for k, s in ep_stats.items():
+            self._stats.setdefault(k, type(s)()).merge(s)  # type: ignore[arg-type]
+            for name, value in s.result().items():
+                row[f"stats/{k}/{name}"] = np.asarray(value).tolist()
+        self._episodes.append(row)
+        self._n_frames += length
+        return ep
+
+    def _columns(self, data: Mapping[str, Any], ep: int, length: int, task_index: np.ndarray) -> dict:
+        cols: dict[str, np.ndarray] = {}
+        for k, f in self.features.items():
+            if fmt.is_video(f):
+                continue
+            v = np.asarray(data[k], dtype=f["dtype"]).reshape(length, *f["shape"])
+            if f["shape"] == [1] or tuple(f["shape"]) == (1,):
+                v = v.reshape(length)
+            if np.issubdtype(v.dtype, np.floating) and not np.isfinite(v).all():
+                frame = int(np.nonzero(~np.isfinite(v.reshape(length, -1)).all(1))[0][0])
+                raise NonFiniteValueError(
+                    f"episode {ep}: {k!r} has NaN/inf at frame {frame}; fix the source data"
+                )
+            cols[k] = v
+        frame_index = np.arange(length, dtype=np.int64)
+        cols["timestamp"] = (frame_index / self.fps).astype(np.float32)
+        cols["frame_index"] = frame_index
+        cols["episode_index"] = np.full(length, ep, dtype=np.int64)
+        cols["index"] = self._n_frames + frame_index
+        cols["task_index"] = task_index
+        return cols
+
+    def _write_data(self, columns: dict[str, np.ndarray], length: int) -> dict[str, int]:
+        arrays = []
+        for field in self._schema:
+            v = columns[field.name]
+            if v.ndim == 2:
+                arrays.append(pa.FixedSizeListArray.from_arrays(pa.array(v.reshape(-1)), v.shape[1]))
+            else:
+                arrays.append(pa.array(v, type=field.type))
+        table = pa.Table.from_arrays(arrays, schema=self._schema)
+        if self._data is not None and self._data[2] >= self._data_limit:
+            self._data[0].close()
+            self._data = None
+        if self._data is None:
+            chunk, file = fmt.chunk_file(self._n_data_files)
+            path = self.root / fmt.DATA_PATH.format(chunk_index=chunk, file_index=file)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self._data = (pq.ParquetWriter(path, self._schema), self._n_data_files, 0.0)
+            self._n_data_files += 1
+        writer, n, size = self._data
+        writer.write_table(table, row_group_size=length)
+        self._data = (writer, n, size + table.nbytes)
+        chunk, file = fmt.chunk_file(n)
+        return {
+            "data/chunk_index": chunk,
+            "data/file_index": file,
+            "dataset_from_index": self._n_frames,
+            "dataset_to_index": self._n_frames + length,
+        }
+
+    def _video(self, key: str, frames: Any, row: dict[str, Any], ep: int) -> ImageStats:
+        h, w, _ = self.features[key]["shape"]
+        if key in self._videos and self._videos[key][0].bytes_written >= self._video_limit:
+            self._videos.pop(key)[0].close()
+        if key not in self._videos:
+            chunk, file = fmt.chunk_file(self._n_video_files[key])
+            path = self.root / fmt.VIDEO_PATH.format(video_key=key, chunk_index=chunk, file_index=file)
+            self._videos[key] = (VideoWriter(path, self.fps, h, w, self.encoding), self._n_video_files[key])
+            self._n_video_files[key] += 1
+        writer, n = self._videos[key]
+        start = writer.n_frames
+        stats = ImageStats()
+        for i in range(0, len(frames), _FRAME_BATCH):
+            batch = np.asarray(frames[i : i + _FRAME_BATCH])
+            if batch.dtype != np.uint8 or batch.shape[1:] != (h, w, 3):
+                raise ValueError(
+                    f"episode {ep}, camera {key!r}, frames {i}..: expected uint8 (N, {h}, {w}, 3), "
+                    f"got {batch.dtype} {batch.shape}"
+                )
+            writer.write(batch)
+            stats.update(batch)
+        chunk, file = fmt.chunk_file(n)
+        row[f"videos/{key}/chunk_index"] = chunk
+        row[f"videos/{key}/file_index"] = file
+        row[f"videos/{key}/from_timestamp"] = start / self.fps
+        row[f"videos/{key}/to_timestamp"] = writer.n_frames / self.fps
+        return stats
+
+    # ---------------------------------------------------------------------------------- finish
+    def finalize(self) -> Path:
+        """Close the files and write ``meta/`` (info, stats, tasks, episodes). Returns the root."""
+        if not self._episodes:
+            raise ValueError(f"no episodes were added to {self.root}")
+        if self._data is not None:
+            self._data[0].close()
+            self._data = None
+        for writer, _ in self._videos.values():
+            writer.close()
+        self._videos.clear()
+        meta = self.root / "meta"
+        episodes_path = self.root / fmt.EPISODES_PATH.format(chunk_index=0, file_index=0)
+        episodes_path.parent.mkdir(parents=True, exist_ok=True)
+        rows = [{**r, "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0} for r in self._episodes]
+        pq.write_table(pa.Table.from_pylist(rows), episodes_path)
+        tasks = pa.table(
+            {"task_index": pa.array(list(self._tasks.values()), pa.int64()), "task": list(self._tasks)}
+        ).replace_schema_metadata(fmt.tasks_schema_metadata())
+        pq.write_table(tasks, self.root / fmt.TASKS_PATH)
+        stats = {k: s.result() for k, s in self._stats.items()}
+        (meta / "stats.json").write_text(json.dumps(stats_to_json(stats), indent=4))
+        info = fmt.make_info(
+            self.features, self.fps, self.robot_type, len(self._episodes), self._n_frames, len(self._tasks)
+        )
+        (meta / "info.json").write_text(json.dumps(info, indent=4))
+        return self.root
+
+    def __enter__(self) -> LeRobotV3Writer:
+        return self
+
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        if exc_type is None:
+            self.finalize()
+        else:  # leave no half-open files behind; the partial dataset is not readable
+            if self._data is not None:
+                self._data[0].close()
+            for writer, _ in self._videos.values():
+                writer.close()
