@@ -12,7 +12,7 @@ import argparse
 import importlib
 import sys
 
-_COMMAND_MODULES: tuple[str, ...] = ("tvfdit.commands.info",)
+_COMMAND_MODULES: tuple[str, ...] = ("tvfdit.commands.info", "tvfdit.data.commands")
 _BENCH_MODULES: tuple[str, ...] = ()
 
 

@@ -99,6 +99,14 @@ class LeRobotV3Writer:
         self._videos: dict[str, tuple[VideoWriter, int]] = {}
         self._n_video_files = dict.fromkeys(self._cams, 0)
 
+    @property
+    def num_episodes(self) -> int:
+        return len(self._episodes)
+
+    @property
+    def num_frames(self) -> int:
+        return self._n_frames
+
     # ---------------------------------------------------------------------------------- episodes
     def add_episode(self, data: Mapping[str, Any], task: str | Sequence[str]) -> int:
         """Append one episode; returns its index.
