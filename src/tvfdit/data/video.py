@@ -52,6 +52,7 @@ class VideoReader:
         self._stream.thread_type = "AUTO"
         self._decoder: Iterator[av.VideoFrame] | None = None
         self._last_time: float | None = None  # time of the last frame the decoder returned
+        self.frames_decoded = 0  # counts decoded frames (to check that random access seeks)
 
     @property
     def duration(self) -> float:
@@ -113,6 +114,7 @@ class VideoReader:
             for frame in self._decoder:
                 t = float(frame.pts * frame.time_base) if frame.pts is not None else float(frame.time)
                 self._last_time = t
+                self.frames_decoded += 1
                 if t < ts - self._tol:
                     continue
                 if t > ts + self._tol:
