@@ -1,0 +1,147 @@
+"""Temporal ensembling of action chunks (numpy only; the torch-free client imports this).
+
+A chunk is stamped with the control tick of the observation it was predicted from: the chunk
+``(stamp, actions)`` with ``actions`` of shape (H, A) gives the action for tick ``stamp + h`` at
+row ``h``, so it *covers* ticks ``stamp .. stamp + H - 1``.
+
+The action for tick k is the weighted average of every chunk that covers k (ACT's temporal
+ensembling): with the covering chunks sorted oldest first, chunk i gets weight ``w_i = exp(-m * i)``
+(i = 0 the oldest), so a positive m favours the older chunks, as in ACT. ``mode="newest"`` uses
+the newest covering chunk only.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+EnsembleMode = Literal["temporal", "newest"]
+_MODES = ("temporal", "newest")
+
+
+@dataclass(frozen=True)
+class EnsembleConfig:
+    """How the chunks that cover a tick are combined.
+
+    ``mode``: ``"temporal"`` (exp-weighted average, the paper's default) or ``"newest"``.
+    ``m``: the exponent of the temporal weights ``exp(-m * i)``; 0 is a plain mean.
+    """
+
+    mode: EnsembleMode = "temporal"
+    m: float = 0.01
+
+    def __post_init__(self) -> None:
+        if self.mode not in _MODES:
+            raise ValueError(f"EnsembleConfig.mode={self.mode!r} is not one of {list(_MODES)}")
+        if not np.isfinite(self.m) or self.m < 0:
+            raise ValueError(
+                f"EnsembleConfig.m={self.m!r} must be a finite number >= 0 (the paper uses 0.01)"
+            )
+
+
+def ensemble_weights(n: int, m: float) -> np.ndarray:
+    """Normalised weights (n,) float64 for n covering chunks, oldest first: ``exp(-m * i) / sum``."""
+    if n < 1:
+        raise ValueError(f"ensemble_weights needs n >= 1 chunks, got n={n}")
+    w = np.exp(-m * np.arange(n, dtype=np.float64))
+    return w / w.sum()
+
+
+def covering(chunks: Sequence[tuple[int, np.ndarray]], tick: int) -> list[tuple[int, np.ndarray]]:
+    """The chunks ``(stamp, (H, A))`` that cover ``tick``, sorted oldest (smallest stamp) first."""
+    hits = [(s, a) for s, a in chunks if s <= tick < s + a.shape[0]]
+    return sorted(hits, key=lambda c: c[0])
+
+
+def ensemble_action(
+    chunks: Sequence[tuple[int, np.ndarray]], tick: int, config: EnsembleConfig = EnsembleConfig()
+) -> np.ndarray | None:
+    """The action (A,) float32 for ``tick`` from chunks ``(stamp, actions (H, A))``; None if none covers it."""
+    hits = covering(chunks, tick)
+    if not hits:
+        return None
+    rows = np.stack([a[tick - s] for s, a in hits]).astype(np.float64)  # (n, A), oldest first
+    if config.mode == "newest":
+        return rows[-1].astype(np.float32)
+    w = ensemble_weights(len(hits), config.m)
+    return (w @ rows).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class BufferedAction:
+    """What the buffer has for one tick: the action (A,) and the stamps of the chunks behind it."""
+
+    action: np.ndarray
+    stamps: tuple[int, ...]
+
+
+class ChunkBuffer:
+    """Thread-safe store of stamped chunks; one writer (inference) and one reader (control).
+
+    ``add`` is called when a chunk arrives, ``action(k)`` when tick k is executed. Actions for ticks
+    that were already executed when a chunk arrived are skipped (counted in ``stale_actions``), and a
+    chunk that arrives entirely in the past is dropped (``stale_chunks``).
+    """
+
+    def __init__(self, chunk_size: int, action_dim: int, config: EnsembleConfig = EnsembleConfig()) -> None:
+        if chunk_size < 1 or action_dim < 1:
+            raise ValueError(
+                f"ChunkBuffer needs chunk_size >= 1 and action_dim >= 1, got {chunk_size}, {action_dim}"
+            )
+        self.chunk_size = chunk_size
+        self.action_dim = action_dim
+        self.config = config
+        self._lock = threading.Lock()
+        self._chunks: list[tuple[int, np.ndarray]] = []
+        self._last_executed: int | None = None
+        self.stale_actions = 0
+        self.stale_chunks = 0
+
+    def add(self, stamp: int, actions: np.ndarray) -> int:
+        """Store a chunk (H, A) predicted from the observation of tick ``stamp``; returns #actions skipped."""
+        actions = np.asarray(actions, dtype=np.float32)
+        if actions.shape != (self.chunk_size, self.action_dim):
+            raise ValueError(
+                f"chunk for tick {stamp} has shape {actions.shape}, expected (H, A) = "
+                f"({self.chunk_size}, {self.action_dim}); check the policy's chunk_size and action_dim"
+            )
+        if not np.all(np.isfinite(actions)):
+            raise ValueError(f"chunk for tick {stamp} contains NaN or inf; the policy output is broken")
+        with self._lock:
+            past = 0 if self._last_executed is None else self._last_executed - stamp + 1
+            skipped = int(min(max(past, 0), self.chunk_size))
+            self.stale_actions += skipped
+            if skipped == self.chunk_size:
+                self.stale_chunks += 1
+                return skipped
+            self._chunks.append((int(stamp), actions))
+        return skipped
+
+    def action(self, tick: int) -> BufferedAction | None:
+        """The ensembled action for ``tick`` (A,) float32, or None if no chunk covers it.
+
+        Marks ``tick`` as executed and forgets chunks that end before it.
+        """
+        with self._lock:
+            self._last_executed = tick if self._last_executed is None else max(self._last_executed, tick)
+            self._chunks = [(s, a) for s, a in self._chunks if s + self.chunk_size > tick]
+            hits = covering(self._chunks, tick)
+        if not hits:
+            return None
+        action = ensemble_action(hits, tick, self.config)
+        assert action is not None
+        used = hits[-1:] if self.config.mode == "newest" else hits
+        return BufferedAction(action, tuple(s for s, _ in used))
+
+    def newest_stamp(self) -> int | None:
+        with self._lock:
+            return max((s for s, _ in self._chunks), default=None)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._chunks.clear()
+            self._last_executed = None

@@ -1,0 +1,177 @@
+"""What a policy consumes and produces, and the frame history that builds its input (numpy only).
+
+The *model input* is the numpy observation one inference call needs, the same in-process and on
+the wire::
+
+    {"images": {camera: uint8 (T, H, W, 3)},   # frames t-(T-1)s .. t, oldest first
+     "prompt": str,
+     "state": float32 (S,)                     # only if state_dim > 0
+     "tick": int}                              # the control tick of the newest frame (optional)
+
+and the output is a chunk of actions, float32 (H, A) in robot units.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+
+class ObservationError(ValueError):
+    """An observation does not match the policy; the message names the field and the fix."""
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """The parts of a policy config the runtime needs (built from ``policy.config`` or server metadata)."""
+
+    cameras: tuple[str, ...] = ("top", "left_wrist", "right_wrist")
+    n_frames: int = 3
+    frame_stride: int = 1
+    image_size: tuple[int, int] = (224, 224)
+    action_dim: int = 14
+    chunk_size: int = 32
+    state_dim: int = 0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "cameras", tuple(self.cameras))
+        object.__setattr__(self, "image_size", tuple(int(x) for x in self.image_size))
+        checks = [
+            (len(self.cameras) >= 1, f"PolicySpec.cameras={self.cameras} is empty; name at least one camera"),
+            (self.n_frames >= 1, f"PolicySpec.n_frames={self.n_frames} must be >= 1"),
+            (self.frame_stride >= 1, f"PolicySpec.frame_stride={self.frame_stride} must be >= 1 tick"),
+            (
+                len(self.image_size) == 2 and min(self.image_size) > 0,
+                f"PolicySpec.image_size={self.image_size} must be (H, W) > 0",
+            ),
+            (self.action_dim >= 1, f"PolicySpec.action_dim={self.action_dim} must be >= 1"),
+            (self.chunk_size >= 1, f"PolicySpec.chunk_size={self.chunk_size} must be >= 1"),
+            (self.state_dim >= 0, f"PolicySpec.state_dim={self.state_dim} must be >= 0 (0 = no state input)"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise ValueError(msg)
+
+    @property
+    def history_len(self) -> int:
+        """Frames kept per camera: ``(n_frames - 1) * frame_stride + 1``."""
+        return (self.n_frames - 1) * self.frame_stride + 1
+
+    @classmethod
+    def from_policy(cls, policy: Any) -> PolicySpec:
+        """Read the duck-typed ``policy.config`` (cameras, n_frames, ..., state_dim)."""
+        c = policy.config
+        return cls(
+            cameras=tuple(c.cameras),
+            n_frames=int(c.n_frames),
+            frame_stride=int(getattr(c, "frame_stride", 1)),
+            image_size=tuple(c.image_size),
+            action_dim=int(c.action_dim),
+            chunk_size=int(c.chunk_size),
+            state_dim=int(getattr(c, "state_dim", 0)),
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["cameras"], d["image_size"] = list(self.cameras), list(self.image_size)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> PolicySpec:
+        names = cls.__dataclass_fields__
+        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in names})
+
+
+def validate_model_input(obs: Any, spec: PolicySpec) -> dict[str, Any]:
+    """Check a model input against ``spec``; returns it with arrays as numpy. Raises ObservationError."""
+    if not isinstance(obs, Mapping):
+        raise ObservationError(f"observation must be a dict, got {type(obs).__name__}")
+    images = obs.get("images")
+    if not isinstance(images, Mapping):
+        raise ObservationError("observation['images'] is missing or not a dict {camera: uint8 (T, H, W, 3)}")
+    missing = [c for c in spec.cameras if c not in images]
+    if missing:
+        raise ObservationError(
+            f"observation['images'] lacks cameras {missing}; the policy needs {list(spec.cameras)}"
+        )
+    want = (spec.n_frames, *spec.image_size, 3)
+    out_images = {}
+    for cam in spec.cameras:
+        img = images[cam]
+        if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.shape != want:
+            got = f"{img.dtype} {img.shape}" if isinstance(img, np.ndarray) else type(img).__name__
+            raise ObservationError(f"images[{cam!r}] is {got}; expected uint8 (T, H, W, 3) = {want}")
+        out_images[cam] = img
+    prompt = obs.get("prompt", "")
+    if not isinstance(prompt, str):
+        raise ObservationError(f"observation['prompt'] must be a str, got {type(prompt).__name__}")
+    out: dict[str, Any] = {"images": out_images, "prompt": prompt}
+    if spec.state_dim > 0:
+        state = obs.get("state")
+        if not isinstance(state, np.ndarray) or state.shape != (spec.state_dim,) or state.dtype.kind != "f":
+            raise ObservationError(
+                f"observation['state'] must be float (S,) = ({spec.state_dim},) because state_dim > 0, got "
+                f"{getattr(state, 'shape', type(state).__name__)}"
+            )
+        out["state"] = state.astype(np.float32, copy=False)
+    if "tick" in obs:
+        out["tick"] = int(obs["tick"])
+    return out
+
+
+class FrameHistory:
+    """The last ``spec.history_len`` frames per camera, for the (T, H, W, 3) stack the policy takes.
+
+    ``push`` is called every control tick (cheap: one copy per camera); ``snapshot`` returns the
+    selected frames t-(T-1)s .. t as references and ``stack`` turns them into arrays (done in the
+    inference thread). Before the history is full the first frame is repeated.
+    """
+
+    def __init__(self, spec: PolicySpec, copy: bool = True) -> None:
+        self.spec = spec
+        self.copy = copy
+        self._frames: dict[str, deque[np.ndarray]] = {c: deque(maxlen=spec.history_len) for c in spec.cameras}
+
+    def push(self, images: Mapping[str, np.ndarray]) -> None:
+        """Append one frame per camera: ``images[camera]`` uint8 (H, W, 3). Extra cameras are ignored."""
+        want = (*self.spec.image_size, 3)
+        for cam in self.spec.cameras:
+            img = images.get(cam)
+            if img is None:
+                raise ObservationError(
+                    f"robot observation lacks camera {cam!r}; the policy needs {list(self.spec.cameras)}"
+                )
+            if img.dtype != np.uint8 or img.shape != want:
+                raise ObservationError(
+                    f"camera {cam!r} delivered {img.dtype} {img.shape}; the policy needs uint8 (H, W, 3) = {want}. "
+                    "Configure the camera (or the robot's image_size) to the policy's image_size"
+                )
+        for cam in self.spec.cameras:
+            self._frames[cam].append(np.array(images[cam], copy=True) if self.copy else images[cam])
+
+    def __len__(self) -> int:
+        return len(self._frames[self.spec.cameras[0]])
+
+    def snapshot(self) -> dict[str, list[np.ndarray]]:
+        """References to the T frames per camera, oldest first (first frame repeated while filling)."""
+        if len(self) == 0:
+            raise RuntimeError("FrameHistory.snapshot() before any push()")
+        n, s = self.spec.n_frames, self.spec.frame_stride
+        out = {}
+        for cam, frames in self._frames.items():
+            last = len(frames) - 1
+            out[cam] = [frames[max(last - j * s, 0)] for j in range(n - 1, -1, -1)]
+        return out
+
+    @staticmethod
+    def stack(snapshot: Mapping[str, list[np.ndarray]]) -> dict[str, np.ndarray]:
+        """``{camera: [T x (H, W, 3)]}`` -> ``{camera: uint8 (T, H, W, 3)}``."""
+        return {cam: np.stack(frames) for cam, frames in snapshot.items()}
+
+    def clear(self) -> None:
+        for frames in self._frames.values():
+            frames.clear()
