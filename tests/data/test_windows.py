@@ -72,6 +72,8 @@ def test_action_chunk_without_images_matches_samples(make_v3):
     acts, pad = samples.action_chunk(1, 15)
     torch.testing.assert_close(acts, samples[12 + 15]["actions"])
     assert pad.sum().item() == 11  # frames 20..30 are past the end of the 20-frame episode
+    no_video = TrainingSamples(samples.dataset, samples.config, load_images=False)
+    assert "images" not in no_video[27] and no_video[27]["frame_index"] == 15
 
 
 def test_prompt_override(make_v3):

@@ -154,7 +154,9 @@ class LeRobotV3Dataset:
         """Column ``key`` of episode ``ep``: (L,) or (L, D) numpy array (a view; do not modify)."""
         self.require(key)
         if key not in self._columns:
-            raise MissingFeatureError(f"{key!r} is a video feature, read it with frames()/iter_frames()")
+            dtype = self.features[key]["dtype"]
+            hint = "read it with frames()/iter_frames()" if dtype == "video" else "it is not supported"
+            raise MissingFeatureError(f"{key!r} is a {dtype} feature of {self.root}, not a column: {hint}")
         if ep not in self._pos:
             self.episode(ep)  # raises naming the episode
         i = self._pos[ep]
@@ -315,7 +317,7 @@ class LeRobotV3Dataset:
         return episodes
 
     def _read_data(self) -> tuple[dict[str, np.ndarray], np.ndarray]:
-        keys = [k for k, f in self.features.items() if not fmt.is_video(f)]
+        keys = [k for k, f in self.features.items() if fmt.is_numeric(f)]  # image/string columns: not read
         files = sorted({e.data_file for e in self.episodes.values()})
         parts: dict[str, list[np.ndarray]] = {k: [] for k in keys}
         file_of_row: list[np.ndarray] = []

@@ -80,6 +80,7 @@ class LeRobotV3Writer:
             else:
                 fmt.arrow_type(f)  # rejects unsupported shapes now, not after an hour of encoding
         self._cams = [k for k, f in self.features.items() if fmt.is_video(f)]
+        self._sizes_mb = (data_files_size_mb, video_files_size_mb)
         self._data_limit = data_files_size_mb * 1024**2
         self._video_limit = video_files_size_mb * 1024**2
         self._schema = pa.schema(
@@ -257,8 +258,9 @@ class LeRobotV3Writer:
         stats = {k: s.result() for k, s in self._stats.items()}
         (meta / "stats.json").write_text(json.dumps(stats_to_json(stats), indent=4))
         info = fmt.make_info(
-            self.features, self.fps, self.robot_type, len(self._episodes), self._n_frames, len(self._tasks)
-        )
+            self.features, self.fps, self.robot_type, len(self._episodes), self._n_frames, len(self._tasks),
+            *self._sizes_mb,
+        )  # fmt: skip
         (meta / "info.json").write_text(json.dumps(info, indent=4))
         return self.root
 

@@ -55,6 +55,11 @@ def is_video(feature: Mapping[str, Any]) -> bool:
     return feature.get("dtype") == "video"
 
 
+def is_numeric(feature: Mapping[str, Any]) -> bool:
+    """A per-frame number or vector column (not video, image or string)."""
+    return feature.get("dtype") not in ("video", "image", "string")
+
+
 def arrow_type(feature: Mapping[str, Any]) -> pa.DataType:
     """The parquet column type of a non-video feature: scalar for shape [1], fixed-size list for (D,)."""
     dtype, shape = feature["dtype"], tuple(feature["shape"])
@@ -111,6 +116,8 @@ def make_info(
     total_episodes: int,
     total_frames: int,
     total_tasks: int,
+    data_files_size_mb: float = DATA_FILES_SIZE_MB,
+    video_files_size_mb: float = VIDEO_FILES_SIZE_MB,
 ) -> dict[str, Any]:
     """``meta/info.json`` with lerobot 0.6's keys and key order."""
     return {
@@ -121,8 +128,8 @@ def make_info(
         "total_frames": total_frames,
         "total_tasks": total_tasks,
         "chunks_size": CHUNKS_SIZE,
-        "data_files_size_in_mb": DATA_FILES_SIZE_MB,
-        "video_files_size_in_mb": VIDEO_FILES_SIZE_MB,
+        "data_files_size_in_mb": data_files_size_mb,
+        "video_files_size_in_mb": video_files_size_mb,
         "data_path": DATA_PATH,
         "video_path": VIDEO_PATH if any(is_video(f) for f in features.values()) else None,
         "robot_type": robot_type,

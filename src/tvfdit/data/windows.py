@@ -138,15 +138,21 @@ def resize_images(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
 
 
 class TrainingSamples(torch.utils.data.Dataset):
-    """Every frame of the selected ``episodes`` of ``dataset`` as a training sample (see module doc)."""
+    """Every frame of the selected ``episodes`` of ``dataset`` as a training sample (see module doc).
+
+    ``index`` is the (N, 2) int64 array of (episode, frame) pairs, in episode order.
+    ``load_images=False`` leaves out ``"images"`` (a trainer on cached features adds them itself).
+    """
 
     def __init__(
         self,
         dataset: LeRobotV3Dataset,
         config: SampleConfig | None = None,
         episodes: Sequence[int] | None = None,
+        load_images: bool = True,
     ) -> None:
         self.dataset, self.config = dataset, config or SampleConfig()
+        self.load_images = load_images
         cfg = self.config
         self.episodes = list(dataset.episode_indices if episodes is None else episodes)
         for ep in self.episodes:
@@ -231,4 +237,4 @@ class TrainingSamples(torch.utils.data.Dataset):
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         ep, frame = self.index[i]
-        return self.sample(int(ep), int(frame))
+        return self.sample(int(ep), int(frame), with_images=self.load_images)
