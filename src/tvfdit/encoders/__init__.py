@@ -9,6 +9,7 @@ from torch import nn
 
 from tvfdit.config import EncoderConfig
 from tvfdit.encoders.dinov3 import DinoV3Encoder
+from tvfdit.encoders.frozen import FrozenModule
 from tvfdit.encoders.hub import PretrainedWeightsError, resolve_pretrained
 from tvfdit.encoders.preprocess import to_unit_float
 from tvfdit.encoders.siglip2 import Siglip2TextEncoder, Siglip2VisionEncoder, build_siglip2
@@ -30,7 +31,7 @@ __all__ = [
 ]
 
 
-class VisionLanguageEncoders(nn.Module):
+class VisionLanguageEncoders(FrozenModule):
     """All frozen encoders of a policy, built from an :class:`EncoderConfig`.
 
     TVF-DiT / baseline (ii): :meth:`encode_images` (per image, DINOv3 and SigLIP2 patch tokens
@@ -65,6 +66,7 @@ class VisionLanguageEncoders(nn.Module):
         text = self.text_tower
         self.text_dim = text.out_dim if text is not None else 0
         self.text_length = text.length if text is not None else 0
+        self.freeze()
 
     @property
     def vision_towers(self) -> list[nn.Module]:
@@ -73,10 +75,6 @@ class VisionLanguageEncoders(nn.Module):
     @property
     def text_tower(self) -> nn.Module | None:
         return self.siglip2_text if self.siglip2_text is not None else self.smollm2
-
-    @property
-    def device(self) -> torch.device:
-        return next(self.parameters()).device
 
     @torch.no_grad()
     def encode_images(self, images: torch.Tensor) -> torch.Tensor:
