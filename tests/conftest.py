@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 import torch
-from helpers import unit_stats
 
+from helpers import unit_stats
 from tvfdit.config import PolicyConfig, get_preset
 
 

@@ -3,8 +3,8 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-from helpers import make_observation, unit_stats
 
+from helpers import make_observation, unit_stats
 from tvfdit.config import EncoderConfig, SmolLM2Config, SmolVLM2Config, get_preset
 from tvfdit.models import ObservationError, TVFDiTPolicy
 from tvfdit.normalize import MissingStatisticError
