@@ -1,0 +1,289 @@
+"""Fixed-rate control loop: observe -> runner -> safety -> act, on drift-free deadlines (numpy only).
+
+Tick k is due at ``t0 + k / rate_hz``; deadlines never accumulate error. A tick that finishes after
+the next deadline is an *overrun*; if the loop falls a whole period or more behind, the missed slots
+are skipped (``missed_ticks``) so that tick numbers stay tied to time, which the chunk stamps rely
+on. The loop never waits for the model: the runner answers from its chunks or holds.
+
+An exception in the model thread stops the loop and is raised from :meth:`ControlLoop.run` (or
+:meth:`ControlLoop.join`) as :class:`~tvfdit.runtime.async_runner.PolicyError`.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from tvfdit.runtime.async_runner import AsyncPolicyRunner, RunnerStats
+from tvfdit.runtime.robot import Robot
+from tvfdit.runtime.safety import SafetyLayer, SafetyStats
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """``rate_hz``: None = the robot's ``control_hz``. ``spin_s``: the last part before a deadline is
+    busy-waited for precision. ``gil_switch_interval_s``: while the loop runs, Python's thread switch
+    interval is lowered to this (None leaves it) so a Python-heavy model thread cannot delay a tick by
+    the default 5 ms. ``keep_samples``: timing samples kept for the percentiles."""
+
+    rate_hz: float | None = None
+    spin_s: float = 0.0003
+    gil_switch_interval_s: float | None = 0.0005
+    keep_samples: int = 200_000
+
+    def __post_init__(self) -> None:
+        if self.rate_hz is not None and not (np.isfinite(self.rate_hz) and self.rate_hz > 0):
+            raise ValueError(
+                f"ControlConfig.rate_hz={self.rate_hz!r} must be > 0 (or None for the robot's rate)"
+            )
+        if not 0 <= self.spin_s < 0.01:
+            raise ValueError(f"ControlConfig.spin_s={self.spin_s} must be in [0, 0.01) seconds")
+        if self.gil_switch_interval_s is not None and not 0 < self.gil_switch_interval_s <= 0.005:
+            raise ValueError(
+                f"ControlConfig.gil_switch_interval_s={self.gil_switch_interval_s} must be in (0, 0.005] or None"
+            )
+        if self.keep_samples < 1:
+            raise ValueError(f"ControlConfig.keep_samples={self.keep_samples} must be >= 1")
+
+
+@dataclass(frozen=True)
+class TickRecord:
+    """One executed tick: times from the loop clock (s), what the runner proposed and what was sent."""
+
+    tick: int
+    deadline: float
+    start: float
+    end: float
+    source: str  # "chunk" | "hold" (no chunk covers the tick) | "watchdog" | "rejected" (non-finite)
+    stamps: tuple[int, ...]  # chunks behind the proposed action
+    proposed: np.ndarray | None  # (A,) from the runner
+    command: np.ndarray | None  # (A,) sent to the robot, None if nothing was sent
+    fresh_observation: bool
+
+
+def _percentiles_ms(x: deque[float]) -> dict[str, float]:
+    if not x:
+        return {"p50": float("nan"), "p99": float("nan"), "max": float("nan")}
+    a = 1e3 * np.asarray(x)
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+
+@dataclass(frozen=True)
+class LoopStats:
+    rate_hz: float
+    ticks: int
+    missed_ticks: int
+    overruns: int
+    sources: dict[str, int]
+    stale_observations: int  # observe() returned nothing new (None or the same tick)
+    observe_errors: int
+    last_observe_error: str | None
+    period_error_ms: dict[str, float]  # |actual - nominal| interval between tick starts
+    lateness_ms: dict[str, float]  # tick start - deadline
+    compute_ms: dict[str, float]  # tick start -> act() returned
+    runner: RunnerStats
+    safety: SafetyStats
+
+    def summary(self) -> str:
+        def fmt(d: dict[str, float]) -> str:
+            return f"p50 {d['p50']:.3f}  p99 {d['p99']:.3f}  max {d['max']:.3f} ms"
+
+        r, s = self.runner, self.safety
+        return "\n".join(
+            [
+                f"ticks {self.ticks} at {self.rate_hz:g} Hz  overruns {self.overruns}  missed {self.missed_ticks}",
+                f"period error  {fmt(self.period_error_ms)}",
+                f"lateness      {fmt(self.lateness_ms)}",
+                f"tick compute  {fmt(self.compute_ms)}",
+                f"sources {dict(self.sources)}  stale observations {self.stale_observations}  "
+                f"observe errors {self.observe_errors}",
+                f"model: {r.inferences} chunks, {r.infer_ms_mean:.1f} ms mean / {r.infer_ms_max:.1f} ms max, "
+                f"stale actions skipped {r.stale_actions}, stale chunks {r.stale_chunks}, "
+                f"observations not inferred {r.dropped_observations}",
+                f"safety: clamped {s.clamped_ticks}  rate-limited {s.rate_limited_ticks}  "
+                f"watchdog trips {s.watchdog_trips} ({s.watchdog_ticks} ticks held)",
+            ]
+        )
+
+
+class ControlLoop:
+    """Drives ``robot`` with ``runner`` through ``safety`` at a fixed rate (see the module docstring)."""
+
+    def __init__(
+        self,
+        robot: Robot,
+        runner: AsyncPolicyRunner,
+        safety: SafetyLayer | None = None,
+        config: ControlConfig | None = None,
+        on_tick: Callable[[TickRecord], None] | None = None,
+        clock: Callable[[], float] = time.perf_counter,
+    ) -> None:
+        self.robot, self.runner = robot, runner
+        self.safety = safety or SafetyLayer(robot.description)
+        self.config = config or ControlConfig()
+        self.rate_hz = float(self.config.rate_hz or robot.description.control_hz)
+        self.on_tick, self.clock = on_tick, clock
+        if runner.spec.action_dim != robot.description.action_dim:
+            raise ValueError(
+                f"the policy outputs {runner.spec.action_dim} actions, the robot takes {robot.description.action_dim}"
+            )
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._result: LoopStats | BaseException | None = None
+
+    # ---- background use -------------------------------------------------------------------
+
+    def start(self, max_ticks: int | None = None, duration_s: float | None = None) -> ControlLoop:
+        """Run in a background thread; :meth:`stop` then :meth:`join` to get the stats (or the error)."""
+        if self._thread is not None:
+            raise RuntimeError("ControlLoop.start() while already running")
+
+        def target() -> None:
+            try:
+                self._result = self.run(max_ticks, duration_s)
+            except BaseException as exc:
+                self._result = exc
+
+        self._thread = threading.Thread(target=target, name="tvfdit-control", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Ask the loop to end after the current tick (safe from any thread, or from ``on_tick``)."""
+        self._stop.set()
+
+    def join(self, timeout: float | None = None) -> LoopStats:
+        if self._thread is None:
+            raise RuntimeError("ControlLoop.join() without start()")
+        self._thread.join(timeout)
+        if self._thread.is_alive():
+            raise TimeoutError(f"control loop still running after {timeout} s; call stop() first")
+        self._thread, result = None, self._result
+        if isinstance(result, BaseException):
+            raise result
+        assert result is not None
+        return result
+
+    # ---- the loop -------------------------------------------------------------------------
+
+    def _sleep_until(self, deadline: float) -> None:
+        spin = self.config.spin_s
+        while True:
+            remaining = deadline - self.clock()
+            if remaining <= 0:
+                return
+            if remaining > spin:
+                time.sleep(remaining - spin)
+
+    def run(self, max_ticks: int | None = None, duration_s: float | None = None) -> LoopStats:
+        """Run until ``max_ticks`` ticks, ``duration_s`` seconds or :meth:`stop`; returns the stats."""
+        if max_ticks is None and duration_s is None:
+            raise ValueError("ControlLoop.run needs max_ticks or duration_s (or use start() and stop())")
+        old_switch = sys.getswitchinterval()
+        if self.config.gil_switch_interval_s is not None:
+            sys.setswitchinterval(self.config.gil_switch_interval_s)
+        self._stop.clear()
+        self.safety.reset()
+        self.runner.start()
+        try:
+            return self._run(max_ticks, duration_s)
+        finally:
+            self.runner.stop()
+            sys.setswitchinterval(old_switch)
+
+    def _run(self, max_ticks: int | None, duration_s: float | None) -> LoopStats:
+        period, keep = 1.0 / self.rate_hz, self.config.keep_samples
+        period_err, lateness, compute = deque(maxlen=keep), deque(maxlen=keep), deque(maxlen=keep)
+        sources: Counter[str] = Counter()
+        n = dict(ticks=0, missed=0, overruns=0, stale=0, errors=0)
+        last_error: str | None = None
+        last_obs_tick: Any = object()
+        qpos: np.ndarray | None = None
+        t0 = self.clock()
+        last_obs_time = t0
+        end_time = None if duration_s is None else t0 + duration_s
+        k, prev_start, prev_k = 0, None, 0
+        while not self._stop.is_set():
+            if max_ticks is not None and n["ticks"] >= max_ticks:
+                break
+            deadline = t0 + k * period
+            if end_time is not None and deadline > end_time:
+                break
+            self._sleep_until(deadline)
+            start = self.clock()
+            try:
+                obs = self.robot.observe()
+            except Exception as exc:  # a camera timeout must not stop the arm's loop: the watchdog acts
+                obs, last_error = None, f"{type(exc).__name__}: {exc}"
+                n["errors"] += 1
+            fresh = obs is not None and obs.get("tick", k) != last_obs_tick
+            if fresh:
+                assert obs is not None
+                last_obs_tick, last_obs_time = obs.get("tick", object()), start
+                qpos = np.asarray(obs["qpos"], dtype=np.float32)
+                self.runner.observe(k, obs)
+            else:
+                n["stale"] += 1
+            result = self.runner.action(k)  # raises PolicyError if the model thread failed
+            safe = self.safety.step(
+                k,
+                result.action,
+                qpos,
+                observation_age_s=start - last_obs_time,
+                action_age_s=self.runner.seconds_since_chunk(),
+                has_chunk=self.runner.has_chunk,
+            )
+            if safe.command is not None:
+                self.robot.act(safe.command)
+            end = self.clock()
+
+            source = result.source
+            if safe.held is not None and self.safety.tripped is not None:
+                source = "watchdog"
+            elif safe.held == "non-finite action rejected":
+                source = "rejected"
+            sources[source] += 1
+            lateness.append(start - deadline)
+            compute.append(end - start)
+            if prev_start is not None:
+                period_err.append(abs((start - prev_start) - (k - prev_k) * period))
+            prev_start, prev_k = start, k
+            n["ticks"] += 1
+            if self.on_tick is not None:
+                self.on_tick(
+                    TickRecord(
+                        k, deadline, start, end, source, result.stamps, result.action, safe.command, fresh
+                    )
+                )
+
+            next_k = k + 1
+            now = self.clock()
+            if now > t0 + next_k * period:
+                n["overruns"] += 1
+                behind = int((now - t0) / period)  # the slot now in progress
+                if behind > next_k:
+                    n["missed"] += behind - next_k
+                    next_k = behind
+            k = next_k
+        return LoopStats(
+            rate_hz=self.rate_hz,
+            ticks=n["ticks"],
+            missed_ticks=n["missed"],
+            overruns=n["overruns"],
+            sources=dict(sources),
+            stale_observations=n["stale"],
+            observe_errors=n["errors"],
+            last_observe_error=last_error,
+            period_error_ms=_percentiles_ms(period_err),
+            lateness_ms=_percentiles_ms(lateness),
+            compute_ms=_percentiles_ms(compute),
+            runner=self.runner.stats(),
+            safety=self.safety.stats,
+        )
