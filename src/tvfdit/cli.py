@@ -43,7 +43,13 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    return int(args.func(args) or 0)
+    from tvfdit.config import ConfigError
+
+    try:
+        return int(args.func(args) or 0)
+    except ConfigError as err:  # a bad preset or option: the message names it and the fix
+        print(f"tvfdit {args.command}: error: {err}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":
