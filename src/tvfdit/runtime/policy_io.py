@@ -1,0 +1,65 @@
+"""The adapter between the numpy runtime and a torch policy (the only runtime module that imports torch).
+
+It knows the policy only through its contract: ``policy.config`` (cameras, n_frames, frame_stride,
+image_size, action_dim, chunk_size, state_dim) and ``policy.sample_actions(observation,
+generator=None) -> (B, H, A)`` with ``observation = {"images": {camera: uint8 (B, T, 3, H, W)},
+"prompt": list[str], "state"?: float32 (B, S)}``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from tvfdit.runtime.spec import PolicySpec, validate_model_input
+
+
+def _policy_device(policy: Any) -> torch.device:
+    params = getattr(policy, "parameters", None)
+    if callable(params):
+        for p in params():
+            return p.device
+    return torch.device("cpu")
+
+
+class PolicyInference:
+    """``infer(model_input) -> float32 (H, A)`` around a policy, for the runner and the server.
+
+    ``seed`` seeds one ``torch.Generator`` for the flow-matching noise, so two adapters built with the
+    same seed give the same sequence of chunks (None: torch's global RNG).
+    """
+
+    def __init__(self, policy: Any, device: str | torch.device | None = None, seed: int | None = 0) -> None:
+        self.policy = policy
+        self.spec = PolicySpec.from_policy(policy)
+        self.device = torch.device(device) if device is not None else _policy_device(policy)
+        if hasattr(policy, "eval"):
+            policy.eval()
+        self.generator = None if seed is None else torch.Generator(self.device).manual_seed(seed)
+
+    def batch(self, model_input: dict[str, Any]) -> dict[str, Any]:
+        """Model input (numpy, one observation) -> the policy's observation (torch, B = 1)."""
+        obs = validate_model_input(model_input, self.spec)
+        images = {}
+        for cam, img in obs["images"].items():  # (T, H, W, 3) uint8
+            arr = img if img.flags.writeable else img.copy()
+            images[cam] = (
+                torch.from_numpy(arr).permute(0, 3, 1, 2).unsqueeze(0).to(self.device)
+            )  # (1, T, 3, H, W)
+        batch: dict[str, Any] = {"images": images, "prompt": [obs["prompt"]]}
+        if self.spec.state_dim > 0:
+            batch["state"] = torch.from_numpy(obs["state"].copy()).unsqueeze(0).to(self.device)  # (1, S)
+        return batch
+
+    def __call__(self, model_input: dict[str, Any]) -> np.ndarray:
+        batch = self.batch(model_input)
+        with torch.inference_mode():
+            actions = self.policy.sample_actions(batch, generator=self.generator)  # (1, H, A)
+        want = (1, self.spec.chunk_size, self.spec.action_dim)
+        if tuple(actions.shape) != want:
+            raise RuntimeError(
+                f"policy.sample_actions returned {tuple(actions.shape)}, expected (B, H, A) = {want}"
+            )
+        return actions[0].float().cpu().numpy()  # (H, A)
