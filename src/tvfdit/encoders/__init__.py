@@ -37,10 +37,11 @@ class VisionLanguageEncoders(FrozenModule):
     TVF-DiT / baseline (ii): :meth:`encode_images` (per image, DINOv3 and SigLIP2 patch tokens
     concatenated per patch) and :meth:`encode_text`. Baseline (i): :meth:`encode_joint` (SmolVLM2).
     ``saved`` is the ``encoders/`` folder of a policy checkpoint: the architecture and tokenizers come
-    from there and the weights from the checkpoint (no download).
+    from there and the weights from the checkpoint (no download). ``with_text=False`` builds no text
+    tower (a deployment checkpoint brings its prompts' features instead).
     """
 
-    def __init__(self, cfg: EncoderConfig, saved: Path | None = None) -> None:
+    def __init__(self, cfg: EncoderConfig, saved: Path | None = None, with_text: bool = True) -> None:
         super().__init__()
         self.cfg = cfg
         w = cfg.weights
@@ -50,8 +51,9 @@ class VisionLanguageEncoders(FrozenModule):
         self.dinov3 = DinoV3Encoder(cfg.dinov3, dino_weights) if cfg.dinov3 is not None else None
         self.siglip2_vision, self.siglip2_text = (None, None)
         if cfg.siglip2 is not None:
-            self.siglip2_vision, self.siglip2_text = build_siglip2(cfg.siglip2, w, sub("siglip2"))
-        self.smollm2 = SmolLM2TextEncoder(cfg.smollm2, w, sub("smollm2")) if cfg.smollm2 is not None else None
+            self.siglip2_vision, self.siglip2_text = build_siglip2(cfg.siglip2, w, sub("siglip2"), with_text)
+        use_smollm2 = cfg.smollm2 is not None and with_text
+        self.smollm2 = SmolLM2TextEncoder(cfg.smollm2, w, sub("smollm2")) if use_smollm2 else None
         self.smolvlm2 = (
             SmolVLM2Encoder(cfg.smolvlm2, w, sub("smolvlm2")) if cfg.smolvlm2 is not None else None
         )
@@ -66,6 +68,12 @@ class VisionLanguageEncoders(FrozenModule):
         text = self.text_tower
         self.text_dim = text.out_dim if text is not None else 0
         self.text_length = text.length if text is not None else 0
+        if text is None and not with_text:  # the adapter still needs the absent tower's width
+            if cfg.siglip2 is not None and cfg.siglip2.use_text and self.siglip2_vision is not None:
+                self.text_dim = int(self.siglip2_vision.hf_config.text_config.hidden_size)
+            elif cfg.smollm2 is not None:
+                self.text_dim = _saved_width(sub("smollm2"), cfg.smollm2.width)
+            self.text_length = cfg.text_length
         self.freeze()
 
     @property
@@ -92,6 +100,8 @@ class VisionLanguageEncoders(FrozenModule):
     @torch.no_grad()
     def encode_text(self, prompts: list[str]) -> torch.Tensor:
         """B prompts -> (B, L, Dt)."""
+        if self.text_tower is None:
+            raise RuntimeError("these encoders were built without a text tower (deployment checkpoint)")
         return self.text_tower(list(prompts))
 
     @torch.no_grad()
@@ -121,3 +131,11 @@ class VisionLanguageEncoders(FrozenModule):
             for n in names
             if getattr(self, n) is not None
         }
+
+
+def _saved_width(saved: Path | None, default: int) -> int:
+    if saved is None or not (saved / "config.json").is_file():
+        return default
+    import json
+
+    return int(json.loads((saved / "config.json").read_text())["hidden_size"])

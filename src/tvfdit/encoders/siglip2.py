@@ -105,9 +105,20 @@ class Siglip2TextEncoder(FrozenModule):
         return self.model(input_ids=ids).last_hidden_state  # (B, L, Dt)
 
 
-def build_siglip2(cfg: Siglip2Config, weights: str, saved: Path | None = None):
-    """``(vision encoder or None, text encoder or None)`` as ``cfg.use_vision`` / ``cfg.use_text`` ask."""
+def build_siglip2(cfg: Siglip2Config, weights: str, saved: Path | None = None, with_text: bool = True):
+    """``(vision encoder or None, text encoder or None)`` as ``cfg.use_vision`` / ``cfg.use_text`` ask.
+
+    ``with_text=False`` (deployment checkpoints with precomputed prompts) leaves the text tower out.
+    """
+    use_text = cfg.use_text and with_text
+    if saved is not None and not use_text:  # skeleton of the vision tower alone: no 282M text tower
+        from transformers import SiglipConfig, SiglipVisionModel
+
+        hf_config = SiglipConfig.from_pretrained(str(saved))
+        model = SiglipVisionModel(hf_config.vision_config)
+        vision_model = getattr(model, "vision_model", model)  # transformers 4 wraps the transformer
+        return Siglip2VisionEncoder(cfg, vision_model, hf_config), None
     model, tok = load_siglip(cfg, weights, saved)
     vision = Siglip2VisionEncoder(cfg, model.vision_model, model.config) if cfg.use_vision else None
-    text = Siglip2TextEncoder(cfg, model.text_model, model.config, tok) if cfg.use_text else None
+    text = Siglip2TextEncoder(cfg, model.text_model, model.config, tok) if use_text else None
     return vision, text

@@ -33,11 +33,13 @@ CHECKPOINT_VERSION = 1
 
 
 class TVFDiTPolicy(nn.Module):
-    def __init__(self, config: PolicyConfig, *, _saved_encoders: Path | None = None) -> None:
+    def __init__(
+        self, config: PolicyConfig, *, _saved_encoders: Path | None = None, _text_tower: bool = True
+    ) -> None:
         super().__init__()
         self.config = config
         cfg = config
-        self.encoders = VisionLanguageEncoders(cfg.encoder, saved=_saved_encoders)
+        self.encoders = VisionLanguageEncoders(cfg.encoder, saved=_saved_encoders, with_text=_text_tower)
         d = cfg.cond_width
         if cfg.encoder.is_smolvlm:  # baseline (i): VLM hidden states projected to the expert's width
             self.adapter = None
@@ -51,6 +53,11 @@ class TVFDiTPolicy(nn.Module):
         self.register_buffer("action_low", torch.full((cfg.action_dim,), float("nan")))
         self.register_buffer("action_high", torch.full((cfg.action_dim,), float("nan")))
         self.stats: dict[str, list[float]] = {}
+        # prompt -> text features (L, Dt): precomputed ones of a deployment checkpoint (no text tower) ...
+        self.prompt_table: dict[str, torch.Tensor] = {}
+        # ... and, when ``cache_prompts``, those computed so far (the text tower is frozen: they never change)
+        self.cache_prompts = True
+        self._prompt_cache: dict[tuple[str, torch.device, torch.dtype], torch.Tensor] = {}
 
     # ------------------------------------------------------------------ normalisation
     def set_normalization(self, stats: Mapping[str, Any]) -> None:
@@ -90,8 +97,24 @@ class TVFDiTPolicy(nn.Module):
         return feats.view(b, t, c, *feats.shape[1:])
 
     def encode_prompts(self, prompts: list[str]) -> torch.Tensor:
-        """B prompts -> frozen text features (B, L, Dt)."""
-        return self.encoders.encode_text(prompts)
+        """B prompts -> frozen text features (B, L, Dt), each distinct prompt encoded once."""
+        if self.encoders.text_tower is None:
+            unknown = sorted({p for p in prompts if p not in self.prompt_table})
+            if unknown:
+                raise inputs.ObservationError(
+                    f"prompt(s) {unknown} unknown to this deployment checkpoint, which has no text tower and "
+                    f"knows only {sorted(self.prompt_table)}; export it again with these prompts "
+                    "(save_pretrained(..., deploy_prompts=[...])) or use the full checkpoint"
+                )
+            return torch.stack([self.prompt_table[p] for p in prompts]).to(self.device)
+        if not self.cache_prompts:
+            return self.encoders.encode_text(prompts)
+        key = lambda p: (p, self.device, self.encoders.text_tower.dtype)  # noqa: E731
+        new = sorted({p for p in prompts if key(p) not in self._prompt_cache})
+        if new:
+            for p, feats in zip(new, self.encoders.encode_text(new)):
+                self._prompt_cache[key(p)] = feats
+        return torch.stack([self._prompt_cache[key(p)] for p in prompts])
 
     def condition(self, obs: Mapping[str, Any]) -> torch.Tensor:
         """Condition tokens (B, N, D) of an observation (or a batch with cached features)."""
@@ -177,6 +200,14 @@ class TVFDiTPolicy(nn.Module):
         )
         return unnormalize(x.float(), low, high)
 
+    def cast_weights(self, dtype: torch.dtype) -> TVFDiTPolicy:
+        """Cast encoders, adapter and expert to ``dtype`` for inference; the normalisation bounds stay fp32."""
+        for part in (self.encoders, self.adapter, self.cond_proj, self.state_proj, self.expert):
+            if part is not None:
+                part.to(dtype)
+        self._prompt_cache.clear()
+        return self
+
     # ------------------------------------------------------------------ bookkeeping
     def parameter_counts(self) -> dict[str, dict[str, int]]:
         """Parameters per component, split into trainable and frozen."""
@@ -199,10 +230,14 @@ class TVFDiTPolicy(nn.Module):
         out["total"] = {k: sum(v[k] for v in out.values()) for k in ("total", "trainable", "frozen")}
         return out
 
-    def save_pretrained(self, path: str | os.PathLike) -> Path:
+    def save_pretrained(self, path: str | os.PathLike, deploy_prompts: list[str] | None = None) -> Path:
         """Write ``config.json``, ``model.safetensors``, ``normalization.json`` and the encoders' configs and
-        tokenizers to ``path``, atomically: a crash mid-write leaves any previous checkpoint there intact."""
-        from safetensors.torch import save_model
+        tokenizers to ``path``, atomically: a crash mid-write leaves any previous checkpoint there intact.
+
+        ``deploy_prompts``: a deployment checkpoint for a fixed prompt set. The prompts' text features are
+        stored (``prompts.safetensors``) and the text tower is left out (for ``paper``: 282M parameters less).
+        """
+        from safetensors.torch import save_file, save_model
 
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -213,16 +248,43 @@ class TVFDiTPolicy(nn.Module):
                 "version": CHECKPOINT_VERSION,
                 "encoder_weights": self.config.encoder.weights,
                 "policy": self.config.to_dict(),
+                "text_tower": deploy_prompts is None and self.encoders.text_tower is not None,
             }
             (tmp / "config.json").write_text(json.dumps(meta, indent=2))
             (tmp / "normalization.json").write_text(json.dumps({"action": self.stats}, indent=2))
-            save_model(self, str(tmp / "model.safetensors"))
+            if meta["text_tower"]:
+                save_model(self, str(tmp / "model.safetensors"))
+            else:
+                self._save_deployment(tmp, deploy_prompts or sorted(self.prompt_table), save_file)
             self.encoders.save_extras(tmp / "encoders")
             _replace_dir(tmp, path)
         finally:
             if tmp.exists():
                 shutil.rmtree(tmp, ignore_errors=True)
         return path
+
+    def _save_deployment(self, tmp: Path, prompts: list[str], save_file) -> None:
+        if self.config.encoder.is_smolvlm:
+            raise ValueError(
+                "the SmolVLM2 baseline encodes images and prompt jointly: it has no text tower to drop"
+            )
+        if not prompts:
+            raise ValueError("a deployment checkpoint without text tower needs deploy_prompts=[...]")
+        feats = self.encode_prompts(list(prompts))  # (K, L, Dt)
+        table = {f"prompt.{i}": f.detach().cpu().contiguous() for i, f in enumerate(feats)}
+        save_file(table, str(tmp / "prompts.safetensors"), metadata={"prompts": json.dumps(list(prompts))})
+        text = self.encoders.text_tower
+        dropped = (
+            {id(p) for p in text.parameters()} | {id(b) for b in text.buffers()}
+            if text is not None
+            else set()
+        )
+        state = {
+            k: v.detach().contiguous()
+            for k, v in self.state_dict(keep_vars=True).items()
+            if id(v) not in dropped
+        }
+        save_file(state, str(tmp / "model.safetensors"))
 
     @classmethod
     def from_pretrained(
@@ -243,7 +305,8 @@ class TVFDiTPolicy(nn.Module):
                 f"{cfg_file}: checkpoint version {meta['version']} is newer than this tvfdit; upgrade"
             )
         config = PolicyConfig.from_dict(meta["policy"])
-        policy = cls(config, _saved_encoders=path / "encoders")
+        text_tower = bool(meta.get("text_tower", True))
+        policy = cls(config, _saved_encoders=path / "encoders", _text_tower=text_tower)
         weights = path / "model.safetensors"
         if not weights.is_file():
             raise FileNotFoundError(f"{path}: model.safetensors is missing")
@@ -253,11 +316,23 @@ class TVFDiTPolicy(nn.Module):
                 f"{weights}: does not match the architecture in config.json "
                 f"(missing {list(missing)[:5]}, unexpected {list(unexpected)[:5]})"
             )
+        if not text_tower:
+            policy.prompt_table = _load_prompt_table(path / "prompts.safetensors")
         norm_file = path / "normalization.json"
         if norm_file.is_file():
             policy.stats = json.loads(norm_file.read_text()).get("action", {})
         policy.eval()
         return policy.to(device) if device is not None else policy
+
+
+def _load_prompt_table(file: Path) -> dict[str, torch.Tensor]:
+    from safetensors import safe_open
+
+    if not file.is_file():
+        raise FileNotFoundError(f"{file.parent}: deployment checkpoint without text tower lacks {file.name}")
+    with safe_open(str(file), framework="pt") as f:
+        prompts = json.loads(f.metadata()["prompts"])
+        return {p: f.get_tensor(f"prompt.{i}") for i, p in enumerate(prompts)}
 
 
 def _gen_device(generator: torch.Generator | None) -> torch.device:

@@ -1,0 +1,179 @@
+"""Inference without wasted work: what runs on the robot, every switch equal in output to the plain path.
+
+- ``reuse_frames``: each camera frame is encoded once and its features reused while it stays in the
+  T-frame history (give ``frame_ids``: a control step then encodes only the new frames);
+- ``cache_prompts``: a prompt's text features are computed once;
+- ``precompute_kv``: the cross-attention keys/values over the condition are computed once per chunk for
+  all denoising steps (the plain path recomputes them every step);
+- ``dtype``: the weights are cast to bf16/fp16 (``auto``: bf16 on CUDA and on CPUs with bf16 matrix
+  units, fp32 otherwise); the flow integration and the normalisation stay in fp32;
+- ``compile`` / ``cuda_graphs``: ``torch.compile`` of the action expert (``reduce-overhead`` mode, i.e.
+  CUDA graphs, for the denoising loop on a GPU).
+
+Attention always runs on fused scaled-dot-product attention.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Hashable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import torch
+
+from tvfdit import flow
+from tvfdit.models import inputs
+from tvfdit.models.policy import TVFDiTPolicy
+from tvfdit.normalize import unnormalize
+
+DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+
+
+@dataclass(frozen=True)
+class InferenceOptions:
+    reuse_frames: bool = True
+    cache_prompts: bool = True
+    precompute_kv: bool = True
+    dtype: Literal["auto", "fp32", "bf16", "fp16"] = "auto"
+    compile: bool = False
+    cuda_graphs: bool = False
+
+    def __post_init__(self) -> None:
+        if self.dtype not in ("auto", *DTYPES):
+            raise ValueError(f"InferenceOptions.dtype={self.dtype!r}: use 'auto', 'fp32', 'bf16' or 'fp16'")
+
+
+PLAIN = InferenceOptions(reuse_frames=False, cache_prompts=False, precompute_kv=False, dtype="fp32")
+
+
+def cpu_has_bf16_matmul() -> bool:
+    """True when this CPU multiplies bf16 matrices in hardware (AMX or AVX512-BF16)."""
+    cpu = torch.cpu
+    checks = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")
+    return any(getattr(cpu, name, lambda: False)() for name in checks)
+
+
+def resolve_dtype(name: str, device: torch.device) -> torch.dtype:
+    if name != "auto":
+        return DTYPES[name]
+    if device.type == "cuda" or (device.type == "cpu" and cpu_has_bf16_matmul()):
+        return torch.bfloat16
+    return torch.float32
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+class InferenceEngine:
+    """Runs a policy for deployment. Casts the policy's weights to the inference dtype in place.
+
+    ``last_timings`` holds the seconds of the last chunk: ``encoders``, ``adapter``, ``denoise``, ``total``.
+    """
+
+    def __init__(self, policy: TVFDiTPolicy, options: InferenceOptions = InferenceOptions()) -> None:
+        self.policy = policy.eval()
+        self.options = options
+        self.dtype = resolve_dtype(options.dtype, policy.device)
+        policy.cast_weights(self.dtype)
+        policy.cache_prompts = options.cache_prompts
+        self._frames: dict[tuple[str, Hashable], torch.Tensor] = {}
+        self.frames_encoded = 0  # images that went through the encoders (for tests and benchmarks)
+        self.last_timings: dict[str, float] = {}
+        self._velocity = policy.expert
+        if options.compile or options.cuda_graphs:
+            mode = "reduce-overhead" if options.cuda_graphs else "default"
+            self._velocity = torch.compile(policy.expert, mode=mode, dynamic=False)
+
+    @property
+    def device(self) -> torch.device:
+        return self.policy.device
+
+    # -------------------------------------------------------------- condition
+    def _vision(
+        self, images: Mapping[str, torch.Tensor], frame_ids: Sequence[Hashable] | None
+    ) -> torch.Tensor:
+        """(B, T, C, P, Dv) features, encoding only frames not seen before when ``frame_ids`` are given."""
+        cfg = self.policy.config
+        if not self.options.reuse_frames or frame_ids is None:
+            self.frames_encoded += inputs.check_images(images, cfg) * cfg.n_frames * len(cfg.cameras)
+            return self.policy.encode_images(images)
+        b = inputs.check_images(images, cfg)
+        if b != 1 or len(frame_ids) != cfg.n_frames:
+            raise inputs.ObservationError(
+                f"frame_ids must name the {cfg.n_frames} frames of a single observation (batch 1), "
+                f"got {len(frame_ids)} ids for a batch of {b}"
+            )
+        keys = [(cam, fid) for fid in frame_ids for cam in cfg.cameras]  # frame-major, as (T, C)
+        new = [
+            (k, images[k[0]][0, i // len(cfg.cameras)]) for i, k in enumerate(keys) if k not in self._frames
+        ]
+        if new:
+            feats = self.policy.encoders.encode_images(torch.stack([img for _, img in new]))  # (N, P, Dv)
+            self.frames_encoded += len(new)
+            for (key, _), f in zip(new, feats):
+                self._frames[key] = f
+        stacked = torch.stack([self._frames[k] for k in keys])  # (T*C, P, Dv), frame-major
+        self._frames = {k: self._frames[k] for k in keys}  # forget frames that left the history
+        return stacked.view(1, cfg.n_frames, len(cfg.cameras), *stacked.shape[1:])
+
+    def condition(
+        self, observation: Mapping[str, Any], frame_ids: Sequence[Hashable] | None = None
+    ) -> torch.Tensor:
+        """Condition tokens (B, N, D), timing encoders and adapter separately."""
+        policy, cfg = self.policy, self.policy.config
+        t0 = time.perf_counter()
+        if cfg.encoder.is_smolvlm:  # joint VLM: nothing to reuse between frames
+            cond = policy.condition(observation)
+            _sync(self.device)
+            self.last_timings.update(encoders=time.perf_counter() - t0, adapter=0.0)
+            return cond
+        vision = self._vision(observation.get("images"), frame_ids)
+        text = policy.encode_prompts(inputs.check_prompts(observation.get("prompt"), vision.shape[0]))
+        _sync(self.device)
+        t1 = time.perf_counter()
+        cond = policy.adapter(vision, text)
+        state = inputs.check_state(observation, cfg, cond.shape[0])
+        if state is not None:
+            token = policy.state_proj(state.to(self.device, cond.dtype)).unsqueeze(1)
+            cond = torch.cat([cond, token], dim=1)
+        _sync(self.device)
+        self.last_timings.update(encoders=t1 - t0, adapter=time.perf_counter() - t1)
+        return cond
+
+    # -------------------------------------------------------------- sampling
+    @torch.no_grad()
+    def sample_actions(
+        self,
+        observation: Mapping[str, Any],
+        generator: torch.Generator | None = None,
+        frame_ids: Sequence[Hashable] | None = None,
+    ) -> torch.Tensor:
+        """Action chunk (B, H, A) float32 in robot units, as ``TVFDiTPolicy.sample_actions``."""
+        policy, cfg = self.policy, self.policy.config
+        low, high = policy._bounds()
+        start = time.perf_counter()
+        cond = self.condition(observation, frame_ids)
+        t_denoise = time.perf_counter()
+        noise = torch.randn(
+            (cond.shape[0], cfg.chunk_size, cfg.action_dim),
+            generator=generator,
+            device=generator.device if generator is not None else torch.device("cpu"),
+        ).to(self.device)
+        if self.options.precompute_kv:
+            kv = policy.expert.precompute_kv(cond)
+            velocity = lambda x, tau: self._velocity(x, tau, kv=kv).float()  # noqa: E731
+        else:
+            velocity = lambda x, tau: self._velocity(x, tau, cond=cond).float()  # noqa: E731
+        x = flow.euler_sample(velocity, noise, cfg.flow.num_steps)
+        actions = unnormalize(x.float(), low, high)
+        _sync(self.device)
+        end = time.perf_counter()
+        self.last_timings.update(denoise=end - t_denoise, total=end - start)
+        return actions
+
+    def reset(self) -> None:
+        """Forget the frame history (a new episode)."""
+        self._frames.clear()

@@ -1,0 +1,92 @@
+import pytest
+import torch
+
+from helpers import make_observation
+from tvfdit.models import ObservationError, TVFDiTPolicy
+from tvfdit.models.inference import PLAIN, InferenceEngine, InferenceOptions
+
+
+def _perturbed(policy):
+    with torch.no_grad():  # a trained-looking expert, so that the condition matters
+        for p in policy.expert.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    return policy
+
+
+def _stream(cfg, n_steps):
+    """Observations of consecutive control steps: frame k enters, frame k-3 leaves."""
+    frames = make_observation(cfg, batch=1, seed=0)["images"]
+    seq = {cam: torch.cat([frames[cam][0]] * 3 + [make_observation(cfg, 1, seed=s)["images"][cam][0] for s in range(1, n_steps + 3)]) for cam in cfg.cameras}  # fmt: skip
+    for k in range(n_steps):
+        ids = [k, k + 1, k + 2]
+        obs = {"images": {cam: seq[cam][ids][None] for cam in cfg.cameras}, "prompt": "transfer the cube"}
+        yield obs, ids
+
+
+def test_optimised_path_equals_plain_path(tiny_cfg, tiny_policy):
+    policy = _perturbed(tiny_policy)
+    plain = InferenceEngine(policy, PLAIN)
+    plain_out = [
+        plain.sample_actions(o, torch.Generator().manual_seed(k))
+        for k, (o, _) in enumerate(_stream(tiny_cfg, 4))
+    ]
+    fast = InferenceEngine(policy, InferenceOptions(dtype="fp32"))
+    for k, (obs, ids) in enumerate(_stream(tiny_cfg, 4)):
+        out = fast.sample_actions(obs, torch.Generator().manual_seed(k), frame_ids=ids)
+        assert torch.allclose(out, plain_out[k], atol=1e-4), (k, (out - plain_out[k]).abs().max())
+    # 9 images the first step, then only the 3 new ones (one frame per camera) per step
+    assert fast.frames_encoded == 9 + 3 * 3
+    assert plain.frames_encoded == 9 * 4
+    assert set(fast.last_timings) == {"encoders", "adapter", "denoise", "total"}
+    # and the policy's own sample_actions agrees too
+    obs, _ = next(_stream(tiny_cfg, 1))
+    assert torch.allclose(
+        policy.sample_actions(obs, torch.Generator().manual_seed(0)), plain_out[0], atol=1e-4
+    )
+
+
+def test_bf16_path_is_close(tiny_cfg, tiny_policy):
+    policy = _perturbed(tiny_policy)
+    obs, ids = next(_stream(tiny_cfg, 1))
+    ref = policy.sample_actions(obs, torch.Generator().manual_seed(0))
+    fast = InferenceEngine(policy, InferenceOptions(dtype="bf16"))
+    out = fast.sample_actions(obs, torch.Generator().manual_seed(0), frame_ids=ids)
+    assert out.dtype == torch.float32 and policy.expert.action_in.weight.dtype == torch.bfloat16
+    assert policy.action_low.dtype == torch.float32  # normalisation stays fp32
+    assert (out - ref).abs().mean() < 0.05
+
+
+def test_frame_ids_need_batch_one(tiny_cfg, tiny_policy):
+    engine = InferenceEngine(tiny_policy, InferenceOptions(dtype="fp32"))
+    with pytest.raises(ObservationError, match="frame_ids"):
+        engine.sample_actions(make_observation(tiny_cfg, batch=2), frame_ids=[0, 1, 2])
+
+
+def test_prompt_features_are_computed_once(tiny_cfg, tiny_policy, monkeypatch):
+    calls = []
+    real = tiny_policy.encoders.encode_text
+    monkeypatch.setattr(tiny_policy.encoders, "encode_text", lambda p: calls.append(list(p)) or real(p))
+    a = tiny_policy.encode_prompts(["a", "b", "a"])
+    b = tiny_policy.encode_prompts(["b", "a"])
+    assert calls == [["a", "b"]]
+    assert torch.equal(a[0], b[1]) and torch.equal(a[1], b[0])
+
+
+def test_deployment_checkpoint_without_text_tower(tiny_cfg, tiny_policy, tmp_path):
+    policy = _perturbed(tiny_policy)
+    prompts = ["transfer the cube", "insert the peg"]
+    obs = make_observation(tiny_cfg, batch=2)
+    obs["prompt"] = prompts
+    ref = policy.sample_actions(obs, torch.Generator().manual_seed(0))
+    path = policy.save_pretrained(tmp_path / "deploy", deploy_prompts=prompts)
+    full = policy.save_pretrained(tmp_path / "full")
+    assert (path / "model.safetensors").stat().st_size < (full / "model.safetensors").stat().st_size
+    deployed = TVFDiTPolicy.from_pretrained(path)
+    assert deployed.encoders.text_tower is None
+    n_text = sum(p.numel() for p in policy.encoders.siglip2_text.parameters())
+    n_all = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
+    assert n_all(deployed) == n_all(policy) - n_text
+    assert torch.equal(deployed.sample_actions(obs, torch.Generator().manual_seed(0)), ref)
+    obs["prompt"] = ["scrub the tube", "insert the peg"]
+    with pytest.raises(ObservationError, match=r"'scrub the tube'.*unknown to this deployment checkpoint"):
+        deployed.sample_actions(obs)
