@@ -12,8 +12,12 @@ import argparse
 import importlib
 import sys
 
-_COMMAND_MODULES: tuple[str, ...] = ("tvfdit.commands.info", "tvfdit.data.commands")
-_BENCH_MODULES: tuple[str, ...] = ()
+_COMMAND_MODULES: tuple[str, ...] = (
+    "tvfdit.commands.info",
+    "tvfdit.data.commands",
+    "tvfdit.runtime.commands",
+)
+_BENCH_MODULES: tuple[str, ...] = ("tvfdit.runtime.bench",)
 
 
 def build_parser() -> argparse.ArgumentParser:

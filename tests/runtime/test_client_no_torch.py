@@ -32,6 +32,8 @@ CHILD = textwrap.dedent(
     import numpy as np
     import tvfdit
     import tvfdit.runtime.ensemble, tvfdit.runtime.async_runner, tvfdit.runtime.wire  # noqa: E401
+    import tvfdit.runtime.control_loop, tvfdit.runtime.safety, tvfdit.runtime.robot  # noqa: E401
+    import tvfdit.runtime.server, tvfdit.runtime.fakes, tvfdit.runtime.spec  # noqa: E401
     from tvfdit.client import PolicyClient, health
 
     uri = sys.argv[1]

@@ -11,6 +11,7 @@ An exception in the model thread stops the loop and is raised from :meth:`Contro
 
 from __future__ import annotations
 
+import os
 import sys
 import threading
 import time
@@ -31,11 +32,14 @@ class ControlConfig:
     """``rate_hz``: None = the robot's ``control_hz``. ``spin_s``: the last part before a deadline is
     busy-waited for precision. ``gil_switch_interval_s``: while the loop runs, Python's thread switch
     interval is lowered to this (None leaves it) so a Python-heavy model thread cannot delay a tick by
-    the default 5 ms. ``keep_samples``: timing samples kept for the percentiles."""
+    the default 5 ms. ``realtime_priority``: run the loop's thread under SCHED_FIFO at this priority
+    (1..99; Linux, needs CAP_SYS_NICE; None = normal scheduling). ``keep_samples``: timing samples
+    kept for the percentiles."""
 
     rate_hz: float | None = None
     spin_s: float = 0.0003
     gil_switch_interval_s: float | None = 0.0005
+    realtime_priority: int | None = None
     keep_samples: int = 200_000
 
     def __post_init__(self) -> None:
@@ -48,6 +52,10 @@ class ControlConfig:
         if self.gil_switch_interval_s is not None and not 0 < self.gil_switch_interval_s <= 0.005:
             raise ValueError(
                 f"ControlConfig.gil_switch_interval_s={self.gil_switch_interval_s} must be in (0, 0.005] or None"
+            )
+        if self.realtime_priority is not None and not 1 <= self.realtime_priority <= 99:
+            raise ValueError(
+                f"ControlConfig.realtime_priority={self.realtime_priority} must be in 1..99 or None"
             )
         if self.keep_samples < 1:
             raise ValueError(f"ControlConfig.keep_samples={self.keep_samples} must be >= 1")
@@ -111,6 +119,23 @@ class LoopStats:
                 f"watchdog trips {s.watchdog_trips} ({s.watchdog_ticks} ticks held)",
             ]
         )
+
+
+def _set_realtime(priority: int | None) -> tuple[int, os.sched_param] | None:
+    """Put the calling thread under SCHED_FIFO; returns the previous (policy, param) to restore."""
+    if priority is None:
+        return None
+    if not hasattr(os, "sched_setscheduler"):
+        raise RuntimeError("realtime_priority needs Linux (os.sched_setscheduler); set it to None here")
+    old = (os.sched_getscheduler(0), os.sched_getparam(0))
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except PermissionError as exc:
+        raise RuntimeError(
+            "realtime_priority needs CAP_SYS_NICE (run as a user with an rtprio limit in "
+            "/etc/security/limits.conf, or as root), or set it to None"
+        ) from exc
+    return old
 
 
 class ControlLoop:
@@ -187,16 +212,19 @@ class ControlLoop:
         if max_ticks is None and duration_s is None:
             raise ValueError("ControlLoop.run needs max_ticks or duration_s (or use start() and stop())")
         old_switch = sys.getswitchinterval()
+        old_sched = _set_realtime(self.config.realtime_priority)
         if self.config.gil_switch_interval_s is not None:
             sys.setswitchinterval(self.config.gil_switch_interval_s)
         self._stop.clear()
         self.safety.reset()
-        self.runner.start()
         try:
+            self.runner.start()
             return self._run(max_ticks, duration_s)
         finally:
             self.runner.stop()
             sys.setswitchinterval(old_switch)
+            if old_sched is not None:
+                os.sched_setscheduler(0, *old_sched)
 
     def _run(self, max_ticks: int | None, duration_s: float | None) -> LoopStats:
         period, keep = 1.0 / self.rate_hz, self.config.keep_samples
@@ -214,7 +242,7 @@ class ControlLoop:
             if max_ticks is not None and n["ticks"] >= max_ticks:
                 break
             deadline = t0 + k * period
-            if end_time is not None and deadline > end_time:
+            if end_time is not None and deadline >= end_time:
                 break
             self._sleep_until(deadline)
             start = self.clock()

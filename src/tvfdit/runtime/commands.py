@@ -1,0 +1,175 @@
+"""``tvfdit run`` (drive a robot through the runtime loop) and ``tvfdit serve`` (the policy server).
+
+Heavy imports (torch, the model) happen inside the command functions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def _add_token_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--token", help="shared secret (visible in the process list; prefer --token-file)")
+    g.add_argument("--token-file", type=Path, help="file whose first line is the shared secret")
+
+
+def _token(args: argparse.Namespace) -> str | None:
+    if args.token_file is not None:
+        return args.token_file.read_text().strip() or None
+    return args.token
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    run = sub.add_parser("run", help="drive a robot with a policy through the 50 Hz runtime loop")
+    src = run.add_mutually_exclusive_group(required=True)
+    src.add_argument("--checkpoint", type=Path, help="policy checkpoint directory (save_pretrained)")
+    src.add_argument("--server", metavar="URI", help="a running 'tvfdit serve', e.g. ws://127.0.0.1:8000")
+    src.add_argument(
+        "--playback", type=Path, metavar="EPISODE", help="play an episode .npz's actions open-loop"
+    )
+    run.add_argument("--robot", choices=("sim", "replay"), default="sim", help="sim: stand-in simulator")
+    run.add_argument("--episode", type=Path, help="recorded episode .npz for --robot replay")
+    run.add_argument("--prompt", default="", help="task instruction sent with every observation")
+    run.add_argument("--seconds", type=float, default=10.0, help="how long to run")
+    run.add_argument("--rate", type=float, default=None, help="control rate in Hz (default: the robot's, 50)")
+    run.add_argument("--ensemble", choices=("temporal", "newest"), default="temporal")
+    run.add_argument("--m", type=float, default=0.01, help="temporal ensembling exponent, w_i = exp(-m i)")
+    run.add_argument("--device", default=None, help="torch device for --checkpoint (default: cpu)")
+    run.add_argument("--seed", type=int, default=0, help="seed of the sampling noise and the sim's start")
+    run.add_argument("--realtime-priority", type=int, default=None, help="SCHED_FIFO priority of the loop")
+    run.add_argument("--json", action="store_true", help="print the stats as one JSON object")
+    _add_token_args(run)
+    run.set_defaults(func=run_command)
+
+    serve = sub.add_parser("serve", help="serve a policy over websocket + msgpack for another process")
+    serve.add_argument("--checkpoint", type=Path, required=True, help="policy checkpoint directory")
+    serve.add_argument(
+        "--host", default="127.0.0.1", help="interface to bind (0.0.0.0 exposes it: set a token)"
+    )
+    serve.add_argument("--port", type=int, default=8000)
+    serve.add_argument("--max-message-mb", type=float, default=16.0, help="largest request accepted")
+    serve.add_argument("--control-hz", type=float, default=50.0, help="control rate announced to clients")
+    serve.add_argument("--device", default=None, help="torch device (default: cpu)")
+    serve.add_argument("--seed", type=int, default=0, help="seed of the sampling noise")
+    _add_token_args(serve)
+    serve.set_defaults(func=serve_command)
+
+
+def _load_policy(checkpoint: Path, device: str | None, seed: int) -> Any:
+    from tvfdit.models.policy import TVFDiTPolicy
+    from tvfdit.runtime.policy_io import PolicyInference
+
+    return PolicyInference(TVFDiTPolicy.from_pretrained(checkpoint, device=device), seed=seed)
+
+
+def _make_robot(args: argparse.Namespace, spec: Any) -> Any:
+    from tvfdit.runtime.robot import Episode, KinematicSimRobot, ReplayRobot, aloha_description
+
+    if args.robot == "replay":
+        if args.episode is None:
+            raise SystemExit(
+                "tvfdit run --robot replay needs --episode FILE.npz (write one with Episode.save)"
+            )
+        return ReplayRobot(Episode.load(args.episode))
+    print(
+        "robot: KinematicSimRobot, a stand-in (first-order joints, synthetic images) until the MuJoCo sim lands"
+    )
+    desc = aloha_description(cameras=spec.cameras, image_size=spec.image_size, control_hz=args.rate or 50.0)
+    robot = KinematicSimRobot(desc)
+    robot.reset(seed=args.seed)
+    return robot
+
+
+def run_command(args: argparse.Namespace) -> int:
+    from tvfdit.runtime.async_runner import AsyncPolicyRunner, PolicyError, RunnerConfig
+    from tvfdit.runtime.control_loop import ControlConfig, ControlLoop
+    from tvfdit.runtime.ensemble import EnsembleConfig
+    from tvfdit.runtime.robot import Episode, ReplayRobot, playback_infer
+    from tvfdit.runtime.spec import PolicySpec
+
+    client = None
+    if args.checkpoint is not None:
+        infer = _load_policy(args.checkpoint, args.device, args.seed)
+        spec = infer.spec
+    elif args.server is not None:
+        from tvfdit.client import PolicyClient
+
+        client = PolicyClient(args.server, token=_token(args))
+        infer, spec = client.infer_chunk, client.spec
+    else:
+        episode = Episode.load(args.playback)
+        spec = PolicySpec(n_frames=1, action_dim=episode.actions.shape[1])
+        infer = playback_infer(episode, spec.chunk_size)
+    robot = _make_robot(args, spec)
+    d = robot.description
+    if args.playback is not None:  # the playback baseline looks at no image; take the robot's cameras
+        spec = PolicySpec(cameras=d.cameras, n_frames=1, image_size=d.image_size, action_dim=spec.action_dim)
+    missing = [c for c in spec.cameras if c not in d.cameras]
+    if missing or tuple(d.image_size) != tuple(spec.image_size):
+        raise SystemExit(
+            f"the robot delivers cameras {list(d.cameras)} at {tuple(d.image_size)}, the policy needs "
+            f"{list(spec.cameras)} at {tuple(spec.image_size)}; record the episode with the policy's cameras"
+        )
+    runner = AsyncPolicyRunner(infer, spec, RunnerConfig(EnsembleConfig(args.ensemble, args.m), args.prompt))
+    config = ControlConfig(rate_hz=args.rate, realtime_priority=args.realtime_priority)
+    loop = ControlLoop(robot, runner, config=config)
+    max_ticks = len(robot.episode) if isinstance(robot, ReplayRobot) else None
+    try:
+        stats = loop.run(max_ticks=max_ticks, duration_s=args.seconds)
+    except PolicyError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        if client is not None:
+            client.close()
+    extra = {}
+    if isinstance(robot, ReplayRobot) and robot.commands:
+        import numpy as np
+
+        n = len(robot.commands)
+        extra["mean_abs_deviation_from_recording"] = float(
+            np.abs(np.stack(robot.commands) - robot.episode.actions[:n]).mean()
+        )
+    if args.json:
+        print(json.dumps({"ticks": stats.ticks, "sources": stats.sources, **_timing(stats), **extra}))
+    else:
+        print(stats.summary())
+        for key, value in extra.items():
+            print(f"{key.replace('_', ' ')}: {value:.4f}")
+    return 0
+
+
+def _timing(stats: Any) -> dict[str, Any]:
+    return {
+        "period_error_ms": stats.period_error_ms,
+        "lateness_ms": stats.lateness_ms,
+        "overruns": stats.overruns,
+        "holds": stats.runner.holds,
+        "watchdog_trips": stats.safety.watchdog_trips,
+    }
+
+
+def serve_command(args: argparse.Namespace) -> int:
+    from tvfdit.runtime.server import PolicyServer, ServerConfig
+
+    config = ServerConfig(
+        host=args.host,
+        port=args.port,
+        token=_token(args),
+        max_message_bytes=int(args.max_message_mb * 2**20),
+        control_hz=args.control_hz,
+    )
+    if config.host not in ("127.0.0.1", "localhost", "::1") and config.token is None:
+        print(
+            f"warning: serving on {config.host} without a token; anyone who can reach it can drive the policy"
+        )
+    infer = _load_policy(args.checkpoint, args.device, args.seed)
+    server = PolicyServer(infer, infer.spec, config, checkpoint=str(args.checkpoint))
+    print(f"serving {args.checkpoint} on ws://{config.host}:{config.port} (health: /healthz); Ctrl-C stops")
+    server.serve_forever()
+    return 0

@@ -1,0 +1,52 @@
+"""``tvfdit bench runtime`` and ``tvfdit run`` end to end (short runs, fake or recorded actions)."""
+
+import json
+
+import numpy as np
+
+from tvfdit.cli import main
+from tvfdit.runtime.robot import Episode, aloha_description
+
+
+def test_bench_runtime_prints_loop_and_server_numbers(capsys):
+    argv = ["bench", "runtime", "--seconds", "0.4", "--round-trips", "5", "--image-size", "32", "--json"]
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    loop, server = out["loop"], out["server"]
+    assert loop["ticks"] >= 10 and loop["model_latency_ms"] == 60 and loop["chunks"] >= 1
+    assert set(loop["period_error_ms"]) == {"p50", "p99", "max"}
+    assert server["round_trips"] == 5 and server["request_bytes"] > 3 * 3 * 32 * 32 * 3
+    assert server["overhead_ms"]["p50"] > 0 and server["rtt_ms"]["p50"] >= server["overhead_ms"]["p50"]
+
+
+def test_bench_runtime_text_output(capsys):
+    assert main(["bench", "runtime", "--seconds", "0.2", "--round-trips", "3", "--image-size", "32"]) == 0
+    text = capsys.readouterr().out
+    assert "period error" in text and "(target p99 <= 2 ms)" in text and "overhead" in text
+
+
+def episode(n=40, image_size=(224, 224)) -> Episode:
+    d = aloha_description(image_size=image_size)
+    home = np.asarray(d.home, np.float32)
+    actions = home + 0.002 * np.arange(n, dtype=np.float32)[:, None]  # a slow drift from home
+    images = {c: np.zeros((n, *image_size, 3), np.uint8) for c in d.cameras}
+    return Episode(actions, images)
+
+
+def test_run_playback_on_the_sim(tmp_path, capsys):
+    episode().save(tmp_path / "ep.npz")
+    argv = ["run", "--robot", "sim", "--playback", str(tmp_path / "ep.npz"), "--seconds", "0.5", "--json"]
+    assert main(argv) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert "stand-in" in lines[0]
+    out = json.loads(lines[-1])
+    assert out["ticks"] >= 10 and out["sources"].get("chunk", 0) > 0 and out["watchdog_trips"] == 0
+
+
+def test_run_replay_robot_with_its_own_actions_reproduces_them(tmp_path, capsys):
+    episode(image_size=(32, 32)).save(tmp_path / "ep.npz")
+    ep = str(tmp_path / "ep.npz")
+    assert main(["run", "--robot", "replay", "--episode", ep, "--playback", ep, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["ticks"] == 40  # the episode's length at 50 Hz
+    assert out["mean_abs_deviation_from_recording"] < 0.01  # held first ticks, then the recording itself

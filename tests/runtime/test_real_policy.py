@@ -1,0 +1,81 @@
+"""The real ``tiny`` TVF-DiT policy (random weights) through the server and the control loop."""
+
+import json
+
+import numpy as np
+import pytest
+
+from tvfdit.client import PolicyClient
+from tvfdit.runtime.async_runner import AsyncPolicyRunner, RunnerConfig
+from tvfdit.runtime.control_loop import ControlLoop
+from tvfdit.runtime.robot import KinematicSimRobot, aloha_description
+from tvfdit.runtime.server import PolicyServer, ServerConfig, ServerThread
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    from tvfdit.config import get_preset
+    from tvfdit.models.policy import TVFDiTPolicy
+
+    policy = TVFDiTPolicy(get_preset("tiny", weights="random"))
+    d = aloha_description()
+    policy.set_normalization(
+        {"min": np.asarray(d.joint_low, np.float32), "max": np.asarray(d.joint_high, np.float32)}
+    )
+    return policy
+
+
+def observation(spec, seed=0):
+    rng = np.random.default_rng(seed)
+    images = {
+        c: rng.integers(0, 256, (spec.n_frames, *spec.image_size, 3), dtype=np.uint8) for c in spec.cameras
+    }
+    return {"images": images, "prompt": "insert the brush into the tube", "tick": 3}
+
+
+def test_tiny_policy_server_round_trip_equals_in_process(tiny):
+    from tvfdit.runtime.policy_io import PolicyInference
+
+    local = PolicyInference(tiny, seed=0)
+    obs = observation(local.spec)
+    expected = local(obs)
+    assert expected.shape == (32, 14) and np.all(np.isfinite(expected))
+    server = PolicyServer(PolicyInference(tiny, seed=0), local.spec, ServerConfig(port=0))
+    with ServerThread(server) as running, PolicyClient(running.uri) as client:
+        assert client.spec == local.spec and client.metadata["image_size"] == [112, 112]
+        reply = client.infer(obs)
+    np.testing.assert_allclose(reply["actions"], expected, rtol=0, atol=1e-6)
+    assert reply["timing"]["infer_ms"] > 0
+
+
+def test_tiny_policy_drives_the_sim_through_the_control_loop(tiny):
+    from tvfdit.runtime.policy_io import PolicyInference
+
+    infer = PolicyInference(tiny, seed=0)
+    spec = infer.spec
+    robot = KinematicSimRobot(aloha_description(cameras=spec.cameras, image_size=spec.image_size))
+    records = []
+    loop = ControlLoop(
+        robot, AsyncPolicyRunner(infer, spec, RunnerConfig(prompt="pick")), on_tick=records.append
+    )
+    stats = loop.run(duration_s=2.0)
+    assert stats.runner.inferences >= 1 and stats.sources.get("chunk", 0) > 0
+    assert sum(stats.sources.values()) == stats.ticks == len(records)
+    d = robot.description
+    for r in records:
+        if r.command is not None:
+            assert np.all(r.command >= np.asarray(d.joint_low) - 1e-6) and np.all(
+                r.command <= np.asarray(d.joint_high) + 1e-6
+            )
+
+
+def test_tvfdit_run_with_a_checkpoint(tiny, tmp_path, capsys):
+    from tvfdit.cli import main
+
+    tiny.save_pretrained(tmp_path / "ckpt")
+    argv = ["run", "--robot", "sim", "--checkpoint", str(tmp_path / "ckpt"), "--seconds", "1.5", "--json"]
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["ticks"] >= 20 and out["sources"].get("chunk", 0) > 0
