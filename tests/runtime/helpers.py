@@ -40,6 +40,7 @@ class CountingRobot:
                  slow_observe: dict[int, float] | None = None) -> None:  # fmt: skip
         self.description = description or wide_description()
         self.stop_observing_at, self.slow_observe = stop_observing_at, slow_observe or {}
+        self.raise_when_stopped = False
         self.reset()
 
     def reset(self, seed: int | None = None) -> None:
@@ -52,6 +53,8 @@ class CountingRobot:
         if i in self.slow_observe:
             time.sleep(self.slow_observe[i])
         if self.stop_observing_at is not None and i >= self.stop_observing_at:
+            if self.raise_when_stopped:
+                raise TimeoutError("camera 'top' timed out")
             return None
         h, w = self.description.image_size
         img = np.full((h, w, 3), i % 256, np.uint8)

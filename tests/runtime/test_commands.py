@@ -50,3 +50,28 @@ def test_run_replay_robot_with_its_own_actions_reproduces_them(tmp_path, capsys)
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["ticks"] == 40  # the episode's length at 50 Hz
     assert out["mean_abs_deviation_from_recording"] < 0.01  # held first ticks, then the recording itself
+
+
+def test_run_with_the_model_behind_a_server(capsys):
+    from tvfdit.runtime.fakes import FakeModel
+    from tvfdit.runtime.server import PolicyServer, ServerConfig, ServerThread
+    from tvfdit.runtime.spec import PolicySpec
+
+    spec = PolicySpec(image_size=(32, 32))
+    server = PolicyServer(FakeModel(spec, latency_s=0.01), spec, ServerConfig(port=0, token="t"))
+    with ServerThread(server) as running:
+        argv = [
+            "run",
+            "--robot",
+            "sim",
+            "--server",
+            running.uri,
+            "--token",
+            "t",
+            "--seconds",
+            "0.5",
+            "--json",
+        ]
+        assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["ticks"] >= 10 and out["sources"].get("chunk", 0) > 0

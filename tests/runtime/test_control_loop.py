@@ -120,6 +120,17 @@ def test_watchdog_fires_when_observations_stop():
     assert all(np.array_equal(r.command, tripped[0].command) for r in tripped)
 
 
+def test_observe_exceptions_are_counted_and_the_watchdog_holds():
+    robot = CountingRobot(stop_observing_at=5)
+    robot.raise_when_stopped = True
+    loop, records, _ = make_loop(
+        FakeModel(small_spec()), robot=robot, safety=SafetyConfig(observation_timeout_s=0.05)
+    )
+    stats = loop.run(max_ticks=15)
+    assert stats.observe_errors == 10 and stats.last_observe_error == "TimeoutError: camera 'top' timed out"
+    assert stats.safety.watchdog_trips == 1 and records[-1].source == "watchdog"
+
+
 def test_model_exception_reaches_the_caller():
     model = FakeModel(small_spec(), latency_s=0.005, fail_at=3)
     loop, _, robot = make_loop(model)

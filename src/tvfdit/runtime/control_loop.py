@@ -18,7 +18,6 @@ import time
 from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
@@ -118,6 +117,47 @@ class LoopStats:
                 f"safety: clamped {s.clamped_ticks}  rate-limited {s.rate_limited_ticks}  "
                 f"watchdog trips {s.watchdog_trips} ({s.watchdog_ticks} ticks held)",
             ]
+        )
+
+
+class _Tally:
+    """Counters and timing samples of one run of the loop."""
+
+    def __init__(self, keep: int, period: float) -> None:
+        self.period = period
+        self.period_err: deque[float] = deque(maxlen=keep)
+        self.lateness: deque[float] = deque(maxlen=keep)
+        self.compute: deque[float] = deque(maxlen=keep)
+        self.sources: Counter[str] = Counter()
+        self.ticks = self.missed = self.overruns = self.stale = self.errors = 0
+        self.last_error: str | None = None
+        self._prev: tuple[float, int] | None = None  # (start, tick) of the previous tick
+
+    def add(self, r: TickRecord) -> None:
+        self.ticks += 1
+        self.sources[r.source] += 1
+        self.lateness.append(r.start - r.deadline)
+        self.compute.append(r.end - r.start)
+        if self._prev is not None:
+            start, tick = self._prev
+            self.period_err.append(abs((r.start - start) - (r.tick - tick) * self.period))
+        self._prev = (r.start, r.tick)
+
+    def stats(self, rate_hz: float, runner: RunnerStats, safety: SafetyStats) -> LoopStats:
+        return LoopStats(
+            rate_hz=rate_hz,
+            ticks=self.ticks,
+            missed_ticks=self.missed,
+            overruns=self.overruns,
+            sources=dict(self.sources),
+            stale_observations=self.stale,
+            observe_errors=self.errors,
+            last_observe_error=self.last_error,
+            period_error_ms=_percentiles_ms(self.period_err),
+            lateness_ms=_percentiles_ms(self.lateness),
+            compute_ms=_percentiles_ms(self.compute),
+            runner=runner,
+            safety=safety,
         )
 
 
@@ -226,92 +266,65 @@ class ControlLoop:
             if old_sched is not None:
                 os.sched_setscheduler(0, *old_sched)
 
+    def _observe(self, k: int, start: float, tally: _Tally) -> bool:
+        """Read the robot; feed a fresh observation to the runner. Returns whether it was fresh."""
+        try:
+            obs = self.robot.observe()
+        except Exception as exc:  # a camera timeout must not stop the arm's loop: the watchdog acts
+            obs, tally.last_error = None, f"{type(exc).__name__}: {exc}"
+            tally.errors += 1
+        if obs is None or ("tick" in obs and obs["tick"] == self._last_obs_tick):
+            tally.stale += 1
+            return False
+        self._last_obs_tick, self._last_obs_time = obs.get("tick"), start
+        self._qpos = np.asarray(obs["qpos"], dtype=np.float32)
+        self.runner.observe(k, obs)
+        return True
+
+    def _tick(self, k: int, deadline: float, tally: _Tally) -> TickRecord:
+        start = self.clock()
+        fresh = self._observe(k, start, tally)
+        result = self.runner.action(k)  # raises PolicyError if the model thread failed
+        safe = self.safety.step(
+            k,
+            result.action,
+            self._qpos,
+            observation_age_s=start - self._last_obs_time,
+            action_age_s=self.runner.seconds_since_chunk(),
+            has_chunk=self.runner.has_chunk,
+        )
+        if safe.command is not None:
+            self.robot.act(safe.command)
+        end = self.clock()
+        source = result.source
+        if safe.held is not None and self.safety.tripped is not None:
+            source = "watchdog"
+        elif safe.held == "non-finite action rejected":
+            source = "rejected"
+        return TickRecord(k, deadline, start, end, source, result.stamps, result.action, safe.command, fresh)
+
     def _run(self, max_ticks: int | None, duration_s: float | None) -> LoopStats:
-        period, keep = 1.0 / self.rate_hz, self.config.keep_samples
-        period_err, lateness, compute = deque(maxlen=keep), deque(maxlen=keep), deque(maxlen=keep)
-        sources: Counter[str] = Counter()
-        n = dict(ticks=0, missed=0, overruns=0, stale=0, errors=0)
-        last_error: str | None = None
-        last_obs_tick: Any = object()
-        qpos: np.ndarray | None = None
+        period = 1.0 / self.rate_hz
+        tally = _Tally(self.config.keep_samples, period)
         t0 = self.clock()
-        last_obs_time = t0
+        self._last_obs_tick, self._last_obs_time, self._qpos = None, t0, None
         end_time = None if duration_s is None else t0 + duration_s
-        k, prev_start, prev_k = 0, None, 0
-        while not self._stop.is_set():
-            if max_ticks is not None and n["ticks"] >= max_ticks:
-                break
-            deadline = t0 + k * period
+        k = 0
+        while not self._stop.is_set() and (max_ticks is None or tally.ticks < max_ticks):
+            deadline = t0 + k * period  # drift-free: never derived from the previous tick's time
             if end_time is not None and deadline >= end_time:
                 break
             self._sleep_until(deadline)
-            start = self.clock()
-            try:
-                obs = self.robot.observe()
-            except Exception as exc:  # a camera timeout must not stop the arm's loop: the watchdog acts
-                obs, last_error = None, f"{type(exc).__name__}: {exc}"
-                n["errors"] += 1
-            fresh = obs is not None and obs.get("tick", k) != last_obs_tick
-            if fresh:
-                assert obs is not None
-                last_obs_tick, last_obs_time = obs.get("tick", object()), start
-                qpos = np.asarray(obs["qpos"], dtype=np.float32)
-                self.runner.observe(k, obs)
-            else:
-                n["stale"] += 1
-            result = self.runner.action(k)  # raises PolicyError if the model thread failed
-            safe = self.safety.step(
-                k,
-                result.action,
-                qpos,
-                observation_age_s=start - last_obs_time,
-                action_age_s=self.runner.seconds_since_chunk(),
-                has_chunk=self.runner.has_chunk,
-            )
-            if safe.command is not None:
-                self.robot.act(safe.command)
-            end = self.clock()
-
-            source = result.source
-            if safe.held is not None and self.safety.tripped is not None:
-                source = "watchdog"
-            elif safe.held == "non-finite action rejected":
-                source = "rejected"
-            sources[source] += 1
-            lateness.append(start - deadline)
-            compute.append(end - start)
-            if prev_start is not None:
-                period_err.append(abs((start - prev_start) - (k - prev_k) * period))
-            prev_start, prev_k = start, k
-            n["ticks"] += 1
+            record = self._tick(k, deadline, tally)
+            tally.add(record)
             if self.on_tick is not None:
-                self.on_tick(
-                    TickRecord(
-                        k, deadline, start, end, source, result.stamps, result.action, safe.command, fresh
-                    )
-                )
-
-            next_k = k + 1
+                self.on_tick(record)
+            k += 1
             now = self.clock()
-            if now > t0 + next_k * period:
-                n["overruns"] += 1
+            if now > t0 + k * period:  # finished after the next deadline
+                tally.overruns += 1
                 behind = int((now - t0) / period)  # the slot now in progress
-                if behind > next_k:
-                    n["missed"] += behind - next_k
-                    next_k = behind
-            k = next_k
-        return LoopStats(
-            rate_hz=self.rate_hz,
-            ticks=n["ticks"],
-            missed_ticks=n["missed"],
-            overruns=n["overruns"],
-            sources=dict(sources),
-            stale_observations=n["stale"],
-            observe_errors=n["errors"],
-            last_observe_error=last_error,
-            period_error_ms=_percentiles_ms(period_err),
-            lateness_ms=_percentiles_ms(lateness),
-            compute_ms=_percentiles_ms(compute),
-            runner=self.runner.stats(),
-            safety=self.safety.stats,
-        )
+                if behind > k:
+                    tally.missed += behind - k
+                    k = behind
+        return tally.stats(self.rate_hz, self.runner.stats(), self.safety.stats)
