@@ -1,4 +1,4 @@
-"""CLI commands of the data room: ``tvfdit convert``."""
+"""CLI commands of the data room: ``tvfdit convert`` and ``tvfdit cache``."""
 
 from __future__ import annotations
 
@@ -23,6 +23,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--lossless", action="store_true", help="bit-exact RGB video (libx264rgb, crf 0; large)")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     p.set_defaults(func=_convert)
+    register_cache(subparsers)
 
 
 def _convert(args: argparse.Namespace) -> int:
@@ -37,4 +38,52 @@ def _convert(args: argparse.Namespace) -> int:
     )  # fmt: skip
     ds = LeRobotV3Dataset(out)
     print(f"wrote {ds.num_episodes} episodes, {ds.num_frames} frames, cameras {ds.camera_keys} to {out}")
+    return 0
+
+
+def register_cache(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "cache",
+        help="encode a dataset once with the frozen encoders (memory-mapped feature cache)",
+        description="Encode every frame of every camera once with the policy's frozen encoders and store "
+        "the float16 tokens (plus the prompts' text tokens) for fast training. Resumable: rerun after "
+        "an interruption and only the missing units are computed.",
+    )
+    p.add_argument("--dataset", required=True, help="LeRobotDataset v3 directory or hub repo id")
+    p.add_argument("--preset", default="paper", help="policy preset: paper | tiny | dinov3-smollm2")
+    p.add_argument(
+        "--weights", default="pretrained", choices=("pretrained", "random"), help="encoder weights"
+    )
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of the policy build (random encoder weights come from it)"
+    )
+    p.add_argument(
+        "--prompt", default=None, help="replace every task by this prompt (as tvfdit train --prompt)"
+    )
+    p.add_argument(
+        "--out", default=None, help="cache root (default: <dataset>.tvfdit-cache next to the dataset)"
+    )
+    p.add_argument("--batch-size", type=int, default=64, help="frames per encoder call")
+    p.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
+    p.set_defaults(func=_cache)
+
+
+def _cache(args: argparse.Namespace) -> int:
+    import torch
+
+    from tvfdit.config import get_preset
+    from tvfdit.data.feature_cache import build_cache, default_cache_root
+    from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
+    from tvfdit.data.windows import SampleConfig, TrainingSamples
+    from tvfdit.models import TVFDiTPolicy
+
+    cfg = get_preset(args.preset, weights=args.weights)
+    device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    torch.manual_seed(args.seed)  # same seed -> same policy build as `tvfdit train --seed`
+    policy = TVFDiTPolicy(cfg).to(device)
+    ds = LeRobotV3Dataset(args.dataset)
+    samples = TrainingSamples(ds, SampleConfig.from_policy(cfg, prompt=args.prompt), load_images=False)
+    root = args.out or default_cache_root(ds.root)
+    cache = build_cache(samples, policy.encoders, cfg, root, batch_size=args.batch_size)
+    print(f"feature cache ready: {cache.dir}")
     return 0

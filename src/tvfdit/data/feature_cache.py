@@ -1,0 +1,421 @@
+"""Frozen-feature cache: the frozen encoders' tokens of a dataset, computed once and memory-mapped.
+
+The encoders never train, so their output for a frame never changes. The cache stores, under
+``ROOT/<key>/`` where ``key`` is a hash of the :func:`encoder_fingerprint`::
+
+    fingerprint.json                      # encoder config, weight hash, resolution, format version
+    dataset.json                          # which dataset (meta/info.json hash, episode lengths)
+    vision/<camera key>/episode_000007.npy  # (frames, P, Dv) float16, one unit per (episode, camera)
+    text/<sha1 of prompt>.npy             # (L, Dt) float16, one per prompt (after prompt overrides)
+
+A changed encoder (other weights, config or resolution) has another key, so it can never read a
+stale cache: :meth:`FeatureCache.open` raises :class:`CacheMismatchError` naming what differs.
+Every unit is written to a temporary file and renamed when complete, so an interrupted build
+leaves only finished units behind and a rerun computes just the missing ones.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from tvfdit.data.windows import TrainingSamples, resize_images
+
+CACHE_FORMAT = "tvfdit-feature-cache"
+CACHE_VERSION = 1
+CACHE_DTYPE = np.float16
+
+
+class CacheMismatchError(ValueError):
+    """The cache was built for other encoders or another dataset than the ones in use."""
+
+
+class CacheIncompleteError(FileNotFoundError):
+    """The cache lacks units (episode, camera) or prompts that training needs."""
+
+
+# ---------------------------------------------------------------------------------------------- keys
+def weights_digest(module: torch.nn.Module) -> str:
+    """sha256 over every tensor of ``module.state_dict()`` (name, dtype, shape, bytes), in name order."""
+    h = hashlib.sha256()
+    for name, t in sorted(module.state_dict().items()):
+        t = t.detach().to("cpu").contiguous()
+        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def encoder_fingerprint(encoders: Any, policy_config: Any) -> dict[str, Any]:
+    """Everything the cached tokens depend on: encoder config, weights, input resolution, format."""
+    if policy_config.encoder.is_smolvlm:
+        raise ValueError(
+            "the SmolVLM2 baseline encodes images and prompt jointly, so its features cannot be cached "
+            "per frame; train it online (tvfdit train without --cache)"
+        )
+    fp = {
+        "format": CACHE_FORMAT,
+        "version": CACHE_VERSION,
+        "dtype": np.dtype(CACHE_DTYPE).name,
+        "encoder": asdict(policy_config.encoder),
+        "image_size": list(policy_config.image_size),
+        "weights_sha256": weights_digest(encoders),
+        "vision_dim": int(encoders.vision_dim),
+        "num_patches": int(encoders.num_patches),
+        "text_dim": int(encoders.text_dim),
+        "text_length": int(encoders.text_length),
+    }
+    return json.loads(json.dumps(fp))  # tuples -> lists, as read back from fingerprint.json
+
+
+def fingerprint_key(fingerprint: dict[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(fingerprint, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def default_cache_root(dataset_root: str | os.PathLike) -> Path:
+    """Where ``tvfdit cache`` writes and ``tvfdit train`` looks by default: next to the dataset."""
+    root = Path(dataset_root).resolve()
+    return root.parent / f"{root.name}.tvfdit-cache"
+
+
+def dataset_signature(samples: TrainingSamples) -> dict[str, Any]:
+    ds = samples.dataset
+    info = (Path(ds.root) / "meta" / "info.json").read_bytes()
+    return {
+        "info_sha256": hashlib.sha256(info).hexdigest(),
+        "episodes": {str(ep): ds.episode(ep).length for ep in ds.episode_indices},
+    }
+
+
+def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += _diff(a.get(k), b.get(k), f"{prefix}{k}.")
+        return out
+    return [] if a == b else [f"{prefix.rstrip('.')}: cache {_short(b)} != now {_short(a)}"]
+
+
+def _short(v: Any) -> str:
+    s = json.dumps(v)
+    return s if len(s) < 40 else s[:37] + "..."
+
+
+# ---------------------------------------------------------------------------------------------- files
+def _unit_path(dir: Path, camera_key: str, ep: int) -> Path:
+    return dir / "vision" / camera_key / f"episode_{ep:06d}.npy"
+
+
+def _text_path(dir: Path, prompt: str) -> Path:
+    return dir / "text" / f"{hashlib.sha1(prompt.encode()).hexdigest()}.npy"
+
+
+def _write_json_atomic(path: Path, data: Any) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=2))
+    os.replace(tmp, path)
+
+
+def _save_npy_atomic(path: Path, array: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as f:
+        np.save(f, array)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def used_prompts(samples: TrainingSamples) -> list[str]:
+    """The distinct prompts (after overrides) of the samples' episodes, in first-use order."""
+    out: dict[str, None] = {}
+    for ep in samples.episodes:
+        tasks = samples.dataset.episode_column("task_index", ep)
+        for frame in np.unique(tasks, return_index=True)[1]:
+            out[samples.prompt(ep, int(frame))] = None
+    return list(out)
+
+
+# ---------------------------------------------------------------------------------------------- plan
+@dataclass(frozen=True)
+class Unit:
+    """One episode of one camera: ``length`` frames -> ``(length, P, Dv)`` float16."""
+
+    episode: int
+    camera_key: str
+    length: int
+
+
+@dataclass(frozen=True)
+class CachePlan:
+    dir: Path
+    units: tuple[Unit, ...]
+    todo: tuple[Unit, ...]
+    prompts: tuple[str, ...]
+    prompts_todo: tuple[str, ...]
+    bytes_per_frame: int
+    text_bytes: int
+
+    @property
+    def total_bytes(self) -> int:
+        return sum(u.length for u in self.units) * self.bytes_per_frame + len(self.prompts) * self.text_bytes
+
+    @property
+    def todo_bytes(self) -> int:
+        return (
+            sum(u.length for u in self.todo) * self.bytes_per_frame + len(self.prompts_todo) * self.text_bytes
+        )
+
+    def describe(self) -> str:
+        frames = sum(u.length for u in self.units)
+        todo = sum(u.length for u in self.todo)
+        free = shutil.disk_usage(_existing_parent(self.dir)).free
+        return (
+            f"feature cache {self.dir}\n"
+            f"  {len(self.units)} units (episode x camera), {frames} frames, {len(self.prompts)} prompts; "
+            f"{self.bytes_per_frame / 1024:.1f} KiB per frame (float16)\n"
+            f"  size {_fmt_bytes(self.total_bytes)}; to compute: {len(self.todo)} units, {todo} frames, "
+            f"{_fmt_bytes(self.todo_bytes)}; free disk {_fmt_bytes(free)}"
+        )
+
+
+def _existing_parent(path: Path) -> Path:
+    while not path.exists():
+        path = path.parent
+    return path
+
+
+def _fmt_bytes(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.1f} {unit}" if unit != "B" else f"{int(n)} B"
+        n /= 1024
+    return f"{n:.1f} TiB"
+
+
+def plan_cache(samples: TrainingSamples, fingerprint: dict[str, Any], root: str | os.PathLike) -> CachePlan:
+    """What a cache of ``samples``' episodes and cameras holds, and which units are still missing."""
+    dir = Path(root) / fingerprint_key(fingerprint)
+    units = tuple(
+        Unit(ep, key, samples.dataset.episode(ep).length)
+        for ep in samples.episodes
+        for _, key in samples.config.cameras
+    )
+    prompts = tuple(used_prompts(samples))
+    p, dv = fingerprint["num_patches"], fingerprint["vision_dim"]
+    itemsize = np.dtype(CACHE_DTYPE).itemsize
+    return CachePlan(
+        dir=dir,
+        units=units,
+        todo=tuple(u for u in units if not _unit_path(dir, u.camera_key, u.episode).exists()),
+        prompts=prompts,
+        prompts_todo=tuple(q for q in prompts if not _text_path(dir, q).exists()),
+        bytes_per_frame=p * dv * itemsize,
+        text_bytes=fingerprint["text_length"] * fingerprint["text_dim"] * itemsize,
+    )
+
+
+# ---------------------------------------------------------------------------------------------- build
+def _frame_batches(samples: TrainingSamples, unit: Unit, batch: int) -> Iterator[torch.Tensor]:
+    """uint8 (N, 3, H, W) batches of the unit's frames, resized as the training samples are."""
+    size = samples.config.image_size
+    frames: list[np.ndarray] = []
+    for i, frame in enumerate(samples.dataset.iter_frames(unit.camera_key, unit.episode)):
+        frames.append(frame)
+        if len(frames) == batch or i == unit.length - 1:
+            x = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).contiguous()  # (N, 3, H, W)
+            yield resize_images(x, size) if size else x
+            frames = []
+
+
+def _build_unit(
+    samples: TrainingSamples, encoders: Any, unit: Unit, path: Path, batch: int, bar: Any
+) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    shape = (unit.length, encoders.num_patches, encoders.vision_dim)
+    out = np.lib.format.open_memmap(tmp, mode="w+", dtype=CACHE_DTYPE, shape=shape)
+    try:
+        start = 0
+        for x in _frame_batches(samples, unit, batch):
+            feats = encoders.encode_images(x)  # (N, P, Dv)
+            out[start : start + len(x)] = feats.to("cpu", torch.float32).numpy()
+            start += len(x)
+            bar.update(len(x))
+        if start != unit.length:
+            raise RuntimeError(f"decoded {start} frames of episode {unit.episode}, expected {unit.length}")
+        out.flush()
+        del out
+        os.replace(tmp, path)  # the unit exists only once it is complete
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def _build_text(encoders: Any, dir: Path, prompts: Sequence[str], batch: int = 32) -> None:
+    for i in range(0, len(prompts), batch):
+        chunk = list(prompts[i : i + batch])
+        feats = encoders.encode_text(chunk).to("cpu", torch.float32).numpy()  # (b, L, Dt)
+        for prompt, f in zip(chunk, feats):
+            _save_npy_atomic(_text_path(dir, prompt), f.astype(CACHE_DTYPE))
+
+
+def build_cache(
+    samples: TrainingSamples,
+    encoders: Any,
+    policy_config: Any,
+    root: str | os.PathLike,
+    batch_size: int = 64,
+    progress: bool = True,
+    log: Any = print,
+) -> FeatureCache:
+    """Encode every frame of every camera of ``samples``' episodes once; resumes an interrupted build.
+
+    ``encoders`` is a policy's :class:`~tvfdit.encoders.VisionLanguageEncoders`. Prints the size
+    estimate before it starts. Returns the opened cache.
+    """
+    from tqdm.auto import tqdm
+
+    fp = encoder_fingerprint(encoders, policy_config)
+    plan = plan_cache(samples, fp, root)
+    log(plan.describe())
+    plan.dir.mkdir(parents=True, exist_ok=True)
+    _check_or_write_meta(plan.dir, fp, dataset_signature(samples))
+    _build_text(encoders, plan.dir, plan.prompts_todo)
+    total = sum(u.length for u in plan.todo)
+    with tqdm(total=total, unit="frame", desc="encoding frames", disable=not progress) as bar:
+        for unit in plan.todo:
+            bar.set_postfix_str(f"episode {unit.episode} {unit.camera_key}")
+            _build_unit(
+                samples, encoders, unit, _unit_path(plan.dir, unit.camera_key, unit.episode), batch_size, bar
+            )
+    _write_json_atomic(plan.dir / "prompts.json", sorted(set(_read_prompts(plan.dir)) | set(plan.prompts)))
+    return FeatureCache(plan.dir)
+
+
+def _read_prompts(dir: Path) -> list[str]:
+    path = dir / "prompts.json"
+    return json.loads(path.read_text()) if path.exists() else []
+
+
+def _check_or_write_meta(dir: Path, fp: dict[str, Any], signature: dict[str, Any]) -> None:
+    for name, want in (("fingerprint.json", fp), ("dataset.json", signature)):
+        path = dir / name
+        if path.exists():
+            have = json.loads(path.read_text())
+            diff = _diff(want, have)
+            if diff:
+                raise CacheMismatchError(
+                    f"{path} does not match ({'; '.join(diff[:4])}); delete {dir} and run tvfdit cache again"
+                )
+        else:
+            _write_json_atomic(path, want)
+
+
+# ---------------------------------------------------------------------------------------------- read
+class FeatureCache:
+    """A built cache directory ``ROOT/<key>``: memory-mapped vision units and text features."""
+
+    def __init__(self, dir: str | os.PathLike) -> None:
+        self.dir = Path(dir)
+        self.fingerprint = json.loads((self.dir / "fingerprint.json").read_text())
+        self._vision: dict[tuple[str, int], np.ndarray] = {}
+        self._text: dict[str, np.ndarray] = {}
+
+    @classmethod
+    def open(
+        cls, root: str | os.PathLike, encoders: Any, policy_config: Any, samples: TrainingSamples
+    ) -> FeatureCache:
+        """The cache under ``root`` that matches these encoders and covers ``samples``.
+
+        Raises :class:`CacheMismatchError` when ``root`` holds caches of other encoders only (naming
+        what differs) or of another dataset, :class:`CacheIncompleteError` when units are missing.
+        """
+        root = Path(root)
+        fp = encoder_fingerprint(encoders, policy_config)
+        dir = root / fingerprint_key(fp)
+        if not (dir / "fingerprint.json").exists():
+            raise _no_match_error(root, fp)
+        _check_or_write_meta(dir, fp, dataset_signature(samples))
+        plan = plan_cache(samples, fp, root)
+        if plan.todo or plan.prompts_todo:
+            missing = [f"episode {u.episode} {u.camera_key}" for u in plan.todo[:3]]
+            missing += [f"prompt {q!r}" for q in plan.prompts_todo[:3]]
+            raise CacheIncompleteError(
+                f"the feature cache {dir} lacks {len(plan.todo)} units and {len(plan.prompts_todo)} prompts "
+                f"(e.g. {', '.join(missing)}); run `tvfdit cache` with the same dataset, preset, weights, "
+                "seed and prompt to complete it"
+            )
+        return cls(dir)
+
+    def vision(self, camera_key: str, ep: int) -> np.ndarray:
+        """Memory-mapped (frames, P, Dv) float16 tokens of one episode of one camera."""
+        k = (camera_key, int(ep))
+        if k not in self._vision:
+            self._vision[k] = np.load(_unit_path(self.dir, camera_key, int(ep)), mmap_mode="r")
+        return self._vision[k]
+
+    def text(self, prompt: str) -> np.ndarray:
+        """(L, Dt) float16 text tokens of ``prompt``."""
+        if prompt not in self._text:
+            path = _text_path(self.dir, prompt)
+            if not path.exists():
+                raise CacheIncompleteError(f"prompt {prompt!r} is not in the feature cache {self.dir}")
+            self._text[prompt] = np.load(path)
+        return self._text[prompt]
+
+    def __getstate__(self) -> dict[str, Any]:  # DataLoader workers open their own memory maps
+        return {**self.__dict__, "_vision": {}, "_text": {}}
+
+
+def _no_match_error(root: Path, fp: dict[str, Any]) -> Exception:
+    others = sorted(p.parent for p in root.glob("*/fingerprint.json")) if root.exists() else []
+    if not others:
+        return CacheIncompleteError(
+            f"no feature cache under {root}; build it with `tvfdit cache --dataset ... --out {root}` "
+            "(same preset, weights and seed as training) or train without the cache"
+        )
+    lines = [
+        f"{d.name}: " + "; ".join(_diff(fp, json.loads((d / "fingerprint.json").read_text()))[:3])
+        for d in others
+    ]
+    return CacheMismatchError(
+        f"the feature caches under {root} were built with other encoders and cannot be used "
+        f"({' | '.join(lines)}). Rebuild with `tvfdit cache` using the training preset, --weights and "
+        "--seed (random encoder weights come from the seed), or train without --cache"
+    )
+
+
+class CachedSamples(torch.utils.data.Dataset):
+    """:class:`TrainingSamples` with cached features in place of images.
+
+    An item: ``vision_features`` float16 (T, C, P, Dv), ``text_features`` float16 (L, Dt),
+    ``actions`` (H, A), ``action_pad`` (H,), ``state`` (S,) if configured, episode/frame indices.
+    """
+
+    def __init__(self, samples: TrainingSamples, cache: FeatureCache) -> None:
+        self.samples, self.cache = samples, cache
+        self.index = samples.index
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        ep, frame = (int(v) for v in self.index[i])
+        idx = self.samples.frame_indices(frame)
+        vision = np.stack(
+            [self.cache.vision(key, ep)[idx] for _, key in self.samples.config.cameras], axis=1
+        )  # (T, C, P, Dv)
+        item = self.samples.sample(ep, frame, with_images=False)
+        prompt = item.pop("prompt")
+        item["vision_features"] = torch.from_numpy(vision)
+        item["text_features"] = torch.from_numpy(self.cache.text(prompt))
+        return item

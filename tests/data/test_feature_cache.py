@@ -1,0 +1,139 @@
+"""Frozen-feature cache: equals the online encoders, resumes, refuses stale encoders."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from tvfdit.config import get_preset
+from tvfdit.data.feature_cache import (
+    CachedSamples,
+    CacheIncompleteError,
+    CacheMismatchError,
+    FeatureCache,
+    build_cache,
+    encoder_fingerprint,
+    fingerprint_key,
+)
+from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
+from tvfdit.data.stats import dataset_stats, policy_stats
+from tvfdit.data.windows import SampleConfig, TrainingSamples
+from tvfdit.models import TVFDiTPolicy
+
+LENGTHS = (6, 9)
+
+
+def _policy(seed: int = 0) -> TVFDiTPolicy:
+    torch.manual_seed(seed)
+    return TVFDiTPolicy(get_preset("tiny")).eval()
+
+
+@pytest.fixture
+def tiny(make_v3):
+    root, _ = make_v3(LENGTHS, tasks=("pick the tube", "insert the brush"))
+    ds = LeRobotV3Dataset(root)
+    policy = _policy()
+    samples = TrainingSamples(ds, SampleConfig.from_policy(policy.config), load_images=True)
+    return ds, policy, samples
+
+
+def _build(samples, policy, root, **kw):
+    return build_cache(
+        samples, policy.encoders, policy.config, root, progress=False, log=lambda *a: None, **kw
+    )
+
+
+def test_cached_features_equal_online_encoders(tiny, tmp_path):
+    _, policy, samples = tiny
+    cache = _build(samples, policy, tmp_path / "cache", batch_size=4)
+    cached = CachedSamples(samples, cache)
+    for i in (0, 4, 7, len(samples) - 1):  # window clamped at the start, interior, last episode
+        online = samples[i]
+        images = {cam: x[None] for cam, x in online["images"].items()}
+        want = policy.encode_images(images)[0]  # (T, C, P, Dv)
+        got = cached[i]["vision_features"]
+        assert got.dtype == torch.float16 and got.shape == want.shape
+        torch.testing.assert_close(got.float(), want, rtol=2e-3, atol=2e-3)
+        text = policy.encode_prompts([online["prompt"]])[0]
+        torch.testing.assert_close(cached[i]["text_features"].float(), text, rtol=2e-3, atol=2e-3)
+        torch.testing.assert_close(cached[i]["actions"], online["actions"])
+
+
+def test_cached_batch_gives_the_online_loss(tiny, tmp_path):
+    ds, policy, samples = tiny
+    policy.set_normalization(policy_stats(dataset_stats(ds, "action")))
+    cached = CachedSamples(samples, _build(samples, policy, tmp_path / "cache"))
+    idx = [0, 3, 8, 12]
+    collate = torch.utils.data.default_collate
+    online = collate([samples[i] for i in idx])
+    from_cache = collate([cached[i] for i in idx])
+    assert "images" not in from_cache and "prompt" not in from_cache
+    with torch.no_grad():
+        l_online, _ = policy.compute_loss(online, torch.Generator().manual_seed(3))
+        l_cached, _ = policy.compute_loss(from_cache, torch.Generator().manual_seed(3))
+        l_other, _ = policy.compute_loss(from_cache, torch.Generator().manual_seed(4))
+    assert abs(float(l_online) - float(l_cached)) <= 1e-3 * float(l_online)
+    assert abs(float(l_other) - float(l_cached)) > 1e-3 * float(l_cached)  # the check can tell them apart
+
+
+def test_interrupted_build_resumes_without_recomputing(tiny, tmp_path):
+    _, policy, samples = tiny
+    enc = policy.encoders
+    original = enc.encode_images
+    calls = []
+
+    def counting(x, fail_at=None):
+        calls.append(len(x))
+        if fail_at is not None and len(calls) == fail_at:
+            raise KeyboardInterrupt("simulated interruption")
+        return original(x)
+
+    # units: 2 episodes x 3 cameras; batch 3 -> episode 0 (6 frames) = 2 calls, episode 1 (9) = 3 calls
+    enc.encode_images = lambda x: counting(x, fail_at=8)  # dies inside the 4th unit (episode 1, camera 0)
+    with pytest.raises(KeyboardInterrupt):
+        _build(samples, policy, tmp_path / "cache", batch_size=3)
+    fp = encoder_fingerprint(enc, policy.config)
+    unit_dir = tmp_path / "cache" / fingerprint_key(fp) / "vision"
+    done = sorted(p.name for p in unit_dir.rglob("episode_*.npy"))
+    assert done == ["episode_000000.npy"] * 3
+    assert not list(unit_dir.rglob(".*tmp*")), "a partial unit was left behind"
+
+    calls.clear()
+    enc.encode_images = lambda x: counting(x)
+    cache = _build(samples, policy, tmp_path / "cache", batch_size=3)
+    assert calls == [3, 3, 3] * 3  # only the three units of episode 1
+    calls.clear()
+    _build(samples, policy, tmp_path / "cache", batch_size=3)
+    assert calls == []  # complete: nothing to do
+
+    enc.encode_images = original
+    fresh = _build(samples, policy, tmp_path / "fresh", batch_size=5)
+    for _, key in samples.config.cameras:
+        for ep in (0, 1):
+            np.testing.assert_array_equal(cache.vision(key, ep), fresh.vision(key, ep))
+
+
+def test_changed_encoder_weights_are_detected(tiny, tmp_path):
+    _, policy, samples = tiny
+    _build(samples, policy, tmp_path / "cache")
+    FeatureCache.open(tmp_path / "cache", policy.encoders, policy.config, samples)  # same encoders: fine
+    other = _policy(seed=1)  # same config, other random encoder weights
+    with pytest.raises(CacheMismatchError, match="weights_sha256"):
+        FeatureCache.open(tmp_path / "cache", other.encoders, other.config, samples)
+    with torch.no_grad():  # one changed weight is enough
+        next(iter(policy.encoders.dinov3.parameters())).view(-1)[0] += 1e-3
+    with pytest.raises(CacheMismatchError, match="weights_sha256"):
+        FeatureCache.open(tmp_path / "cache", policy.encoders, policy.config, samples)
+
+
+def test_incomplete_cache_and_new_prompts_are_errors(tiny, tmp_path):
+    ds, policy, samples = tiny
+    cache = _build(samples, policy, tmp_path / "cache")
+    next(cache.dir.glob("vision/*/episode_000001.npy")).unlink()
+    with pytest.raises(CacheIncompleteError, match="lacks 1 units"):
+        FeatureCache.open(tmp_path / "cache", policy.encoders, policy.config, samples)
+    _build(samples, policy, tmp_path / "cache")  # completes it
+    renamed = TrainingSamples(ds, SampleConfig.from_policy(policy.config, prompt="a new prompt"))
+    with pytest.raises(CacheIncompleteError, match="a new prompt"):
+        FeatureCache.open(tmp_path / "cache", policy.encoders, policy.config, renamed)
