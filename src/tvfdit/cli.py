@@ -16,8 +16,9 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "tvfdit.commands.info",
     "tvfdit.data.commands",
     "tvfdit.runtime.commands",
+    "tvfdit.train.commands",
 )
-_BENCH_MODULES: tuple[str, ...] = ("tvfdit.runtime.bench",)
+_BENCH_MODULES: tuple[str, ...] = ("tvfdit.runtime.bench", "tvfdit.commands.bench_inference", "tvfdit.train.bench")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -32,9 +32,13 @@ class DiTBlock(nn.Module):
         self.cross_norm = nn.LayerNorm(d, eps=1e-6) if cross else None
         self.cross_attn = Attention(d, cfg.heads, dropout=cfg.dropout) if cross else None
 
-    def forward(self, x: torch.Tensor, c: torch.Tensor, kv: KV | None = None) -> torch.Tensor:
-        """``x`` (B, H, D), ``c`` (B, D), ``kv`` the cross-attention keys/values (cross blocks only)."""
-        shift1, scale1, gate1, shift2, scale2, gate2 = self.modulation(c).chunk(6, dim=-1)  # 6 x (B, D)
+    def forward(
+        self, x: torch.Tensor, c: torch.Tensor | None, kv: KV | None = None, mod: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """``x`` (B, H, D), ``c`` (B, D) or its precomputed ``mod = modulation(c)`` (B, 6D), ``kv`` the
+        cross-attention keys/values (cross blocks only)."""
+        mod = self.modulation(c) if mod is None else mod
+        shift1, scale1, gate1, shift2, scale2, gate2 = mod.chunk(6, dim=-1)  # 6 x (B, D)
         x = x + gate1.unsqueeze(1) * self.attn(modulate(self.norm1(x), shift1, scale1))
         if self.cross_attn is not None:
             x = x + self.cross_attn(self.cross_norm(x), kv=kv)
@@ -48,8 +52,10 @@ class FinalLayer(nn.Module):
         self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(d, 2 * d))
         self.linear = nn.Linear(d, out_dim)
 
-    def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-        shift, scale = self.modulation(c).chunk(2, dim=-1)
+    def forward(
+        self, x: torch.Tensor, c: torch.Tensor | None, mod: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        shift, scale = (self.modulation(c) if mod is None else mod).chunk(2, dim=-1)
         return self.linear(modulate(self.norm(x), shift, scale))
 
 
@@ -93,24 +99,35 @@ class ActionExpert(nn.Module):
         """Cross-attention keys/values of the condition tokens (B, N, D), once per chunk."""
         return [b.cross_attn.kv(cond) if b.cross_attn is not None else None for b in self.blocks]
 
+    def time_modulations(self, tau: torch.Tensor) -> list[torch.Tensor]:
+        """AdaLN modulations of every block and the final layer for flow times ``tau`` (N,).
+
+        The denoising loop knows all its times in advance: computing them for all steps in one batch
+        reads these weights once per chunk instead of once per step.
+        """
+        c = self.time_mlp(timestep_embedding(tau, self.cfg.time_embed_dim).to(self.action_in.weight.dtype))
+        return [b.modulation(c) for b in self.blocks] + [self.final.modulation(c)]
+
     def forward(
         self,
         x: torch.Tensor,
         tau: torch.Tensor,
         cond: torch.Tensor | None = None,
         kv: list[KV | None] | None = None,
+        mods: list[torch.Tensor] | None = None,
     ) -> torch.Tensor:
         """Velocity (B, H, A) of the noisy chunk ``x`` (B, H, A) at flow time ``tau`` (B,).
 
-        Give either the condition tokens ``cond`` (B, N, D) or their precomputed ``kv``.
+        Give either the condition tokens ``cond`` (B, N, D) or their precomputed ``kv``; ``mods`` are the
+        precomputed :meth:`time_modulations` of ``tau`` (then ``tau`` itself is not used).
         """
         if kv is None:
             if cond is None:
                 raise ValueError("ActionExpert.forward needs cond or kv")
             kv = self.precompute_kv(cond)
-        dtype = self.action_in.weight.dtype
-        h = self.action_in(x.to(dtype)) + self.pos_emb[: x.shape[1]]  # (B, H, D)
-        c = self.time_mlp(timestep_embedding(tau, self.cfg.time_embed_dim).to(dtype))  # (B, D)
-        for block, block_kv in zip(self.blocks, kv):
-            h = block(h, c, block_kv)
-        return self.final(h, c)
+        h = self.action_in(x.to(self.action_in.weight.dtype)) + self.pos_emb[: x.shape[1]]  # (B, H, D)
+        if mods is None:
+            mods = self.time_modulations(tau)  # per block (B, 6D), final (B, 2D)
+        for block, block_kv, mod in zip(self.blocks, kv, mods):
+            h = block(h, None, block_kv, mod)
+        return self.final(h, None, mods[-1])

@@ -3,8 +3,8 @@
 - ``reuse_frames``: each camera frame is encoded once and its features reused while it stays in the
   T-frame history (give ``frame_ids``: a control step then encodes only the new frames);
 - ``cache_prompts``: a prompt's text features are computed once;
-- ``precompute_kv``: the cross-attention keys/values over the condition are computed once per chunk for
-  all denoising steps (the plain path recomputes them every step);
+- ``precompute_kv``: the cross-attention keys/values over the condition, and the AdaLN modulations of
+  all denoising times, are computed once per chunk (the plain path recomputes them every step);
 - ``dtype``: the weights are cast to bf16/fp16 (``auto``: bf16 on CUDA and on CPUs with bf16 matrix
   units, fp32 otherwise); the flow integration and the normalisation stay in fp32;
 - ``compile`` / ``cuda_graphs``: ``torch.compile`` of the action expert (``reduce-overhead`` mode, i.e.
@@ -163,8 +163,15 @@ class InferenceEngine:
             device=generator.device if generator is not None else torch.device("cpu"),
         ).to(self.device)
         if self.options.precompute_kv:
+            b, n = cond.shape[0], cfg.flow.num_steps
             kv = policy.expert.precompute_kv(cond)
-            velocity = lambda x, tau: self._velocity(x, tau, kv=kv).float()  # noqa: E731
+            taus = torch.tensor([1.0 - i / n for i in range(n)], device=self.device).repeat_interleave(b)
+            mods = policy.expert.time_modulations(taus)  # all steps at once: (n*B, 6D) per block
+            step = iter(range(n))  # the Euler sampler calls the velocity once per step, in order
+
+            def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+                i = next(step)
+                return self._velocity(x, tau, kv=kv, mods=[m[i * b : (i + 1) * b] for m in mods]).float()
         else:
             velocity = lambda x, tau: self._velocity(x, tau, cond=cond).float()  # noqa: E731
         x = flow.euler_sample(velocity, noise, cfg.flow.num_steps)
