@@ -19,6 +19,8 @@ def test_plain_values_and_non_contiguous_arrays():
     a = np.arange(12, dtype=np.float32).reshape(3, 4)[:, ::2]  # a strided view
     msg = unpack(pack({"a": a, "t": (1, 2), "s": "text", "f": np.float32(1.5), "none": None, "b": b"raw"}))
     assert np.array_equal(msg["a"], a) and msg["t"] == [1, 2] and msg["f"] == 1.5 and msg["b"] == b"raw"
+    assert unpack(pack(np.zeros((2, 0, 3), np.float32))).shape == (2, 0, 3)
+    assert unpack(pack(np.array(3.5))).shape == ()
     big_endian = np.arange(3, dtype=">i4")
     assert unpack(pack(big_endian)).tolist() == [0, 1, 2]  # sent little-endian
 

@@ -24,8 +24,9 @@ def _encode(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
         if obj.dtype.kind not in _ALLOWED_KINDS or obj.dtype.fields is not None:
             raise WireError(f"cannot send an array of dtype {obj.dtype}; use a numeric or bool dtype")
-        arr = np.ascontiguousarray(obj, dtype=obj.dtype.newbyteorder("<"))
-        return {"__ndarray__": True, "dtype": arr.dtype.str, "shape": list(arr.shape), "data": arr.tobytes()}
+        arr = obj.astype(obj.dtype.newbyteorder("<"), order="C", copy=False)  # keeps 0-d arrays 0-d
+        data = memoryview(arr).cast("B") if arr.size else b""  # packed as bin without an extra copy
+        return {"__ndarray__": True, "dtype": arr.dtype.str, "shape": list(arr.shape), "data": data}
     if isinstance(obj, np.generic):
         return obj.item()
     if isinstance(obj, tuple):
