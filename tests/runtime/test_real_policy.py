@@ -79,3 +79,28 @@ def test_tvfdit_run_with_a_checkpoint(tiny, tmp_path, capsys):
     assert main(argv) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["ticks"] >= 20 and out["sources"].get("chunk", 0) > 0
+
+
+def test_engine_behind_the_runtime_encodes_only_new_frames(tiny):
+    """The robot's path (InferenceEngine behind PolicyInference) equals the plain policy and re-encodes
+    only the frame that entered the history."""
+    import copy
+
+    from tvfdit.models.inference import InferenceEngine, InferenceOptions
+    from tvfdit.runtime.policy_io import PolicyInference
+
+    plain = PolicyInference(copy.deepcopy(tiny), seed=0)
+    engine = InferenceEngine(copy.deepcopy(tiny), InferenceOptions(dtype="fp32"))
+    fast = PolicyInference(engine, seed=0)
+    assert fast.spec == plain.spec
+    spec = plain.spec
+    rng = np.random.default_rng(0)
+    frames = {c: rng.integers(0, 256, (6, *spec.image_size, 3), dtype=np.uint8) for c in spec.cameras}
+    for k in range(4):  # the history slides by one frame per step
+        obs = {
+            "images": {c: frames[c][k : k + 3] for c in spec.cameras},
+            "prompt": "transfer the cube",
+            "tick": k,
+        }
+        np.testing.assert_allclose(fast(obs), plain(obs), rtol=0, atol=1e-4)
+    assert engine.frames_encoded == 9 + 3 * 3

@@ -28,6 +28,7 @@ from tvfdit.models.policy import TVFDiTPolicy
 from tvfdit.normalize import unnormalize
 
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+FrameIds = Sequence[Hashable] | Mapping[str, Sequence[Hashable]]
 
 
 @dataclass(frozen=True)
@@ -76,6 +77,8 @@ class InferenceEngine:
     def __init__(self, policy: TVFDiTPolicy, options: InferenceOptions = InferenceOptions()) -> None:
         self.policy = policy.eval()
         self.options = options
+        self.config = policy.config  # the policy contract the runtime relies on
+        self.reuses_frames = options.reuse_frames
         self.dtype = resolve_dtype(options.dtype, policy.device)
         policy.cast_weights(self.dtype)
         policy.cache_prompts = options.cache_prompts
@@ -101,12 +104,13 @@ class InferenceEngine:
             self.frames_encoded += inputs.check_images(images, cfg) * cfg.n_frames * len(cfg.cameras)
             return self.policy.encode_images(images)
         b = inputs.check_images(images, cfg)
-        if b != 1 or len(frame_ids) != cfg.n_frames:
+        ids = frame_ids if isinstance(frame_ids, Mapping) else {cam: frame_ids for cam in cfg.cameras}
+        if b != 1 or any(len(ids.get(cam, ())) != cfg.n_frames for cam in cfg.cameras):
             raise inputs.ObservationError(
-                f"frame_ids must name the {cfg.n_frames} frames of a single observation (batch 1), "
-                f"got {len(frame_ids)} ids for a batch of {b}"
+                f"frame_ids must name the {cfg.n_frames} frames of each camera of a single observation "
+                f"(batch 1), got {frame_ids!r} for a batch of {b}"
             )
-        keys = [(cam, fid) for fid in frame_ids for cam in cfg.cameras]  # frame-major, as (T, C)
+        keys = [(cam, ids[cam][t]) for t in range(cfg.n_frames) for cam in cfg.cameras]  # frame-major (T, C)
         new = [
             (k, images[k[0]][0, i // len(cfg.cameras)]) for i, k in enumerate(keys) if k not in self._frames
         ]
@@ -149,7 +153,7 @@ class InferenceEngine:
         self,
         observation: Mapping[str, Any],
         generator: torch.Generator | None = None,
-        frame_ids: Sequence[Hashable] | None = None,
+        frame_ids: FrameIds | None = None,
     ) -> torch.Tensor:
         """Action chunk (B, H, A) float32 in robot units, as ``TVFDiTPolicy.sample_actions``."""
         policy, cfg = self.policy, self.policy.config

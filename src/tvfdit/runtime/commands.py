@@ -40,6 +40,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--ensemble", choices=("temporal", "newest"), default="temporal")
     run.add_argument("--m", type=float, default=0.01, help="temporal ensembling exponent, w_i = exp(-m i)")
     run.add_argument("--device", default=None, help="torch device for --checkpoint (default: cpu)")
+    run.add_argument(
+        "--dtype", default="auto", choices=("auto", "fp32", "bf16", "fp16"), help="inference dtype"
+    )
     run.add_argument("--seed", type=int, default=0, help="seed of the sampling noise and the sim's start")
     run.add_argument("--realtime-priority", type=int, default=None, help="SCHED_FIFO priority of the loop")
     run.add_argument("--json", action="store_true", help="print the stats as one JSON object")
@@ -55,16 +58,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     serve.add_argument("--max-message-mb", type=float, default=16.0, help="largest request accepted")
     serve.add_argument("--control-hz", type=float, default=50.0, help="control rate announced to clients")
     serve.add_argument("--device", default=None, help="torch device (default: cpu)")
+    serve.add_argument(
+        "--dtype", default="auto", choices=("auto", "fp32", "bf16", "fp16"), help="inference dtype"
+    )
     serve.add_argument("--seed", type=int, default=0, help="seed of the sampling noise")
     _add_token_args(serve)
     serve.set_defaults(func=serve_command)
 
 
-def _load_policy(checkpoint: Path, device: str | None, seed: int) -> Any:
+def _load_policy(checkpoint: Path, device: str | None, seed: int, dtype: str = "auto") -> Any:
+    """The checkpoint behind the optimised inference path (frame and prompt reuse, bf16 where it pays)."""
+    from tvfdit.models.inference import InferenceEngine, InferenceOptions
     from tvfdit.models.policy import TVFDiTPolicy
     from tvfdit.runtime.policy_io import PolicyInference
 
-    return PolicyInference(TVFDiTPolicy.from_pretrained(checkpoint, device=device), seed=seed)
+    policy = TVFDiTPolicy.from_pretrained(checkpoint, device=device)
+    return PolicyInference(InferenceEngine(policy, InferenceOptions(dtype=dtype)), seed=seed)
 
 
 def _make_robot(args: argparse.Namespace, spec: Any) -> Any:
@@ -94,7 +103,7 @@ def run_command(args: argparse.Namespace) -> int:
 
     client = None
     if args.checkpoint is not None:
-        infer = _load_policy(args.checkpoint, args.device, args.seed)
+        infer = _load_policy(args.checkpoint, args.device, args.seed, args.dtype)
         spec = infer.spec
     elif args.server is not None:
         from tvfdit.client import PolicyClient
@@ -168,7 +177,7 @@ def serve_command(args: argparse.Namespace) -> int:
         print(
             f"warning: serving on {config.host} without a token; anyone who can reach it can drive the policy"
         )
-    infer = _load_policy(args.checkpoint, args.device, args.seed)
+    infer = _load_policy(args.checkpoint, args.device, args.seed, args.dtype)
     server = PolicyServer(infer, infer.spec, config, checkpoint=str(args.checkpoint))
     print(f"serving {args.checkpoint} on ws://{config.host}:{config.port} (health: /healthz); Ctrl-C stops")
     server.serve_forever()

@@ -8,6 +8,7 @@ generator=None) -> (B, H, A)`` with ``observation = {"images": {camera: uint8 (B
 
 from __future__ import annotations
 
+import hashlib
 from typing import Any
 
 import numpy as np
@@ -17,6 +18,8 @@ from tvfdit.runtime.spec import PolicySpec, validate_model_input
 
 
 def _policy_device(policy: Any) -> torch.device:
+    if isinstance(getattr(policy, "device", None), torch.device):
+        return policy.device
     params = getattr(policy, "parameters", None)
     if callable(params):
         for p in params():
@@ -55,11 +58,23 @@ class PolicyInference:
 
     def __call__(self, model_input: dict[str, Any]) -> np.ndarray:
         batch = self.batch(model_input)
+        kwargs = {}
+        if getattr(self.policy, "reuses_frames", False):  # InferenceEngine: encode only frames not seen yet
+            kwargs["frame_ids"] = frame_ids(model_input["images"])
         with torch.inference_mode():
-            actions = self.policy.sample_actions(batch, generator=self.generator)  # (1, H, A)
+            actions = self.policy.sample_actions(batch, generator=self.generator, **kwargs)  # (1, H, A)
         want = (1, self.spec.chunk_size, self.spec.action_dim)
         if tuple(actions.shape) != want:
             raise RuntimeError(
                 f"policy.sample_actions returned {tuple(actions.shape)}, expected (B, H, A) = {want}"
             )
         return actions[0].float().cpu().numpy()  # (H, A)
+
+
+def frame_ids(images: dict[str, np.ndarray]) -> dict[str, list[bytes]]:
+    """Content keys of every frame, ``{camera: T digests}``: a frame keeps its key while it stays in the
+    history, whoever sends it (a server needs no per-client state for the engine to reuse features)."""
+    return {
+        cam: [hashlib.blake2b(np.ascontiguousarray(f).data, digest_size=16).digest() for f in stack]
+        for cam, stack in images.items()
+    }
