@@ -1,0 +1,179 @@
+"""The simulated ALOHA robot: the runtime's robot protocol (observe / act / reset) on a MuJoCo scene.
+
+::
+
+    sim = AlohaSim(SimConfig(task="transfer_cube", image_size=(224, 224)))
+    sim.reset(seed=3)                      # the seed fixes the object poses
+    obs = sim.observe()                    # {"images": {cam: uint8 (H, W, 3)}, "qpos": float32 (14,), "tick": 0}
+    sim.act(action)                        # float32 (14,) joint targets, grippers 0 closed .. 1 open
+    sim.reward, sim.max_reward, sim.success
+
+``act`` advances the physics by one control period (20 ms, 10 physics steps). The actions go to
+the position actuators as they are: the gym action space that gym-aloha declares (Box(-1, 1)) is
+wrong for this scene, so nothing is clipped to it; MuJoCo clamps each target to its actuator range.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from tvfdit.runtime.robot import RobotDescription, aloha_description
+from tvfdit.sim import scenes
+from tvfdit.sim.render import CameraRenderer
+
+CAMERAS = ("top", "left_wrist", "right_wrist")
+ACTION_DIM = 14
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """A simulated ALOHA: which task, which cameras at which size.
+
+    ``cameras`` may name any camera of the scene (``top``, ``left_wrist``, ``right_wrist``,
+    ``angle``, ``front_close``, ``left_pillar``, ``right_pillar``); ``()`` renders nothing.
+    """
+
+    task: str = "transfer_cube"
+    cameras: tuple[str, ...] = CAMERAS
+    image_size: tuple[int, int] = (224, 224)
+
+    def __post_init__(self) -> None:
+        scenes.task_spec(self.task)  # raises on an unknown task
+        object.__setattr__(self, "cameras", tuple(self.cameras))
+        object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
+        if len(self.image_size) != 2 or min(self.image_size) < 1:
+            raise ValueError(f"SimConfig.image_size={self.image_size} must be (H, W) with H, W >= 1")
+        if len(set(self.cameras)) != len(self.cameras):
+            raise ValueError(f"SimConfig.cameras={self.cameras} names a camera twice")
+
+    @property
+    def episode_len(self) -> int:
+        """Control steps of one scripted demonstration of the task (400 = 8 s)."""
+        return scenes.task_spec(self.task).episode_len
+
+
+class AlohaSim:
+    """The joint-controlled ALOHA scene of a task, as a robot (:class:`tvfdit.runtime.robot.Robot`).
+
+    ``reset(seed)`` places the objects as :func:`tvfdit.sim.scenes.object_poses` says for that seed
+    (``None`` draws a seed, kept in :attr:`seed`). Images are rendered on the first ``observe`` of
+    a tick, only for the configured cameras. :attr:`reward` is the task's reward stage (0..4) after
+    the last ``act``; :attr:`max_reward` the highest of the episode; :attr:`success` is
+    ``max_reward == 4``.
+    """
+
+    def __init__(self, config: SimConfig | None = None, seed: int | None = 0) -> None:
+        self.config = config or SimConfig()
+        self.description: RobotDescription = aloha_description(
+            cameras=self.config.cameras, image_size=self.config.image_size, control_hz=1.0 / scenes.CONTROL_DT
+        )
+        self.env = scenes.make_environment(self.config.task, mocap=False)
+        self.physics = self.env.physics
+        self._renderer = (
+            CameraRenderer(self.physics, self.config.cameras, self.config.image_size)
+            if self.config.cameras
+            else None
+        )
+        self.reset(seed)
+
+    # ------------------------------------------------------------------ the robot protocol
+    def reset(self, seed: int | None = None) -> None:
+        if seed is None:
+            seed = int(np.random.default_rng().integers(2**31))
+        self.seed = int(seed)
+        self.initial_poses = scenes.object_poses(self.config.task, self.seed)
+        self.env.task.poses = self.initial_poses
+        self._qpos = self.env.reset().observation["qpos"]
+        self.tick, self.reward, self.max_reward = 0, 0, 0
+        self._images: tuple[int, dict[str, np.ndarray]] | None = None
+
+    def observe(self) -> dict[str, Any]:
+        """``{"images": {camera: uint8 (H, W, 3)}, "qpos": float32 (14,), "tick": int}``."""
+        return {"images": self.render(), "qpos": self._qpos.astype(np.float32), "tick": self.tick}
+
+    def act(self, action: np.ndarray) -> None:
+        """Send 14 joint targets (left 6 joints, left gripper, right 6, right gripper) and step 20 ms."""
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (ACTION_DIM,):
+            raise ValueError(f"AlohaSim.act takes a ({ACTION_DIM},) joint-target vector, got shape {a.shape}")
+        if not np.isfinite(a).all():
+            raise ValueError(f"AlohaSim.act got a non-finite action {a.tolist()}")
+        step = self.env.step(a)
+        self._qpos = step.observation["qpos"]
+        self.reward = int(step.reward)
+        self.max_reward = max(self.max_reward, self.reward)
+        self.tick += 1
+
+    # ------------------------------------------------------------------ beyond the protocol
+    @property
+    def success(self) -> bool:
+        return self.max_reward >= scenes.MAX_REWARD
+
+    def render(self) -> dict[str, np.ndarray]:
+        """The configured cameras' images of the current state (rendered once per tick)."""
+        if self._renderer is None:
+            return {}
+        if self._images is None or self._images[0] != self.tick:
+            self._images = (self.tick, self._renderer.render(self.physics))
+        return self._images[1]
+
+    @property
+    def qpos(self) -> np.ndarray:
+        """float32 (14,): joint positions, grippers normalised 0 closed .. 1 open."""
+        return self._qpos.astype(np.float32)
+
+    def object_pose(self, name: str) -> np.ndarray:
+        """Current pose (x, y, z, qw, qx, qy, qz) of a movable object, by its free joint's name
+        (:attr:`object_names`)."""
+        jid = self.physics.model.name2id(self._object_joint(name), "joint")
+        adr = self.physics.model.jnt_qposadr[jid]
+        return self.physics.data.qpos[adr : adr + 7].copy()
+
+    def set_object_pose(self, name: str, pose: np.ndarray) -> None:
+        """Move an object mid-episode (a disturbance test); its velocity is zeroed."""
+        pose = np.asarray(pose, dtype=np.float64)
+        if pose.shape != (7,):
+            raise ValueError(f"set_object_pose takes (x, y, z, qw, qx, qy, qz), got shape {pose.shape}")
+        scenes.set_object_poses(self.physics, {self._object_joint(name): pose})
+        self.physics.forward()
+        self._images = None
+
+    @property
+    def object_names(self) -> tuple[str, ...]:
+        return scenes.task_spec(self.config.task).objects
+
+    def end_effector_positions(self) -> dict[str, np.ndarray]:
+        """World positions (3,) of the left and right gripper links (for 3-D end-effector paths)."""
+        xpos = self.physics.named.data.xpos
+        return {side: xpos[f"vx300s_{side}/gripper_link"].copy() for side in ("left", "right")}
+
+    def _object_joint(self, name: str) -> str:
+        if name not in self.object_names:
+            raise ValueError(f"{self.config.task} has objects {list(self.object_names)}, not {name!r}")
+        return name
+
+    def close(self) -> None:
+        """Free the renderer's GL context."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __enter__(self) -> AlohaSim:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def make_sim(
+    task: str,
+    seed: int | None = 0,
+    image_size: int | tuple[int, int] = 224,
+    cameras: tuple[str, ...] = CAMERAS,
+) -> AlohaSim:
+    """An :class:`AlohaSim` for ``task`` reset to ``seed``; ``image_size`` is square if an int."""
+    size = (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
+    return AlohaSim(SimConfig(task=task, cameras=cameras, image_size=size), seed=seed)

@@ -1,0 +1,48 @@
+"""Render the cameras a caller needs, at the size it needs, from a physics (no per-step 480x640 images).
+
+One ``mujoco.Renderer`` (one GL context and scene) per image size, reused for every camera and step.
+The scene's shadows and multisampling are switched off in :func:`tvfdit.sim.scenes.load_physics`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import mujoco
+import numpy as np
+
+
+class CameraRenderer:
+    """``render(physics) -> {camera: uint8 (H, W, 3)}`` for a fixed set of named cameras."""
+
+    def __init__(self, physics: Any, cameras: tuple[str, ...], image_size: tuple[int, int]) -> None:
+        model = physics.model.ptr
+        known = [model.camera(i).name for i in range(model.ncam)]
+        missing = [c for c in cameras if c not in known]
+        if missing:
+            raise ValueError(f"cameras {missing} are not in the scene; it has {known}")
+        h, w = image_size
+        offh, offw = int(model.vis.global_.offheight), int(model.vis.global_.offwidth)
+        if h > offh or w > offw:  # the offscreen buffer bounds the image; enlarge it before the context
+            model.vis.global_.offheight, model.vis.global_.offwidth = max(h, offh), max(w, offw)
+        self.cameras, self.image_size = tuple(cameras), (int(h), int(w))
+        self._renderer = mujoco.Renderer(model, height=h, width=w)
+
+    def render(self, physics: Any) -> dict[str, np.ndarray]:
+        out = {}
+        for cam in self.cameras:
+            self._renderer.update_scene(physics.data.ptr, camera=cam)
+            out[cam] = self._renderer.render()  # (H, W, 3) uint8, a fresh array
+        return out
+
+    def close(self) -> None:
+        """Free the GL context now (an EGL context freed at interpreter exit can raise)."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # interpreter shutdown: the GL library may already be gone
+            pass

@@ -1,0 +1,190 @@
+"""The ALOHA MuJoCo scenes of ``gym-aloha``: tasks, the seed -> object pose mapping, physics loading.
+
+Two scenes per task, both from the package's assets and task classes, driven through
+``dm_control.rl.control.Environment``:
+
+- the **joint** scene (``bimanual_viperx_<task>.xml``): 14-D joint-position action (6 joints + a
+  gripper normalised 0 closed .. 1 open, per arm, left first);
+- the **mocap** scene (``bimanual_viperx_end_effector_<task>.xml``): 16-D action, per arm a mocap
+  pose (x, y, z, qw, qx, qy, qz) and a gripper; the scripted experts plan here.
+
+Our task classes differ from the package's in two ways only: the initial object poses come from
+the instance (set by the wrapper from its seed) instead of the module-level
+``gym_aloha.tasks.sim.BOX_POSE`` global or an unseeded draw, and ``get_observation`` returns
+proprioception only; the package's renders three 480x640 images on every step, we render the
+cameras we need, at the size we need, when they are asked for (:mod:`tvfdit.sim.render`).
+"""
+
+from __future__ import annotations
+
+import collections
+from dataclasses import dataclass
+from typing import Any
+
+import mujoco
+import numpy as np
+from dm_control import mujoco as dm_mujoco
+from dm_control.rl import control
+from dm_control.suite import base
+from gym_aloha.constants import ASSETS_DIR, START_ARM_POSE
+from gym_aloha.tasks.sim import InsertionTask, TransferCubeTask
+from gym_aloha.tasks.sim_end_effector import InsertionEndEffectorTask, TransferCubeEndEffectorTask
+from gym_aloha.utils import sample_box_pose, sample_insertion_pose
+
+TASKS = ("transfer_cube", "insertion")
+CONTROL_DT = 0.02  # s per control step (50 Hz); the physics runs 10 sub-steps of 2 ms
+MAX_REWARD = 4
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """What distinguishes the tasks: scene files, movable objects (their free joints), episode length."""
+
+    name: str
+    objects: tuple[str, ...]  # free joints of the movable objects, in the order of the pose sampler
+    episode_len: int  # control steps of a scripted demonstration (8 s at 50 Hz)
+
+    @property
+    def joint_xml(self) -> str:
+        return f"bimanual_viperx_{self.name}.xml"
+
+    @property
+    def mocap_xml(self) -> str:
+        return f"bimanual_viperx_end_effector_{self.name}.xml"
+
+
+TASK_SPECS = {
+    "transfer_cube": TaskSpec("transfer_cube", ("red_box_joint",), 400),
+    "insertion": TaskSpec("insertion", ("red_peg_joint", "blue_socket_joint"), 400),
+}
+
+
+def task_spec(task: str) -> TaskSpec:
+    if task not in TASK_SPECS:
+        raise ValueError(f"unknown sim task {task!r}; choose one of {list(TASK_SPECS)}")
+    return TASK_SPECS[task]
+
+
+def object_poses(task: str, seed: int) -> dict[str, np.ndarray]:
+    """The initial pose (x, y, z, qw, qx, qy, qz) of each movable object for ``seed``.
+
+    Uses the package's samplers (``sample_box_pose`` / ``sample_insertion_pose``), which draw from
+    ``np.random.RandomState(seed)``: the same seed gives the same poses as gym-aloha's own envs.
+    """
+    if not 0 <= int(seed) < 2**32:
+        raise ValueError(f"seed={seed} must be in [0, 2**32)")
+    spec = task_spec(task)
+    poses = (sample_box_pose(int(seed)),) if task == "transfer_cube" else sample_insertion_pose(int(seed))
+    return {name: np.asarray(p, dtype=np.float64) for name, p in zip(spec.objects, poses)}
+
+
+def load_physics(xml_name: str) -> dm_mujoco.Physics:
+    """A ``dm_control.mujoco.Physics`` of one of gym-aloha's scenes, with shadows and multisampling
+    off (the scene asks for a 4096 shadow map and 4x MSAA; without them rendering is ~6x faster)."""
+    physics = dm_mujoco.Physics.from_xml_path(str(ASSETS_DIR / xml_name))
+    physics.model.vis.quality.shadowsize = 0
+    physics.model.vis.quality.offsamples = 0
+    return physics
+
+
+def set_object_poses(physics: Any, poses: dict[str, np.ndarray]) -> None:
+    """Write each object's 7-D pose into the free joint's ``qpos`` (and zero its velocity)."""
+    for joint, pose in poses.items():
+        jid = physics.model.name2id(joint, "joint")
+        adr, vadr = physics.model.jnt_qposadr[jid], physics.model.jnt_dofadr[jid]
+        physics.data.qpos[adr : adr + 7] = pose
+        physics.data.qvel[vadr : vadr + 6] = 0.0
+
+
+def align_mocap_to_grippers(physics: dm_mujoco.Physics) -> None:
+    """Put each mocap body where its weld holds the gripper at its current pose.
+
+    The weld ``mocap_* -> vx300s_*/gripper_link`` has no ``relpose`` in the XML, so MuJoCo keeps the
+    relative pose of the reference configuration: the gripper sits ``relpos`` (13.5 cm back along
+    its fingers) and ``relquat`` from the mocap frame; the mocap point is thus between the
+    fingertips (the grasp point). The package's ``initialize_robots`` puts the mocap bodies at the
+    gripper links instead, which yanks both arms 13.5 cm on the first step; we place them where the
+    weld is already satisfied. Weld: ``p_g = p_m + R_m relpos``, ``q_g = q_m * relquat``.
+    """
+    physics.forward()
+    model, data = physics.model, physics.data
+    for i in range(model.neq):
+        mocap = model.body_mocapid[model.eq_obj1id[i]]
+        if model.eq_type[i] != mujoco.mjtEq.mjEQ_WELD or mocap < 0:
+            continue
+        grip = model.eq_obj2id[i]
+        relpos, relquat = model.eq_data[i, 3:6], model.eq_data[i, 6:10]
+        inv, q_m = np.empty(4), np.empty(4)
+        mujoco.mju_negQuat(inv, relquat)
+        mujoco.mju_mulQuat(q_m, data.xquat[grip], inv)
+        r_m = np.empty(9)
+        mujoco.mju_quat2Mat(r_m, q_m)
+        data.mocap_pos[mocap] = data.xpos[grip] - r_m.reshape(3, 3) @ relpos
+        data.mocap_quat[mocap] = q_m
+
+
+class _OwnedPoses:
+    """Mixed into the package's task classes: start poses from ``self.poses``, no images.
+
+    ``poses`` must be set (by the wrapper, from its seed) before ``Environment.reset``, which calls
+    :meth:`initialize_episode` inside ``physics.reset_context()``.
+    """
+
+    poses: dict[str, np.ndarray] | None = None
+
+    def initialize_episode(self, physics: Any) -> None:
+        if self.poses is None:
+            raise RuntimeError(f"{type(self).__name__}.poses is unset; the wrapper sets it before reset")
+        if hasattr(self, "initialize_robots"):  # mocap scene: joints, closed grippers, mocap bodies
+            self.initialize_robots(physics)
+            align_mocap_to_grippers(physics)
+        else:  # joint scene: joints and their position targets at the start pose
+            physics.named.data.qpos[:16] = START_ARM_POSE
+            np.copyto(physics.data.ctrl, START_ARM_POSE)
+        set_object_poses(physics, self.poses)
+        base.Task.initialize_episode(self, physics)
+
+    def get_observation(self, physics: Any) -> collections.OrderedDict:
+        obs = collections.OrderedDict()
+        obs["qpos"] = self.get_qpos(physics)  # (14,) joints, grippers normalised
+        obs["qvel"] = self.get_qvel(physics)
+        obs["env_state"] = physics.data.qpos.copy()[16:]  # object poses
+        return obs
+
+
+class JointTransferCube(_OwnedPoses, TransferCubeTask):
+    """Joint scene, cube transfer; reward stages from ``TransferCubeTask``."""
+
+
+class JointInsertion(_OwnedPoses, InsertionTask):
+    """Joint scene, peg insertion; reward stages from ``InsertionTask``."""
+
+
+class MocapTransferCube(_OwnedPoses, TransferCubeEndEffectorTask):
+    """Mocap scene, cube transfer."""
+
+
+class MocapInsertion(_OwnedPoses, InsertionEndEffectorTask):
+    """Mocap scene, peg insertion."""
+
+
+_TASK_CLASSES = {
+    ("transfer_cube", False): JointTransferCube,
+    ("insertion", False): JointInsertion,
+    ("transfer_cube", True): MocapTransferCube,
+    ("insertion", True): MocapInsertion,
+}
+
+
+def make_environment(task: str, mocap: bool = False) -> control.Environment:
+    """``dm_control.rl.control.Environment`` of the joint (or mocap) scene of ``task``; set
+    ``env.task.poses`` before ``env.reset()``."""
+    spec = task_spec(task)
+    physics = load_physics(spec.mocap_xml if mocap else spec.joint_xml)
+    return control.Environment(
+        physics,
+        _TASK_CLASSES[task, mocap](),
+        time_limit=float("inf"),
+        control_timestep=CONTROL_DT,
+        flat_observation=False,
+    )
