@@ -1,0 +1,131 @@
+"""``tvfdit bench train``: training samples/s with online encoders vs. the frozen-feature cache.
+
+Writes a small synthetic dataset to a temporary directory (or uses ``--dataset``), builds its
+feature cache, then runs the real trainer in both modes: a few warm-up steps, then timed steps
+(data loading, forward, backward and optimizer update included).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+_DEFAULTS = {  # preset -> (batch, warm-up steps, timed steps, episodes, frames per episode)
+    "tiny": (8, 2, 8, 3, 40),
+    "paper": (2, 1, 3, 2, 12),
+}
+
+
+def register_bench(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("train", help="training samples/s: online encoders vs. feature cache")
+    p.add_argument("--preset", default="tiny", help="policy preset (tiny | paper | dinov3-smollm2)")
+    p.add_argument("--dataset", default=None, help="use this dataset instead of a synthetic one")
+    p.add_argument("--batch-size", type=int, default=None, help="micro-batch (default: 8 tiny, 2 paper)")
+    p.add_argument("--warmup-steps", type=int, default=None, help="untimed steps first")
+    p.add_argument("--steps", type=int, default=None, help="timed steps per mode")
+    p.add_argument("--device", default=None, help="cpu | cuda (default: cuda if available)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=run)
+
+
+def synthetic_dataset(
+    root: Path, image_size: tuple[int, int], episodes: int, frames: int, seed: int = 0
+) -> Path:
+    """A LeRobotDataset v3 with the three ALOHA cameras (random pixels) and smooth 14-D actions."""
+    import numpy as np
+
+    from tvfdit.data.lerobot_v3_write import LeRobotV3Writer, vector_feature, video_feature
+    from tvfdit.data.windows import ALOHA_CAMERAS
+
+    rng = np.random.default_rng(seed)
+    cams = [key for _, key in ALOHA_CAMERAS]
+    feats: dict[str, Any] = {k: video_feature(*image_size) for k in cams}
+    feats["action"] = vector_feature(14)
+    with LeRobotV3Writer(root, 50, feats, robot_type="aloha", overwrite=True) as w:
+        for _ in range(episodes):
+            t = np.linspace(0, 1, frames, dtype=np.float32)[:, None]
+            phase = rng.uniform(0, 2 * np.pi, 14).astype(np.float32)
+            data: dict[str, Any] = {
+                k: rng.integers(0, 256, (frames, *image_size, 3), dtype=np.uint8) for k in cams
+            }
+            data["action"] = np.sin(2 * np.pi * t + phase).astype(np.float32)
+            w.add_episode(data, task="transfer the cube")
+    return root
+
+
+def measure(trainer: Any, warmup: int, steps: int) -> float:
+    """Seconds for ``steps`` micro-batches after ``warmup`` untimed ones."""
+    trainer.fit(stop_at=trainer.step + warmup)
+    t0 = time.perf_counter()
+    trainer.fit(stop_at=trainer.step + steps)
+    return time.perf_counter() - t0
+
+
+def bench(preset: str, dataset: str | None = None, batch: int | None = None, warmup: int | None = None,
+          steps: int | None = None, device: str | None = None) -> dict[str, Any]:  # fmt: skip
+    import torch
+    from accelerate import Accelerator
+
+    from tvfdit.config import get_preset
+    from tvfdit.data.feature_cache import build_cache
+    from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
+    from tvfdit.data.windows import SampleConfig, TrainingSamples
+    from tvfdit.train.commands import default_weights
+    from tvfdit.train.config import get_train_preset
+    from tvfdit.train.trainer import Trainer, seeded_policy
+
+    d_batch, d_warm, d_steps, episodes, frames = _DEFAULTS.get(preset, _DEFAULTS["paper"])
+    batch, warmup, steps = batch or d_batch, warmup or d_warm, steps or d_steps
+    cfg = get_preset(preset, weights=default_weights(preset))
+    use_cpu = (device or ("cuda" if torch.cuda.is_available() else "cpu")) == "cpu"
+    # steps past the timed ones, so the run never reaches its end (no final checkpoint)
+    recipe = get_train_preset(preset).replace(
+        steps=warmup + steps + 1, batch_size=batch, grad_accum=1, val_fraction=0.0, checkpoint_every=0,
+        log_every=10**6, num_workers=0, warmup=0,
+    )  # fmt: skip
+    quiet = lambda *a, **k: None  # noqa: E731
+    with tempfile.TemporaryDirectory(prefix="tvfdit-bench-") as tmp:
+        root = (
+            Path(dataset)
+            if dataset
+            else synthetic_dataset(Path(tmp) / "ds", cfg.image_size, episodes, frames)
+        )
+        ds = LeRobotV3Dataset(root)
+        acc = Accelerator(cpu=use_cpu)
+        policy = seeded_policy(cfg, recipe.seed).to(acc.device)
+        samples = TrainingSamples(ds, SampleConfig.from_policy(cfg), load_images=False)
+        t0 = time.perf_counter()
+        build_cache(samples, policy.encoders, cfg, Path(tmp) / "cache", progress=False, log=quiet)
+        cache_s = time.perf_counter() - t0
+        del policy
+        out: dict[str, Any] = {"preset": preset, "device": str(acc.device), "batch_size": batch,
+                               "timed_steps": steps, "cache_build_s": cache_s,
+                               "cache_frames_per_s": ds.num_frames * len(cfg.cameras) / cache_s}  # fmt: skip
+        for mode, cache in (("online", None), ("cached", Path(tmp) / "cache")):
+            trainer = Trainer(recipe, cfg, ds, Path(tmp) / f"run-{mode}", cache=cache, accelerator=acc,
+                              progress=False, log=quiet)  # fmt: skip
+            seconds = measure(trainer, warmup, steps)
+            out[f"{mode}_samples_per_s"] = batch * steps / seconds
+            del trainer
+        ds.close()
+    out["speedup"] = out["cached_samples_per_s"] / out["online_samples_per_s"]
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    r = bench(args.preset, args.dataset, args.batch_size, args.warmup_steps, args.steps, args.device)
+    if args.json:
+        print(json.dumps(r))
+        return 0
+    print(f"tvfdit bench train: preset {r['preset']}, {r['device']}, micro-batch {r['batch_size']}, "
+          f"{r['timed_steps']} timed steps")  # fmt: skip
+    print(f"{'mode':<10}{'samples/s':>12}")
+    print(f"{'online':<10}{r['online_samples_per_s']:>12.2f}")
+    print(f"{'cached':<10}{r['cached_samples_per_s']:>12.2f}")
+    print(f"speed-up with the feature cache: {r['speedup']:.1f}x "
+          f"(cache build: {r['cache_build_s']:.1f} s, {r['cache_frames_per_s']:.0f} frames/s)")  # fmt: skip
+    return 0

@@ -1,0 +1,111 @@
+"""``tvfdit train``: train a policy on a LeRobotDataset v3 (one process, or ``accelerate launch``)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+# CLI flag -> TrainConfig field (all default to None: "take the recipe's value")
+_OVERRIDES: dict[str, tuple[str, type]] = {
+    "--steps": ("steps", int),
+    "--batch-size": ("batch_size", int),
+    "--grad-accum": ("grad_accum", int),
+    "--lr": ("lr", float),
+    "--weight-decay": ("weight_decay", float),
+    "--grad-clip": ("grad_clip", float),
+    "--ema-decay": ("ema_decay", float),
+    "--warmup": ("warmup", int),
+    "--schedule": ("schedule", str),
+    "--precision": ("precision", str),
+    "--seed": ("seed", int),
+    "--val-fraction": ("val_fraction", float),
+    "--val-every": ("val_every", int),
+    "--val-samples": ("val_samples", int),
+    "--log-every": ("log_every", int),
+    "--checkpoint-every": ("checkpoint_every", int),
+    "--keep-checkpoints": ("keep_checkpoints", int),
+    "--num-workers": ("num_workers", int),
+}
+
+
+def default_weights(preset: str) -> str:
+    """``tiny`` has no pretrained weights (its encoders are shrunk); every other preset uses them."""
+    return "random" if preset == "tiny" else "pretrained"
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "train",
+        help="train a policy (AdamW, grad accumulation, EMA, checkpoints, resume; multi-GPU via accelerate)",
+        description="Train a TVF-DiT policy. Multi-GPU / multi-node: accelerate launch -m tvfdit train ...",
+    )
+    p.add_argument("--dataset", required=True, help="LeRobotDataset v3 directory or hub repo id")
+    p.add_argument("--out", required=True, help="run directory (checkpoints, tensorboard, policy/)")
+    p.add_argument(
+        "--preset", default="paper", help="policy preset: paper | tiny | smolvlm2 | dinov3-smollm2"
+    )
+    p.add_argument("--recipe", default=None, help="training recipe: paper | tiny (default: the preset's)")
+    p.add_argument("--weights", default=None, choices=("pretrained", "random"),
+                   help="encoder weights (default: random for tiny, pretrained otherwise)")  # fmt: skip
+    p.add_argument("--prompt", default=None, help="replace every task by this prompt")
+    p.add_argument(
+        "--cache", default=None, help="feature cache root (default: next to the dataset, if there)"
+    )
+    p.add_argument("--no-cache", action="store_true", help="encode images online even if a cache exists")
+    p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--cpu", action="store_true", help="train on the CPU even if a GPU is there")
+    for flag, (field, tp) in _OVERRIDES.items():
+        p.add_argument(flag, type=tp, default=None, dest=field, help=f"TrainConfig.{field}")
+    p.set_defaults(func=run)
+
+
+def _configs(args: argparse.Namespace):
+    from tvfdit.config import ConfigError, PolicyConfig, get_preset
+    from tvfdit.train.checkpoint import latest_checkpoint
+    from tvfdit.train.config import TrainConfig, get_train_preset
+
+    overrides = {f: getattr(args, f) for f, _ in _OVERRIDES.values() if getattr(args, f) is not None}
+    last = latest_checkpoint(Path(args.out) / "checkpoints") if args.resume else None
+    if last is not None:  # the run's own settings; only --steps may extend it
+        extra = sorted(set(overrides) - {"steps"})
+        if extra:
+            raise ConfigError(
+                f"--resume takes the run's saved settings; drop {extra} (only --steps may change)"
+            )
+        state = json.loads((last / "state.json").read_text())
+        cfg = TrainConfig.from_dict(state["train_config"]).replace(**overrides)
+        return cfg, PolicyConfig.from_dict(state["policy_config"]), state["prompt"]
+    weights = args.weights or default_weights(args.preset)
+    cfg = get_train_preset(args.recipe or args.preset).replace(**overrides)
+    return cfg, get_preset(args.preset, weights=weights), args.prompt
+
+
+def run(args: argparse.Namespace) -> int:
+    from accelerate import Accelerator
+
+    from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
+    from tvfdit.train.trainer import Trainer
+
+    cfg, policy_config, prompt = _configs(args)
+    cache = None if args.no_cache else (args.cache or "auto")
+    dataset = LeRobotV3Dataset(args.dataset)
+    accelerator = Accelerator(cpu=True) if args.cpu else None
+    trainer = Trainer(
+        cfg, policy_config, dataset, args.out, prompt=prompt, cache=cache, resume=args.resume,
+        accelerator=accelerator, progress=not args.no_progress,
+    )  # fmt: skip
+    history = trainer.fit()
+    if trainer.acc.is_main_process:
+        _print_summary(history)
+    return 0
+
+
+def _print_summary(history: list[dict]) -> None:
+    for kind in ("train", "val"):
+        recs = [r for r in history if r["kind"] == kind]
+        if len(recs) >= 1:
+            a, b = recs[0], recs[-1]
+            extra = f" (EMA {a['loss_ema']:.4f} -> {b['loss_ema']:.4f})" if kind == "val" else ""
+            print(f"{kind} loss: step {a['step']} {a['loss']:.4f} -> step {b['step']} {b['loss']:.4f}{extra}")

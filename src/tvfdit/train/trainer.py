@@ -1,0 +1,376 @@
+"""The trainer: AdamW + gradient accumulation + clipping + EMA, through Hugging Face Accelerate.
+
+One process or many (``accelerate launch -m tvfdit train ...``): every process holds a replica,
+takes its own shard of each micro-batch (:class:`~tvfdit.train.batches.ResumableBatchSampler`) and
+gradients are averaged by DDP on the optimizer-update micro-batch only. Checkpoints hold everything an
+exact resume needs (weights, EMA, optimizer, schedule position, every RNG, the data position).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import time
+from collections.abc import Mapping
+from contextlib import nullcontext
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from tvfdit.config import ConfigError, PolicyConfig
+from tvfdit.data.stats import dataset_stats, policy_stats
+from tvfdit.models import TVFDiTPolicy
+from tvfdit.train import checkpoint as ckpt
+from tvfdit.train.batches import ResumableBatchSampler, build_split, to_device, val_subset
+from tvfdit.train.config import TrainConfig, lr_at
+from tvfdit.train.ema import EMA
+
+
+class PolicyLoss(nn.Module):
+    """``forward(batch, generator) -> loss``: the policy's flow-matching loss as a module DDP can wrap."""
+
+    def __init__(self, policy: TVFDiTPolicy) -> None:
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, batch: Mapping[str, Any], generator: torch.Generator) -> torch.Tensor:
+        return self.policy.compute_loss(batch, generator)[0]
+
+
+def seeded_policy(config: PolicyConfig, seed: int) -> TVFDiTPolicy:
+    """A fresh policy; random encoder weights come from ``seed`` (as in ``tvfdit cache --seed``)."""
+    torch.manual_seed(seed)
+    return TVFDiTPolicy(config)
+
+
+def cpu_supports_bf16() -> bool:
+    """True when the CPU has native bf16 (AMX or AVX512-BF16) per ``/proc/cpuinfo``."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def resolve_precision(precision: str, device: torch.device) -> torch.dtype | None:
+    """The autocast dtype (None: fp32). ``auto`` = bf16 on CUDA, fp32 on CPU."""
+    if precision == "fp32" or (precision == "auto" and device.type != "cuda"):
+        return None
+    if device.type == "cpu" and not cpu_supports_bf16():
+        raise ConfigError(
+            "precision=bf16 on a CPU without native bf16 (AMX / AVX512-BF16) would be slower than fp32; "
+            "use --precision fp32"
+        )
+    return torch.bfloat16
+
+
+class Trainer:
+    """Train ``policy_config`` on ``dataset`` into ``run_dir`` (see :meth:`fit`)."""
+
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        policy_config: PolicyConfig,
+        dataset: Any,
+        run_dir: str | Path,
+        *,
+        prompt: str | None = None,
+        cache: str | Path | None = "auto",
+        resume: bool = False,
+        accelerator: Any = None,
+        progress: bool = True,
+        log: Any = print,
+    ) -> None:
+        from accelerate import Accelerator
+
+        self.cfg, self.dataset, self.prompt = cfg, dataset, prompt
+        self.run_dir = Path(run_dir)
+        # no CUDA: CPU processes (gloo) under `accelerate launch --multi_gpu` / torchrun
+        self.acc = accelerator or Accelerator(cpu=not torch.cuda.is_available())
+        self.log = log if self.acc.is_main_process else (lambda *a, **k: None)
+        self.progress = progress and self.acc.is_main_process
+        self.device = self.acc.device
+        self.amp_dtype = resolve_precision(cfg.precision, self.device)
+        self.autocast = functools.partial(
+            torch.autocast,
+            self.device.type,
+            dtype=self.amp_dtype or torch.float32,
+            enabled=self.amp_dtype is not None,
+        )
+        start = ckpt.latest_checkpoint(self.checkpoint_root) if resume else None
+        if resume and start is None:
+            self.log(f"--resume: no checkpoint under {self.checkpoint_root}, starting a new run")
+        self.policy = self._build_policy(policy_config, start)
+        self.data = build_split(dataset, self.policy, cfg.val_fraction, cfg.seed, prompt, cache, self.log)
+        if start is None:
+            stats = dataset_stats(dataset, self.data.sample_config.action_key, self.data.train_episodes)
+            self.policy.set_normalization(policy_stats(stats))  # exact statistics of the training split
+        self.policy.to(self.device).train()
+        self.optimizer = torch.optim.AdamW(
+            [p for p in self.policy.parameters() if p.requires_grad],
+            lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay,
+        )  # fmt: skip
+        self.ema = EMA(self.policy, cfg.ema_decay)
+        self.noise = torch.Generator().manual_seed(cfg.seed * 1_000_003 + self.acc.process_index)
+        self.step, self.update = 0, 0
+        self.history: list[dict[str, Any]] = []
+        if start is not None:
+            self._load(start)
+        self.model, self.optimizer = self.acc.prepare(PolicyLoss(self.policy), self.optimizer)
+
+    # ------------------------------------------------------------------------------------------ setup
+    @property
+    def checkpoint_root(self) -> Path:
+        return self.run_dir / "checkpoints"
+
+    def _build_policy(self, config: PolicyConfig, start: Path | None) -> TVFDiTPolicy:
+        if start is None:
+            return seeded_policy(config, self.cfg.seed)
+        policy = TVFDiTPolicy.from_pretrained(start / "policy")
+        ckpt.load_trainable_state(policy, ckpt.load_tensors(start / "trainable.safetensors"))
+        return policy
+
+    def _loader(self) -> torch.utils.data.DataLoader:
+        sampler = ResumableBatchSampler(
+            len(self.data.train), self.cfg.batch_size, self.cfg.seed,
+            self.acc.process_index, self.acc.num_processes, start=self.step,
+        )  # fmt: skip
+        self.sampler = sampler
+        w = self.cfg.num_workers
+        return torch.utils.data.DataLoader(
+            self.data.train, batch_sampler=sampler, num_workers=w, persistent_workers=w > 0,
+            pin_memory=self.device.type == "cuda",
+        )  # fmt: skip
+
+    # ------------------------------------------------------------------------------------------ loop
+    def fit(self, stop_at: int | None = None) -> list[dict[str, Any]]:
+        """Train until ``cfg.steps`` micro-batches (or ``stop_at``, to simulate a stop); returns the log."""
+        from torch.utils.tensorboard import SummaryWriter
+        from tqdm.auto import tqdm
+
+        end = min(self.cfg.steps, stop_at) if stop_at is not None else self.cfg.steps
+        self.writer = SummaryWriter(str(self.run_dir / "tensorboard")) if self.acc.is_main_process else None
+        self._trim_metrics()
+        self.log(self._summary())
+        if self.step == 0 and self._val_enabled:
+            self._validate()
+        bar = tqdm(
+            total=self.cfg.steps, initial=self.step, desc="train", unit="it", disable=not self.progress
+        )
+        window: list[torch.Tensor] = []
+        t0 = time.perf_counter()
+        for batch in self._loader():
+            if self.step >= end:
+                break
+            window.append(self._micro_step(to_device(batch, self.device)))
+            self.step += 1
+            bar.update(1)
+            if self.step % self.cfg.log_every == 0 or self.step == end:
+                self._log_train(window, time.perf_counter() - t0, bar)
+                window, t0 = [], time.perf_counter()
+            self._after_step()
+        bar.close()
+        if self.step == self.cfg.steps:
+            self._finish()
+        if self.writer is not None:
+            self.writer.close()
+        return self.history
+
+    def _micro_step(self, batch: Mapping[str, Any]) -> torch.Tensor:
+        """Forward + backward of one micro-batch; an optimizer update on every ``grad_accum``-th."""
+        sync = (self.step + 1) % self.cfg.grad_accum == 0
+        with nullcontext() if sync else self.acc.no_sync(self.model):
+            with self.autocast():
+                loss = self.model(batch, self.noise)
+            self.acc.backward(loss / self.cfg.grad_accum)
+        if sync:
+            self._optimizer_step()
+        return loss.detach()
+
+    def _optimizer_step(self) -> None:
+        lr = lr_at(self.update, self.cfg)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        self.grad_norm = float(self.acc.clip_grad_norm_(self.policy.parameters(), self.cfg.grad_clip))
+        self.optimizer.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        self.ema.update(self.policy)
+        self.update += 1
+
+    def _after_step(self) -> None:
+        at_update = self.step % self.cfg.grad_accum == 0
+        if self._val_enabled and self.step % self.cfg.val_every == 0:
+            self._validate()
+        every = self.cfg.checkpoint_every
+        if every and self.step % every == 0 and at_update and self.step < self.cfg.steps:
+            self.save_checkpoint()  # the last step is saved by _finish
+
+    def _finish(self) -> None:
+        self.save_checkpoint()
+        if self.acc.is_main_process:
+            with self.ema.applied(self.policy):
+                self.policy.save_pretrained(self.run_dir / "policy")
+            self.log(f"saved the EMA policy to {self.run_dir / 'policy'}")
+        self.acc.wait_for_everyone()
+
+    # ------------------------------------------------------------------------------------------ logging
+    def _summary(self) -> str:
+        counts = self.policy.parameter_counts()["total"]
+        return (
+            f"training {self.policy.config.name} ({self.cfg.name} recipe) on {len(self.data.train)} samples "
+            f"({len(self.data.train_episodes)} episodes; val {len(self.data.val_episodes)} episodes), "
+            f"{self.data.mode} features, {self.acc.num_processes} process(es) on {self.device}, "
+            f"precision {self.amp_dtype or 'fp32'}; {counts['trainable'] / 1e6:.2f}M trainable / "
+            f"{counts['frozen'] / 1e6:.2f}M frozen; step {self.step}/{self.cfg.steps}"
+        )
+
+    def _log_train(self, window: list[torch.Tensor], seconds: float, bar: Any) -> None:
+        loss = torch.stack(window).mean()
+        if self.acc.num_processes > 1:
+            loss = self.acc.reduce(loss, reduction="mean")
+        rate = len(window) * self.cfg.batch_size * self.acc.num_processes / max(seconds, 1e-9)
+        rec = {"step": self.step, "loss": float(loss), "lr": lr_at(max(self.update - 1, 0), self.cfg),
+               "samples_per_s": rate}  # fmt: skip
+        if hasattr(self, "grad_norm"):
+            rec["grad_norm"] = self.grad_norm
+        bar.set_postfix(loss=f"{rec['loss']:.4f}", lr=f"{rec['lr']:.2e}")
+        self._record("train", rec)
+
+    def _record(self, kind: str, rec: dict[str, Any]) -> None:
+        rec = {"kind": kind, **rec}
+        self.history.append(rec)
+        if not self.acc.is_main_process:
+            return
+        for k, v in rec.items():
+            if k not in ("kind", "step"):
+                self.writer.add_scalar(f"{kind}/{k}", v, rec["step"])
+        with open(self.run_dir / "metrics.jsonl", "a") as f:
+            f.write(json.dumps(rec) + "\n")
+
+    def _trim_metrics(self) -> None:
+        """On resume, drop logged lines past the checkpoint (they are about to be recomputed)."""
+        path = self.run_dir / "metrics.jsonl"
+        if not self.acc.is_main_process:
+            return
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        if path.exists():
+            lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+            keep = [ln for ln in lines if json.loads(ln)["step"] <= self.step]
+            if self.step == 0:
+                keep = [ln for ln in keep if json.loads(ln)["step"] == -1]
+            path.write_text("".join(ln + "\n" for ln in keep))
+
+    # ------------------------------------------------------------------------------------------ validation
+    @property
+    def _val_enabled(self) -> bool:
+        return self.data.val is not None and self.cfg.val_every > 0
+
+    @torch.no_grad()
+    def evaluate(self, use_ema: bool) -> float:
+        """Mean loss over the fixed validation subset, with a fixed noise generator (comparable over time)."""
+        subset = torch.utils.data.Subset(self.data.val, val_subset(len(self.data.val), self.cfg.val_samples))
+        loader = torch.utils.data.DataLoader(subset, batch_size=self.cfg.batch_size, shuffle=False)
+        gen = torch.Generator().manual_seed(12_345)
+        self.policy.eval()
+        total, count = 0.0, 0
+        with self.ema.applied(self.policy) if use_ema else nullcontext():
+            for batch in loader:
+                with self.autocast():
+                    loss, _ = self.policy.compute_loss(to_device(batch, self.device), gen)
+                n = len(batch["actions"])
+                total, count = total + float(loss) * n, count + n
+        self.policy.train()
+        return total / max(count, 1)
+
+    def _validate(self) -> None:
+        if self.acc.is_main_process:  # one replica is enough: they are identical
+            self._record(
+                "val", {"step": self.step, "loss": self.evaluate(False), "loss_ema": self.evaluate(True)}
+            )
+        self.acc.wait_for_everyone()
+
+    # ------------------------------------------------------------------------------------------ checkpoints
+    def save_checkpoint(self) -> Path:
+        """Write the checkpoint of the current step atomically (every process writes its RNG state)."""
+        root, rank = self.checkpoint_root, self.acc.process_index
+        tmp = root / f".tmp-{ckpt.step_dir_name(self.step)}"
+        if self.acc.is_main_process:
+            ckpt.begin_checkpoint(root, self.step)
+        self.acc.wait_for_everyone()
+        tensors, meta = ckpt.rng_state(self.noise)
+        meta["weights_sha256"] = ckpt.weights_sha256(self.policy)
+        ckpt.save_tensors(tmp / f"rng_rank{rank}.safetensors", tensors)
+        ckpt.write_json(tmp / f"rng_rank{rank}.json", meta)
+        self.acc.wait_for_everyone()
+        final = root / ckpt.step_dir_name(self.step)
+        if self.acc.is_main_process:
+            self._write_main(tmp)
+            final = ckpt.commit_checkpoint(tmp, self._state(), self.cfg.keep_checkpoints)
+        self.acc.wait_for_everyone()
+        return final
+
+    def _write_main(self, tmp: Path) -> None:
+        self._check_replicas(tmp)
+        with self.ema.applied(self.policy):
+            self.policy.save_pretrained(tmp / "policy")
+        ckpt.save_tensors(tmp / "trainable.safetensors", ckpt.trainable_state(self.policy))
+        ckpt.save_tensors(tmp / "ema.safetensors", self.ema.state_dict())
+        tensors, meta = ckpt.optimizer_to_files(self.optimizer)
+        ckpt.save_tensors(tmp / "optimizer.safetensors", tensors)
+        ckpt.write_json(tmp / "optimizer.json", meta)
+
+    def _check_replicas(self, tmp: Path) -> None:
+        digests = {json.loads((tmp / f"rng_rank{r}.json").read_text())["weights_sha256"]
+                   for r in range(self.acc.num_processes)}  # fmt: skip
+        if len(digests) != 1:
+            raise RuntimeError(
+                f"data-parallel replicas diverged at step {self.step}: weight digests {digests}"
+            )
+
+    def _state(self) -> dict[str, Any]:
+        return {
+            "step": self.step,
+            "update": self.update,
+            "sampler": {"seed": self.cfg.seed, "n": len(self.data.train), **self.sampler.position(self.step)},
+            "world_size": self.acc.num_processes,
+            "train_config": self.cfg.to_dict(),
+            "policy_config": self.policy.config.to_dict(),
+            "prompt": self.prompt,
+            "data_mode": self.data.mode,
+            "dataset": str(self.dataset.root),
+            "last": self.history[-1] if self.history else None,
+        }
+
+    def _load(self, path: Path) -> None:
+        state = json.loads((path / "state.json").read_text())
+        self._check_resumable(state)
+        self.step, self.update = int(state["step"]), int(state["update"])
+        self.ema.load_state_dict(ckpt.load_tensors(path / "ema.safetensors"))
+        meta = json.loads((path / "optimizer.json").read_text())
+        ckpt.optimizer_from_files(self.optimizer, ckpt.load_tensors(path / "optimizer.safetensors"), meta)
+        rank = self.acc.process_index
+        rng_meta = json.loads((path / f"rng_rank{rank}.json").read_text())
+        ckpt.set_rng_state(self.noise, ckpt.load_tensors(path / f"rng_rank{rank}.safetensors"), rng_meta)
+        self.log(f"resumed from {path} (step {self.step}, update {self.update})")
+
+    def _check_resumable(self, state: dict[str, Any]) -> None:
+        saved = TrainConfig.from_dict(state["train_config"])
+        diff = [k for k, v in self.cfg.to_dict().items() if k != "steps" and saved.to_dict()[k] != v]
+        diff = [k for k in diff if not (k == "betas" and tuple(saved.betas) == tuple(self.cfg.betas))]
+        if diff:
+            raise ConfigError(
+                f"--resume: the run in {self.run_dir} was trained with other settings ({diff}); resume with "
+                "the same options (only --steps may change) or start a new --out"
+            )
+        if state["world_size"] != self.acc.num_processes:
+            raise ConfigError(
+                f"--resume: the checkpoint was written by {state['world_size']} processes, this run has "
+                f"{self.acc.num_processes}; the data order would change. Launch the same number of processes"
+            )
+        if state["sampler"]["n"] != len(self.data.train):
+            raise ConfigError(
+                f"--resume: the training split had {state['sampler']['n']} samples, now {len(self.data.train)}; "
+                "the dataset changed"
+            )
