@@ -1,0 +1,1 @@
+"""Evaluation: closed-loop rollouts in simulation, success statistics, reports, plots and videos."""
