@@ -17,8 +17,10 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "tvfdit.data.commands",
     "tvfdit.runtime.commands",
     "tvfdit.train.commands",
+    "tvfdit.eval.commands",
+    "tvfdit.sim.commands",
 )
-_BENCH_MODULES: tuple[str, ...] = ("tvfdit.runtime.bench", "tvfdit.commands.bench_inference", "tvfdit.train.bench")
+_BENCH_MODULES: tuple[str, ...] = ("tvfdit.runtime.bench", "tvfdit.commands.bench_inference", "tvfdit.train.bench", "tvfdit.sim.bench")
 
 
 def build_parser() -> argparse.ArgumentParser:

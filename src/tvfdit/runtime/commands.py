@@ -67,13 +67,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _load_policy(checkpoint: Path, device: str | None, seed: int, dtype: str = "auto") -> Any:
-    """The checkpoint behind the optimised inference path (frame and prompt reuse, bf16 where it pays)."""
-    from tvfdit.models.inference import InferenceEngine, InferenceOptions
-    from tvfdit.models.policy import TVFDiTPolicy
-    from tvfdit.runtime.policy_io import PolicyInference
+    from tvfdit.runtime.policy_io import load_inference
 
-    policy = TVFDiTPolicy.from_pretrained(checkpoint, device=device)
-    return PolicyInference(InferenceEngine(policy, InferenceOptions(dtype=dtype)), seed=seed)
+    return load_inference(checkpoint, device=device, seed=seed, dtype=dtype)
 
 
 def _make_robot(args: argparse.Namespace, spec: Any) -> Any:

@@ -78,3 +78,14 @@ def frame_ids(images: dict[str, np.ndarray]) -> dict[str, list[bytes]]:
         cam: [hashlib.blake2b(np.ascontiguousarray(f).data, digest_size=16).digest() for f in stack]
         for cam, stack in images.items()
     }
+
+
+def load_inference(
+    checkpoint: Any, device: str | None = None, seed: int | None = 0, dtype: str = "auto"
+) -> PolicyInference:
+    """A checkpoint behind the optimised inference path (frame and prompt reuse, bf16 where it pays)."""
+    from tvfdit.models.inference import InferenceEngine, InferenceOptions
+    from tvfdit.models.policy import TVFDiTPolicy
+
+    policy = TVFDiTPolicy.from_pretrained(checkpoint, device=device)
+    return PolicyInference(InferenceEngine(policy, InferenceOptions(dtype=dtype)), seed=seed)

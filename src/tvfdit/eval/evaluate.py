@@ -1,0 +1,146 @@
+"""Evaluation: N rollouts on fixed seeds -> success rate with its 95% Wilson interval, reward stages,
+videos, joint-trajectory and end-effector plots, ``report.json`` and ``report.md``."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tvfdit.eval.metrics import stage_distribution, wilson_interval
+from tvfdit.eval.plots import plot_ee_paths, plot_joint_trajectories
+from tvfdit.eval.rollout import EpisodeResult, InferFn, RolloutConfig, rollout
+from tvfdit.runtime.spec import PolicySpec
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    task: str = "transfer_cube"
+    episodes: int = 20
+    seed: int = 100_000  # episode i uses seed + i; far from the recording seeds (0, 1, ...)
+    videos: int = 2  # the first ``videos`` episodes are written as MP4
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1:
+            raise ValueError(f"EvalConfig.episodes={self.episodes} must be >= 1")
+        if self.videos < 0:
+            raise ValueError(f"EvalConfig.videos={self.videos} must be >= 0")
+
+
+def write_video(frames: list[np.ndarray], path: Path, fps: int = 50) -> Path:
+    from tvfdit.data.video import VideoEncoding, VideoWriter
+
+    h, w = frames[0].shape[:2]
+    h2, w2 = h - h % 2, w - w % 2  # yuv420p needs even sizes
+    writer = VideoWriter(path, fps, h2, w2, VideoEncoding())
+    writer.write(np.stack([f[:h2, :w2] for f in frames]))
+    writer.close()
+    return path
+
+
+def evaluate(
+    infer: InferFn,
+    spec: PolicySpec,
+    rollout_config: RolloutConfig,
+    config: EvalConfig,
+    out: str | Path,
+    meta: dict[str, Any] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Run the episodes, write everything under ``out`` and return the report (also ``out/report.json``)."""
+    from tqdm import tqdm
+
+    from tvfdit.sim import make_sim
+
+    out = Path(out)
+    (out / "videos").mkdir(parents=True, exist_ok=True)
+    results: list[EpisodeResult] = []
+    videos: list[str] = []
+    start = time.perf_counter()
+    with make_sim(config.task, seed=config.seed, image_size=spec.image_size, cameras=spec.cameras) as sim:
+        bar = tqdm(range(config.episodes), desc=f"eval {config.task}", unit="ep", disable=not progress)
+        for i in bar:
+            r = rollout(sim, infer, spec, rollout_config, seed=config.seed + i, video=i < config.videos)
+            results.append(r)
+            if r.frames:
+                name = f"videos/episode_{i:03d}_seed{r.seed}_{'success' if r.success else 'fail'}.mp4"
+                videos.append(str(write_video(r.frames, out / name).relative_to(out)))
+                r.frames = None
+            bar.set_postfix(success=f"{sum(x.success for x in results)}/{len(results)}")
+    wall = time.perf_counter() - start
+    successes = sum(r.success for r in results)
+    lo, hi = wilson_interval(successes, len(results))
+    ok = [r.success for r in results]
+    plots = [
+        str(
+            plot_joint_trajectories(
+                [r.qpos for r in results], out / "joint_trajectories.png", ok
+            ).relative_to(out)
+        ),
+        str(plot_ee_paths([r.ee for r in results], out / "ee_paths.png", ok).relative_to(out)),
+    ]
+    report = {
+        **(meta or {}),
+        "task": config.task,
+        "episodes": len(results),
+        "seeds": [r.seed for r in results],
+        "successes": successes,
+        "success_rate": successes / len(results),
+        "success_rate_wilson95": [lo, hi],
+        "reward_stages": {str(k): v for k, v in stage_distribution([r.max_reward for r in results]).items()},
+        "prompt": rollout_config.prompt,
+        "rollout": {
+            "query_every": rollout_config.query_every,
+            "latency_ticks": rollout_config.latency_ticks,
+            "ensemble": asdict(rollout_config.ensemble),
+            "disturbance": asdict(rollout_config.disturbance) if rollout_config.disturbance else None,
+        },
+        "per_episode": [r.summary() for r in results],
+        "wall_seconds": wall,
+        "videos": videos,
+        "plots": plots,
+    }
+    (out / "report.json").write_text(json.dumps(report, indent=2))
+    (out / "report.md").write_text(render_markdown(report))
+    return report
+
+
+def render_markdown(r: dict[str, Any]) -> str:
+    lo, hi = r["success_rate_wilson95"]
+    lines = [
+        f"# Evaluation: {r['task']}",
+        "",
+        f"- success: **{r['successes']}/{r['episodes']} = {r['success_rate']:.0%}** (95% Wilson interval {lo:.0%} - {hi:.0%})",
+        f"- prompt: `{r['prompt']}`",
+    ]
+    for key in ("checkpoint", "encoder_weights", "preset"):
+        if key in r:
+            lines.append(f"- {key.replace('_', ' ')}: `{r[key]}`")
+    ro = r["rollout"]
+    lines.append(
+        f"- a chunk every {ro['query_every']} tick(s), usable {ro['latency_ticks']} tick(s) later; "
+        f"ensembling {ro['ensemble']['mode']} (m = {ro['ensemble']['m']})"
+    )
+    if ro["disturbance"]:
+        d = ro["disturbance"]
+        lines.append(f"- disturbance: object moved by {d['offset']} m at step {d['step']}")
+    lines += ["", "| top reward stage | episodes |", "|---|---|"]
+    lines += [f"| {k} | {v} |" for k, v in r["reward_stages"].items()]
+    lines += ["", "| seed | success | max reward | steps |", "|---|---|---|---|"]
+    lines += [
+        f"| {e['seed']} | {'yes' if e['success'] else 'no'} | {e['max_reward']} | {e['steps']} |"
+        for e in r["per_episode"]
+    ]
+    lines += [
+        "",
+        "![joint trajectories](joint_trajectories.png)",
+        "",
+        "![end-effector paths](ee_paths.png)",
+        "",
+    ]
+    lines += [f"- video: [{v}]({v})" for v in r["videos"]]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,71 @@
+"""A short closed-loop evaluation of a random tiny policy: every report field, a video and the plots."""
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("gym_aloha")
+
+from tvfdit.eval.evaluate import EvalConfig, evaluate
+from tvfdit.eval.rollout import Disturbance, RolloutConfig
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def infer():
+    from tvfdit.config import get_preset
+    from tvfdit.models import TVFDiTPolicy
+    from tvfdit.models.inference import InferenceEngine
+    from tvfdit.runtime.policy_io import PolicyInference
+    from tvfdit.runtime.robot import aloha_description
+
+    policy = TVFDiTPolicy(get_preset("tiny"))
+    d = aloha_description()
+    policy.set_normalization({"min": np.asarray(d.joint_low), "max": np.asarray(d.joint_high)})
+    return PolicyInference(InferenceEngine(policy), seed=0)
+
+
+def test_two_episode_eval_writes_the_report(infer, tmp_path):
+    calls = []
+
+    def counting(model_input):
+        calls.append(model_input["tick"])
+        return infer(model_input)
+
+    rcfg = RolloutConfig(prompt="transfer the cube", query_every=4, latency_ticks=2, max_steps=24)
+    report = evaluate(
+        counting, infer.spec, rcfg, EvalConfig(episodes=2, seed=7, videos=1), tmp_path, progress=False
+    )
+    on_disk = json.loads((tmp_path / "report.json").read_text())
+    assert on_disk == json.loads(json.dumps(report))
+    for key in ("task", "episodes", "seeds", "successes", "success_rate", "success_rate_wilson95", "reward_stages",
+                "prompt", "rollout", "per_episode", "videos", "plots", "wall_seconds"):  # fmt: skip
+        assert key in report, key
+    assert report["seeds"] == [7, 8] and report["episodes"] == 2
+    assert sum(report["reward_stages"].values()) == 2
+    lo, hi = report["success_rate_wilson95"]
+    assert 0 <= lo <= report["success_rate"] <= hi <= 1
+    assert calls == [0, 4, 8, 12, 16, 20] * 2  # a chunk every 4 ticks
+    # latency 2: the first two ticks of each episode hold, every other tick comes from a chunk
+    assert [e["holds"] for e in report["per_episode"]] == [2, 2]
+    assert len(report["videos"]) == 1 and (tmp_path / report["videos"][0]).stat().st_size > 1000
+    for plot in report["plots"]:
+        assert (tmp_path / plot).read_bytes()[:4] == b"\x89PNG"
+    assert "Wilson" in (tmp_path / "report.md").read_text()
+
+
+def test_disturbance_moves_the_object(infer, tmp_path):
+    from tvfdit.eval.rollout import rollout
+    from tvfdit.sim import make_sim
+
+    with make_sim("transfer_cube", seed=3, image_size=infer.spec.image_size) as sim:
+        name = sim.object_names[0]
+        rcfg = RolloutConfig(
+            prompt="x", query_every=8, max_steps=3, disturbance=Disturbance(step=2, offset=(0.1, 0.0, 0.0))
+        )
+        before = sim.object_pose(name).copy()
+        rollout(sim, infer, infer.spec, rcfg, seed=3)
+        after = sim.object_pose(name)
+        assert after[0] - before[0] == pytest.approx(0.1, abs=0.02)
