@@ -96,6 +96,11 @@ HANDOVER_CHECK = {"transfer_cube": 250, "insertion": 285}
 _REST_Z = {"red_box_joint": 0.02, "red_peg_joint": 0.01, "blue_socket_joint": 0.022}  # centres at rest
 
 
+def _v(x: float, y: float, z: float) -> np.ndarray:
+    """An offset (3,) in the world frame."""
+    return np.array([x, y, z])
+
+
 def _fingers(quat: np.ndarray, side: str) -> np.ndarray:
     """Unit vector along which the fingers of ``side`` point for mocap orientation ``quat``."""
     r = np.empty(9)
@@ -125,7 +130,7 @@ def _plan_transfer_cube(
     down, side = _PITCH_DOWN["right"], _ROLLED
     (l0, lq0), (r0, rq0) = start["left"], start["right"]
     grip_r = _grasp(cube, down, "right", 0.03)
-    pre_r = _grasp(cube, down, "right", 0.03, back=0.06) + (0, 0, 0.04)
+    pre_r = _grasp(cube, down, "right", 0.03, back=0.06) + _v(0, 0, 0.04)
     hand_r = _grasp(held, down, "right", 0.03)
     wait_l = _grasp(held, side, "left", 0.015, back=0.10)
     grip_l = _grasp(held_seen, side, "left", 0.015)
@@ -134,12 +139,12 @@ def _plan_transfer_cube(
         _wp(90, pre_r, down, 1.0),  # above and behind the cube, open
         _wp(130, grip_r, down, 1.0),  # fingers around it
         _wp(160, grip_r, down, 0.0),  # grasp
-        _wp(180, grip_r + (0, 0, 0.05), down, 0.0),  # lift
+        _wp(180, grip_r + _v(0, 0, 0.05), down, 0.0),  # lift
         _wp(250, hand_r, down, 0.0),  # carry to the hand-over point
         _wp(325, hand_r, down, 0.0),
         _wp(345, hand_r, down, 1.0),  # let go once the left arm holds it
-        _wp(370, hand_r + (0.08, 0, 0.06), down, 1.0),  # back off
-        _wp(400, hand_r + (0.08, 0, 0.06), down, 1.0),
+        _wp(370, hand_r + _v(0.08, 0, 0.06), down, 1.0),  # back off
+        _wp(400, hand_r + _v(0.08, 0, 0.06), down, 1.0),
     ]
     left = [
         _wp(0, l0, lq0, 0.0),
@@ -148,8 +153,8 @@ def _plan_transfer_cube(
         _wp(290, grip_l, side, 1.0),  # slide in around the cube where it is
         _wp(320, grip_l, side, 0.0),  # grasp
         _wp(350, grip_l, side, 0.0),
-        _wp(385, grip_l + (-0.08, 0, 0), side, 0.0),  # pull it away
-        _wp(400, grip_l + (-0.08, 0, 0), side, 0.0),
+        _wp(385, grip_l + _v(-0.08, 0, 0), side, 0.0),  # pull it away
+        _wp(400, grip_l + _v(-0.08, 0, 0), side, 0.0),
     ]
     return {"left": left, "right": right}
 
@@ -161,25 +166,25 @@ def _plan_insertion(
     dr, dl = _PITCH_DOWN["right"], _PITCH_DOWN["left"]
     (l0, lq0), (r0, rq0) = start["left"], start["right"]
     meet = np.array([0.0, 0.5, 0.2])
-    peg_at, socket_at = meet + (0.16, 0, 0), meet + (-0.06, 0, 0)  # planned centres, facing each other
+    peg_at, socket_at = meet + _v(0.16, 0, 0), meet + _v(-0.06, 0, 0)  # planned centres, facing each other
     tip_r, tip_l = _grasp(peg_at, dr, "right", 0.02), _grasp(socket_at, dl, "left", 0.02)
     # The push: the socket moves to meet - 4.5 cm, the peg to 9 cm right of it (peg tip 1 cm past the
     # pin's end), both on the socket's axis. With the objects seen at the checkpoint, correct for
     # where each hand actually holds its object.
-    socket_end = meet + (-0.045, 0, 0)
-    peg_end = socket_end + (0.09, 0, 0)
+    socket_end = meet + _v(-0.045, 0, 0)
+    peg_end = socket_end + _v(0.09, 0, 0)
     seen_peg = seen["red_peg_joint"] if seen is not None else peg_at
     seen_socket = seen["blue_socket_joint"] if seen is not None else socket_at
     push_l = tip_l + (socket_end - seen_socket)
-    line_r = tip_r + (socket_end + (0.16, 0, 0) - seen_peg)  # on the socket's axis, 7 cm out
+    line_r = tip_r + (socket_end + _v(0.16, 0, 0) - seen_peg)  # on the socket's axis, 7 cm out
     push_r = tip_r + (peg_end - seen_peg)
     check = HANDOVER_CHECK["insertion"]
     right = [
         _wp(0, r0, rq0, 0.0),
-        _wp(110, _grasp(peg, dr, "right", 0.02, back=0.06) + (0, 0, 0.04), dr, 1.0),
+        _wp(110, _grasp(peg, dr, "right", 0.02, back=0.06) + _v(0, 0, 0.04), dr, 1.0),
         _wp(150, _grasp(peg, dr, "right", 0.02), dr, 1.0),
         _wp(180, _grasp(peg, dr, "right", 0.02), dr, 0.0),
-        _wp(200, _grasp(peg, dr, "right", 0.02) + (0, 0, 0.05), dr, 0.0),  # lift
+        _wp(200, _grasp(peg, dr, "right", 0.02) + _v(0, 0, 0.05), dr, 0.0),  # lift
         _wp(260, tip_r, dr, 0.0),  # facing the socket
         _wp(check, tip_r, dr, 0.0),
         _wp(310, line_r, dr, 0.0),  # line up with the socket's axis
@@ -188,10 +193,10 @@ def _plan_insertion(
     ]
     left = [
         _wp(0, l0, lq0, 0.0),
-        _wp(110, _grasp(socket, dl, "left", 0.02, back=0.06) + (0, 0, 0.04), dl, 1.0),
+        _wp(110, _grasp(socket, dl, "left", 0.02, back=0.06) + _v(0, 0, 0.04), dl, 1.0),
         _wp(150, _grasp(socket, dl, "left", 0.02), dl, 1.0),
         _wp(180, _grasp(socket, dl, "left", 0.02), dl, 0.0),
-        _wp(200, _grasp(socket, dl, "left", 0.02) + (0, 0, 0.05), dl, 0.0),
+        _wp(200, _grasp(socket, dl, "left", 0.02) + _v(0, 0, 0.05), dl, 0.0),
         _wp(260, tip_l, dl, 0.0),
         _wp(check, tip_l, dl, 0.0),
         _wp(310, push_l, dl, 0.0),
@@ -318,6 +323,12 @@ class ScriptedExpert:
         """Plan, execute on the mocap scene, replay the joints in ``sim`` (a joint scene of the same
         task; a camera-less one is made if None) and record states, images and rewards."""
         actions, mocap_best = self.joint_trajectory(seed)
+        return self.replay(seed, actions, mocap_best, sim)
+
+    def replay(
+        self, seed: int, actions: np.ndarray, mocap_best: int = -1, sim: AlohaSim | None = None
+    ) -> ExpertEpisode:
+        """Replay joint targets ``actions`` (N, 14) from ``seed``'s start in ``sim`` and record it."""
         own = sim is None
         if sim is None:
             sim = AlohaSim(SimConfig(task=self.task, cameras=()), seed=seed)

@@ -6,6 +6,7 @@ The scene's shadows and multisampling are switched off in :func:`tvfdit.sim.scen
 
 from __future__ import annotations
 
+import contextlib
 from typing import Any
 
 import mujoco
@@ -42,7 +43,5 @@ class CameraRenderer:
             self._renderer = None
 
     def __del__(self) -> None:
-        try:
+        with contextlib.suppress(Exception):  # interpreter shutdown: the GL library may be gone
             self.close()
-        except Exception:  # interpreter shutdown: the GL library may already be gone
-            pass

@@ -1,0 +1,63 @@
+"""``tvfdit sim record``: scripted demonstrations in the ALOHA MuJoCo scenes, as a LeRobotDataset v3.
+
+Heavy imports (MuJoCo, dm_control) happen inside the command function.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+_TASKS = ("transfer_cube", "insertion")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    sim = sub.add_parser("sim", help="simulated ALOHA scenes: record scripted demonstrations")
+    sim_sub = sim.add_subparsers(dest="sim_command", metavar="SIM_COMMAND", required=True)
+    rec = sim_sub.add_parser(
+        "record", help="record successful scripted-expert episodes as a LeRobotDataset v3"
+    )
+    rec.add_argument("--task", choices=_TASKS, required=True)
+    rec.add_argument("--episodes", type=int, required=True, help="successful episodes to keep")
+    rec.add_argument("--out", type=Path, required=True, help="dataset directory")
+    rec.add_argument("--seed", type=int, default=0, help="first seed (seeds fix the object poses)")
+    rec.add_argument("--image-size", type=int, default=224, help="square camera images, px")
+    rec.add_argument("--max-attempts", type=int, default=None, help="seeds tried at most (default 3N + 10)")
+    rec.add_argument(
+        "--resume", action="store_true", help="continue an interrupted recording of the same settings"
+    )
+    rec.add_argument("--overwrite", action="store_true", help="replace an existing dataset / staging folder")
+    rec.add_argument("--keep-staging", action="store_true", help="keep <out>.staging/ after writing")
+    rec.set_defaults(func=record_command)
+
+
+def record_command(args: argparse.Namespace) -> int:
+    from tvfdit.config import ConfigError
+    from tvfdit.sim.record import RecordConfig, record_dataset
+
+    try:
+        config = RecordConfig(
+            task=args.task,
+            episodes=args.episodes,
+            out=args.out,
+            seed=args.seed,
+            image_size=args.image_size,
+            max_attempts=args.max_attempts,
+        )
+    except ValueError as err:
+        raise ConfigError(str(err)) from err
+    try:
+        result = record_dataset(
+            config, resume=args.resume, overwrite=args.overwrite, keep_staging=args.keep_staging
+        )
+    except (FileExistsError, ValueError, RuntimeError) as err:
+        raise ConfigError(str(err)) from err
+    except KeyboardInterrupt:
+        print(f"\ninterrupted; finished episodes are kept in {config.staging} (continue with --resume)")
+        return 130
+    n = len(result.kept_seeds) + len(result.failed_seeds)
+    print(
+        f"wrote {len(result.kept_seeds)} episodes of {config.task} to {config.out} "
+        f"(expert success {len(result.kept_seeds)}/{n} seeds; prompts in meta/prompts.json)"
+    )
+    return 0

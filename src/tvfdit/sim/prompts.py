@@ -1,0 +1,62 @@
+"""Task prompts in the paper's three granularities: (a) task-irrelevant, (b) concise, (c) detailed.
+
+A recorded dataset stores the concise prompt as each episode's task and all three variants in
+``meta/prompts.json``; :func:`prompt_mapping` turns them into the ``task -> prompt`` mapping that
+``tvfdit.data.SampleConfig(prompt=...)`` takes, so training can pick a granularity.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+VARIANTS = ("irrelevant", "concise", "detailed")
+DEFAULT_VARIANT = "concise"
+
+PROMPTS: dict[str, dict[str, str]] = {
+    "transfer_cube": {
+        "irrelevant": "do something",
+        "concise": "transfer the cube",
+        "detailed": "pick up the red cube with the right arm and hand it over to the left arm",
+    },
+    "insertion": {
+        "irrelevant": "do something",
+        "concise": "insert the peg into the socket",
+        "detailed": (
+            "pick up the red peg with the right arm and the blue socket with the left arm, "
+            "then insert the peg into the socket in mid-air"
+        ),
+    },
+}
+
+PROMPTS_FILE = "meta/prompts.json"
+
+
+def prompt_variants(task: str) -> dict[str, str]:
+    """``{"irrelevant": ..., "concise": ..., "detailed": ...}`` for a sim task."""
+    if task not in PROMPTS:
+        raise ValueError(f"no prompts for task {task!r}; tasks with prompts: {list(PROMPTS)}")
+    return dict(PROMPTS[task])
+
+
+def prompts_json(task: str) -> dict:
+    """What ``meta/prompts.json`` holds: the variants and, per variant, the episode-task -> prompt map."""
+    variants = prompt_variants(task)
+    episode_task = variants[DEFAULT_VARIANT]
+    return {
+        "task": task,
+        "episode_task_variant": DEFAULT_VARIANT,
+        "variants": variants,
+        "mappings": {v: {episode_task: p} for v, p in variants.items()},
+    }
+
+
+def prompt_mapping(root: str | Path, variant: str) -> dict[str, str]:
+    """``episode task -> prompt`` of ``variant`` for the dataset at ``root`` (for ``SampleConfig(prompt=...)``)."""
+    path = Path(root) / PROMPTS_FILE
+    if not path.exists():
+        raise FileNotFoundError(f"{path} not found; datasets recorded by 'tvfdit sim record' have it")
+    mappings = json.loads(path.read_text())["mappings"]
+    if variant not in mappings:
+        raise ValueError(f"{path} has prompt variants {list(mappings)}, not {variant!r}")
+    return dict(mappings[variant])

@@ -1,0 +1,276 @@
+"""Record scripted demonstrations as a LeRobotDataset v3 (``tvfdit sim record``), resumably.
+
+Seeds ``seed, seed + 1, ...`` are tried in order; the expert's episode for a seed is kept only if
+its replay in the joint scene succeeds (reward stage 4), until ``episodes`` are kept. The
+LeRobotDataset writer builds a dataset in one go (it cannot append), so finished episodes first go
+to a staging folder next to the output, ``<out>.staging/``: one compressed ``.npz`` per kept seed
+(images, state, action, rewards), a ``.failed`` marker per failed seed, each written atomically
+(temporary file + rename), and ``manifest.json`` with the recording's settings. An interrupted
+recording keeps them; ``resume=True`` skips the seeds already there (a different task, image size
+or start seed is refused). Once enough episodes are staged, the dataset is written to ``out`` and
+the staging folder is removed (``keep_staging=True`` keeps it).
+
+Dataset: cameras ``observation.images.cam_high`` (top), ``observation.images.cam_left_wrist``,
+``observation.images.cam_right_wrist`` (the data layer's ALOHA mapping), ``observation.state`` and
+``action`` (14-D), 50 fps, the concise prompt as the episode task; ``meta/prompts.json`` holds the
+three prompt variants and ``meta/info.json`` a ``tvfdit`` block (task, seeds, expert statistics).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tvfdit.sim import prompts, scenes
+from tvfdit.sim.aloha import CAMERAS
+
+# sim camera -> dataset key (the data layer's ALOHA default, tvfdit.data.windows.ALOHA_CAMERAS)
+CAMERA_KEYS = {
+    "top": "observation.images.cam_high",
+    "left_wrist": "observation.images.cam_left_wrist",
+    "right_wrist": "observation.images.cam_right_wrist",
+}
+JOINT_NAMES = tuple(
+    f"{side}_{j}"
+    for side in ("left", "right")
+    for j in ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper")
+)
+FPS = 50
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    """What to record: ``episodes`` successful demonstrations of ``task`` from seed ``seed`` on,
+    square images of ``image_size`` px. ``max_attempts`` bounds the seeds tried (default 3x + 10)."""
+
+    task: str
+    episodes: int
+    out: Path
+    seed: int = 0
+    image_size: int = 224
+    cameras: tuple[str, ...] = CAMERAS
+    max_attempts: int | None = None
+
+    def __post_init__(self) -> None:
+        scenes.task_spec(self.task)
+        object.__setattr__(self, "out", Path(self.out))
+        object.__setattr__(self, "cameras", tuple(self.cameras))
+        if self.episodes < 1:
+            raise ValueError(f"RecordConfig.episodes={self.episodes} must be >= 1")
+        if self.image_size < 8 or self.image_size % 2:
+            raise ValueError(f"RecordConfig.image_size={self.image_size} must be even and >= 8 (H.264)")
+        if not 0 <= self.seed < 2**31:
+            raise ValueError(f"RecordConfig.seed={self.seed} must be in [0, 2**31)")
+        unknown = [c for c in self.cameras if c not in CAMERA_KEYS]
+        if unknown:
+            raise ValueError(f"RecordConfig.cameras: {unknown} have no dataset key; use {list(CAMERA_KEYS)}")
+
+    @property
+    def attempts(self) -> int:
+        return self.max_attempts if self.max_attempts is not None else 3 * self.episodes + 10
+
+    @property
+    def staging(self) -> Path:
+        return self.out.with_name(self.out.name + ".staging")
+
+    def manifest(self) -> dict[str, Any]:
+        """The settings a resumed recording must share."""
+        return {
+            "task": self.task,
+            "seed": self.seed,
+            "image_size": self.image_size,
+            "cameras": list(self.cameras),
+        }
+
+
+@dataclass
+class RecordResult:
+    """``kept_seeds``: the seeds in the dataset; ``failed_seeds``: seeds whose expert failed;
+    ``recorded_seeds``: seeds run in this call (the rest came from the staging folder)."""
+
+    out: Path
+    kept_seeds: list[int] = field(default_factory=list)
+    failed_seeds: list[int] = field(default_factory=list)
+    recorded_seeds: list[int] = field(default_factory=list)
+
+    @property
+    def expert_success_rate(self) -> float:
+        n = len(self.kept_seeds) + len(self.failed_seeds)
+        return len(self.kept_seeds) / n if n else float("nan")
+
+
+# ---------------------------------------------------------------------------------- staging
+
+
+def _atomic_write(path: Path, write: Callable[[Any], None]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as f:
+        write(f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _stage_path(staging: Path, seed: int, ok: bool) -> Path:
+    return staging / (f"seed_{seed:08d}.npz" if ok else f"seed_{seed:08d}.failed")
+
+
+def _open_staging(config: RecordConfig, resume: bool, overwrite: bool) -> dict[int, bool]:
+    """Create (or, resuming, check) the staging folder; returns the seeds already done -> kept?"""
+    staging, manifest = config.staging, config.manifest()
+    if config.out.exists() and any(config.out.iterdir()) and not overwrite:
+        raise FileExistsError(
+            f"{config.out} exists and is not empty; pass overwrite (--overwrite) or another --out"
+        )
+    if staging.exists() and not resume:
+        if not overwrite:
+            raise FileExistsError(
+                f"{staging} holds an unfinished recording; pass resume (--resume) to continue it or "
+                "overwrite (--overwrite) to start again"
+            )
+        shutil.rmtree(staging)
+    staging.mkdir(parents=True, exist_ok=True)
+    path = staging / "manifest.json"
+    if path.exists():
+        old = json.loads(path.read_text())
+        if old != manifest:
+            diff = {k: (old.get(k), v) for k, v in manifest.items() if old.get(k) != v}
+            raise ValueError(
+                f"cannot resume {staging}: it was recorded with other settings {diff} (staged, asked); "
+                "use the same options or --overwrite"
+            )
+    else:
+        _atomic_write(path, lambda f: f.write(json.dumps(manifest, indent=2).encode()))
+    done: dict[int, bool] = {}
+    for p in staging.iterdir():
+        if p.name.startswith("seed_") and p.suffix in (".npz", ".failed"):
+            done[int(p.stem.split("_")[1])] = p.suffix == ".npz"
+    return done
+
+
+def _stage_episode(staging: Path, ep: Any) -> None:
+    arrays = {"action": ep.actions, "state": ep.states, "reward": ep.rewards}
+    arrays.update({f"image.{c}": v for c, v in ep.images.items()})
+    _atomic_write(_stage_path(staging, ep.seed, True), lambda f: np.savez_compressed(f, **arrays))
+
+
+def _load_staged(staging: Path, seed: int) -> dict[str, np.ndarray]:
+    with np.load(_stage_path(staging, seed, True), allow_pickle=False) as f:
+        return {k: f[k] for k in f.files}
+
+
+# ---------------------------------------------------------------------------------- recording
+
+
+def record_dataset(
+    config: RecordConfig,
+    *,
+    resume: bool = False,
+    overwrite: bool = False,
+    keep_staging: bool = False,
+    progress: bool = True,
+    on_episode: Callable[[int, bool], None] | None = None,
+) -> RecordResult:
+    """Record ``config.episodes`` successful expert demonstrations and write the dataset.
+
+    ``on_episode(seed, kept)`` is called after each seed is staged (a hook for progress or tests).
+    """
+    from tqdm import tqdm
+
+    from tvfdit.sim.aloha import AlohaSim, SimConfig
+    from tvfdit.sim.expert import ScriptedExpert
+
+    done = _open_staging(config, resume, overwrite)
+    result = RecordResult(out=config.out)
+    seeds = range(config.seed, config.seed + config.attempts)
+    kept = [s for s in seeds if done.get(s)]
+    sim: Any = None
+    blind: Any = None
+    expert: Any = None
+    bar = tqdm(total=config.episodes, initial=min(len(kept), config.episodes), desc=f"record {config.task}",
+               unit="ep", disable=not progress)  # fmt: skip
+    try:
+        for seed in seeds:
+            if sum(done.get(s, False) for s in seeds) >= config.episodes:
+                break
+            if seed in done:
+                continue
+            if sim is None:
+                size = (config.image_size, config.image_size)
+                sim = AlohaSim(
+                    SimConfig(task=config.task, cameras=config.cameras, image_size=size), seed=seed
+                )
+                blind = AlohaSim(SimConfig(task=config.task, cameras=()), seed=seed)
+                expert = ScriptedExpert(config.task)
+            ep = expert.episode(seed, blind)  # cheap: no rendering for the seeds that fail
+            if ep.success:  # the sim is deterministic: the same replay again, with the cameras
+                ep = expert.replay(seed, ep.actions, ep.mocap_max_reward, sim)
+            if ep.success:
+                _stage_episode(config.staging, ep)
+                bar.update(1)
+            else:
+                _atomic_write(_stage_path(config.staging, seed, False), lambda f: f.write(b""))
+            done[seed] = ep.success
+            result.recorded_seeds.append(seed)
+            bar.set_postfix(expert_success=f"{sum(done.values())}/{len(done)}")
+            if on_episode is not None:
+                on_episode(seed, ep.success)
+    finally:
+        bar.close()
+        for s in (sim, blind):
+            if s is not None:
+                s.close()
+    kept = sorted(s for s in seeds if done.get(s))[: config.episodes]
+    result.kept_seeds = kept
+    result.failed_seeds = sorted(
+        s for s in seeds if s in done and not done[s] and s < (kept[-1] if kept else 0)
+    )
+    if len(kept) < config.episodes:
+        raise RuntimeError(
+            f"the {config.task} expert succeeded on {len(kept)} of {len(done)} seeds, fewer than the "
+            f"{config.episodes} episodes asked; raise max_attempts or ask for fewer episodes "
+            f"(the staged episodes in {config.staging} are kept for --resume)"
+        )
+    _write_dataset(config, result, progress)
+    if not keep_staging:
+        shutil.rmtree(config.staging)
+    return result
+
+
+def _write_dataset(config: RecordConfig, result: RecordResult, progress: bool) -> None:
+    from tqdm import tqdm
+
+    from tvfdit.data.lerobot_v3_write import LeRobotV3Writer, vector_feature, video_feature
+
+    size = config.image_size
+    features = {CAMERA_KEYS[c]: video_feature(size, size) for c in config.cameras}
+    features["observation.state"] = vector_feature(14, JOINT_NAMES)
+    features["action"] = vector_feature(14, JOINT_NAMES)
+    task_prompt = prompts.prompt_variants(config.task)[prompts.DEFAULT_VARIANT]
+    with LeRobotV3Writer(config.out, fps=FPS, features=features, robot_type="aloha", overwrite=True) as w:
+        for seed in tqdm(result.kept_seeds, desc="write dataset", unit="ep", disable=not progress):
+            staged = _load_staged(config.staging, seed)
+            data = {CAMERA_KEYS[c]: staged[f"image.{c}"] for c in config.cameras}
+            data["observation.state"] = staged["state"]
+            data["action"] = staged["action"]
+            w.add_episode(data, task=task_prompt)
+    meta = config.out / "meta"
+    (config.out / prompts.PROMPTS_FILE).write_text(json.dumps(prompts.prompts_json(config.task), indent=2))
+    info = json.loads((meta / "info.json").read_text())
+    info["tvfdit"] = {
+        "source": "tvfdit sim record",
+        "record_config": {**asdict(config), "out": str(config.out)},
+        "episode_seeds": result.kept_seeds,
+        "expert_failed_seeds": result.failed_seeds,
+        "expert_success_rate": result.expert_success_rate,
+        "prompts": prompts.prompts_json(config.task)["variants"],
+        "prompts_file": prompts.PROMPTS_FILE,
+    }
+    (meta / "info.json").write_text(json.dumps(info, indent=4))

@@ -1,0 +1,101 @@
+"""The simulated ALOHA robot: protocol shapes, seeding, the BOX_POSE global."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("gym_aloha")
+
+from tvfdit.runtime.robot import Robot
+from tvfdit.sim.aloha import AlohaSim, SimConfig, make_sim
+from tvfdit.sim.scenes import object_poses
+
+SIZE = 32
+
+
+def _rollout(sim: AlohaSim, seed: int, steps: int = 3) -> tuple[list[dict], np.ndarray]:
+    sim.reset(seed)
+    home = np.asarray(sim.description.home, dtype=np.float32)
+    obs = [sim.observe()]
+    for _ in range(steps):
+        sim.act(home)
+        obs.append(sim.observe())
+    return obs, sim.object_pose(sim.object_names[0])
+
+
+@pytest.fixture(scope="module")
+def cube_sim():
+    sim = make_sim("transfer_cube", seed=0, image_size=SIZE)
+    yield sim
+    sim.close()
+
+
+def test_protocol_shapes_and_dtypes(cube_sim: AlohaSim) -> None:
+    assert isinstance(cube_sim, Robot)
+    d = cube_sim.description
+    assert d.action_dim == 14 and d.control_hz == 50.0 and d.image_size == (SIZE, SIZE)
+    assert d.cameras == ("top", "left_wrist", "right_wrist")
+    cube_sim.reset(0)
+    obs = cube_sim.observe()
+    assert set(obs["images"]) == set(d.cameras)
+    for img in obs["images"].values():
+        assert img.dtype == np.uint8 and img.shape == (SIZE, SIZE, 3) and img.std() > 0
+    assert obs["qpos"].dtype == np.float32 and obs["qpos"].shape == (14,) and obs["tick"] == 0
+    np.testing.assert_allclose(obs["qpos"], d.home, atol=1e-3)  # ACT's start pose
+    cube_sim.act(np.asarray(d.home, dtype=np.float32))
+    assert cube_sim.observe()["tick"] == 1 and cube_sim.reward in range(5)
+    with pytest.raises(ValueError, match=r"\(14,\)"):
+        cube_sim.act(np.zeros(16))
+    with pytest.raises(ValueError, match="non-finite"):
+        cube_sim.act(np.full(14, np.nan))
+
+
+def test_same_seed_same_episode_different_seed_differs(cube_sim: AlohaSim) -> None:
+    a, pose_a = _rollout(cube_sim, 5)
+    b, pose_b = _rollout(cube_sim, 5)
+    c, pose_c = _rollout(cube_sim, 6)
+    np.testing.assert_array_equal(pose_a, pose_b)
+    for oa, ob in zip(a, b):
+        np.testing.assert_array_equal(oa["qpos"], ob["qpos"])
+        for cam in oa["images"]:
+            np.testing.assert_array_equal(oa["images"][cam], ob["images"][cam])
+    assert not np.allclose(pose_a[:3], pose_c[:3])
+    assert any(not np.array_equal(a[0]["images"][cam], c[0]["images"][cam]) for cam in a[0]["images"])
+
+
+def test_seed_gives_package_sampler_pose() -> None:
+    from gym_aloha.utils import sample_insertion_pose
+
+    peg, socket = sample_insertion_pose(3)
+    poses = object_poses("insertion", 3)
+    np.testing.assert_array_equal(poses["red_peg_joint"], peg)
+    np.testing.assert_array_equal(poses["blue_socket_joint"], socket)
+
+
+def test_box_pose_global_does_not_leak(cube_sim: AlohaSim) -> None:
+    from gym_aloha.tasks import sim as gym_sim
+
+    before = list(gym_sim.BOX_POSE)
+    other = AlohaSim(SimConfig(task="transfer_cube", cameras=()), seed=11)
+    gym_sim.BOX_POSE[0] = np.array([0.9, 0.9, 0.05, 1, 0, 0, 0])  # as gym-aloha's own env would
+    try:
+        cube_sim.reset(2)
+        other.reset(11)
+        np.testing.assert_array_equal(
+            cube_sim.object_pose("red_box_joint"), object_poses("transfer_cube", 2)["red_box_joint"]
+        )
+        np.testing.assert_array_equal(
+            other.object_pose("red_box_joint"), object_poses("transfer_cube", 11)["red_box_joint"]
+        )
+        assert gym_sim.BOX_POSE[0][0] == 0.9  # we neither read nor wrote it
+    finally:
+        gym_sim.BOX_POSE[:] = before
+        other.close()
+
+
+def test_bad_config_names_the_value() -> None:
+    with pytest.raises(ValueError, match="unknown sim task 'stack'"):
+        SimConfig(task="stack")
+    with pytest.raises(ValueError, match="not in the scene"):
+        AlohaSim(SimConfig(cameras=("nope",), image_size=(16, 16)))

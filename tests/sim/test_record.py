@@ -1,0 +1,80 @@
+"""Recording: a short dataset reads back through the v3 reader; an interrupted recording resumes."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("gym_aloha")
+
+from tvfdit.sim.prompts import prompt_mapping, prompt_variants
+from tvfdit.sim.record import CAMERA_KEYS, RecordConfig, record_dataset
+
+SIZE = 16
+SEED = 4  # transfer_cube seeds 4 and 6 succeed (see test_expert.SEEDS); 5 fails
+
+
+class _Stop(Exception):
+    pass
+
+
+@pytest.fixture(scope="module")
+def resumed(tmp_path_factory):
+    """Record 2 episodes, interrupted after the first staged seed, then resumed."""
+    out = tmp_path_factory.mktemp("rec") / "ds"
+    config = RecordConfig(task="transfer_cube", episodes=2, out=out, seed=SEED, image_size=SIZE)
+
+    def stop(seed: int, kept: bool) -> None:
+        raise _Stop
+
+    with pytest.raises(_Stop):
+        record_dataset(config, progress=False, on_episode=stop)
+    staged = sorted(p.name for p in config.staging.iterdir())
+    assert not out.exists() or not any(out.iterdir())
+    with pytest.raises(FileExistsError, match="--resume"):
+        record_dataset(config, progress=False)
+    result = record_dataset(config, resume=True, progress=False)
+    return config, result, staged
+
+
+def test_interrupted_recording_keeps_and_resumes(resumed) -> None:
+    config, result, staged = resumed
+    assert f"seed_{SEED:08d}.npz" in staged and "manifest.json" in staged
+    assert SEED not in result.recorded_seeds  # the finished seed was not run again
+    assert len(result.kept_seeds) == 2 and result.kept_seeds[0] == SEED
+    assert not config.staging.exists()  # removed once the dataset is written
+
+
+def test_resume_refuses_other_settings(tmp_path) -> None:
+    out = tmp_path / "ds"
+    a = RecordConfig(task="transfer_cube", episodes=1, out=out, image_size=SIZE)
+    a.staging.mkdir(parents=True)
+    (a.staging / "manifest.json").write_text(json.dumps(a.manifest()))
+    b = RecordConfig(task="transfer_cube", episodes=1, out=out, image_size=2 * SIZE)
+    with pytest.raises(ValueError, match="image_size"):
+        record_dataset(b, resume=True, progress=False)
+
+
+def test_dataset_reads_back(resumed) -> None:
+    from tvfdit.data import LeRobotV3Dataset, SampleConfig, TrainingSamples
+
+    config, result, _ = resumed
+    ds = LeRobotV3Dataset(config.out)
+    assert ds.fps == 50 and ds.num_episodes == 2 and ds.num_frames == 800
+    assert set(ds.camera_keys) == set(CAMERA_KEYS.values())
+    for key in ("observation.state", "action"):
+        assert ds.features[key]["shape"] == [14]
+    frames = ds.frames("observation.images.cam_high", 0, [0, 399])
+    assert np.asarray(frames).shape[-3:] == (SIZE, SIZE, 3)
+    actions = ds.episode_column("action", 1)
+    assert actions.shape == (400, 14) and np.isfinite(actions).all()
+    concise = prompt_variants("transfer_cube")["concise"]
+    assert ds.tasks == [concise]
+    info = json.loads((config.out / "meta" / "info.json").read_text())
+    assert info["tvfdit"]["episode_seeds"] == result.kept_seeds
+    detailed = prompt_mapping(config.out, "detailed")
+    assert detailed == {concise: prompt_variants("transfer_cube")["detailed"]}
+    samples = TrainingSamples(ds, SampleConfig(prompt=detailed), load_images=False)
+    assert samples[0]["prompt"] == prompt_variants("transfer_cube")["detailed"]
