@@ -52,7 +52,10 @@ def register_cache(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--dataset", required=True, help="LeRobotDataset v3 directory or hub repo id")
     p.add_argument("--preset", default="paper", help="policy preset: paper | tiny | dinov3-smollm2")
     p.add_argument(
-        "--weights", default="pretrained", choices=("pretrained", "random"), help="encoder weights"
+        "--weights",
+        default=None,
+        choices=("pretrained", "random"),
+        help="encoder weights (default: random for tiny, pretrained otherwise; as tvfdit train)",
     )
     p.add_argument(
         "--seed", type=int, default=0, help="seed of the policy build (random encoder weights come from it)"
@@ -77,7 +80,8 @@ def _cache(args: argparse.Namespace) -> int:
     from tvfdit.data.windows import SampleConfig, TrainingSamples
     from tvfdit.models import TVFDiTPolicy
 
-    cfg = get_preset(args.preset, weights=args.weights)
+    weights = args.weights or ("random" if args.preset == "tiny" else "pretrained")  # as tvfdit train
+    cfg = get_preset(args.preset, weights=weights)
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     torch.manual_seed(args.seed)  # same seed -> same policy build as `tvfdit train --seed`
     policy = TVFDiTPolicy(cfg).to(device)
