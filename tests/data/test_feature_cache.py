@@ -137,3 +137,8 @@ def test_incomplete_cache_and_new_prompts_are_errors(tiny, tmp_path):
     renamed = TrainingSamples(ds, SampleConfig.from_policy(policy.config, prompt="a new prompt"))
     with pytest.raises(CacheIncompleteError, match="a new prompt"):
         FeatureCache.open(tmp_path / "cache", policy.encoders, policy.config, renamed)
+
+
+def test_smolvlm_baseline_cannot_be_cached():
+    with pytest.raises(ValueError, match="train it online"):
+        encoder_fingerprint(None, get_preset("smolvlm2"))

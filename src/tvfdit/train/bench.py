@@ -28,6 +28,8 @@ def register_bench(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--warmup-steps", type=int, default=None, help="untimed steps first")
     p.add_argument("--steps", type=int, default=None, help="timed steps per mode")
     p.add_argument("--device", default=None, help="cpu | cuda (default: cuda if available)")
+    p.add_argument("--weights", default="random", choices=("random", "pretrained"),
+                   help="encoder weights (default random: the speed does not depend on their values)")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
 
@@ -66,7 +68,7 @@ def measure(trainer: Any, warmup: int, steps: int) -> float:
 
 
 def bench(preset: str, dataset: str | None = None, batch: int | None = None, warmup: int | None = None,
-          steps: int | None = None, device: str | None = None) -> dict[str, Any]:  # fmt: skip
+          steps: int | None = None, device: str | None = None, weights: str = "random") -> dict[str, Any]:  # fmt: skip
     import torch
     from accelerate import Accelerator
 
@@ -74,13 +76,12 @@ def bench(preset: str, dataset: str | None = None, batch: int | None = None, war
     from tvfdit.data.feature_cache import build_cache
     from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
     from tvfdit.data.windows import SampleConfig, TrainingSamples
-    from tvfdit.train.commands import default_weights
     from tvfdit.train.config import get_train_preset
     from tvfdit.train.trainer import Trainer, seeded_policy
 
     d_batch, d_warm, d_steps, episodes, frames = _DEFAULTS.get(preset, _DEFAULTS["paper"])
     batch, warmup, steps = batch or d_batch, warmup or d_warm, steps or d_steps
-    cfg = get_preset(preset, weights=default_weights(preset))
+    cfg = get_preset(preset, weights=weights)
     use_cpu = (device or ("cuda" if torch.cuda.is_available() else "cpu")) == "cpu"
     # steps past the timed ones, so the run never reaches its end (no final checkpoint)
     recipe = get_train_preset(preset).replace(
@@ -102,7 +103,7 @@ def bench(preset: str, dataset: str | None = None, batch: int | None = None, war
         build_cache(samples, policy.encoders, cfg, Path(tmp) / "cache", progress=False, log=quiet)
         cache_s = time.perf_counter() - t0
         del policy
-        out: dict[str, Any] = {"preset": preset, "device": str(acc.device), "batch_size": batch,
+        out: dict[str, Any] = {"preset": preset, "weights": weights, "device": str(acc.device), "batch_size": batch,
                                "timed_steps": steps, "cache_build_s": cache_s,
                                "cache_frames_per_s": ds.num_frames * len(cfg.cameras) / cache_s}  # fmt: skip
         for mode, cache in (("online", None), ("cached", Path(tmp) / "cache")):
@@ -117,7 +118,9 @@ def bench(preset: str, dataset: str | None = None, batch: int | None = None, war
 
 
 def run(args: argparse.Namespace) -> int:
-    r = bench(args.preset, args.dataset, args.batch_size, args.warmup_steps, args.steps, args.device)
+    r = bench(
+        args.preset, args.dataset, args.batch_size, args.warmup_steps, args.steps, args.device, args.weights
+    )
     if args.json:
         print(json.dumps(r))
         return 0
