@@ -18,6 +18,7 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "tvfdit.runtime.commands",
     "tvfdit.train.commands",
     "tvfdit.eval.commands",
+    "tvfdit.commands.demo",
     "tvfdit.sim.commands",
 )
 _BENCH_MODULES: tuple[str, ...] = ("tvfdit.runtime.bench", "tvfdit.commands.bench_inference", "tvfdit.train.bench", "tvfdit.sim.bench")

@@ -19,6 +19,24 @@ from typing import Any
 if sys.platform.startswith("linux"):
     os.environ.setdefault("MUJOCO_GL", "egl")
 
+
+def _load_triton_first() -> None:
+    """Load Triton's native library (shipped with CUDA builds of torch) before dm_control's GL stack.
+
+    Triton's library and the Mesa EGL driver that dm_control loads each carry their own LLVM; when
+    Triton comes second (torch imports it lazily, e.g. on the first ``torch.compile`` or ``torch._dynamo``
+    use) the process segfaults. Loaded first, both work.
+    """
+    import contextlib
+    import importlib.util
+
+    if importlib.util.find_spec("triton") is not None:
+        with contextlib.suppress(Exception):  # a broken Triton only matters to GPU compilation
+            importlib.import_module("triton")
+
+
+_load_triton_first()
+
 _EXPORTS = {
     "TASKS": "scenes",
     "object_poses": "scenes",

@@ -1,0 +1,56 @@
+"""``tvfdit demo``: record -> cache -> train -> evaluate, offline, with a report."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from tvfdit.demo import DemoConfig
+
+    d = DemoConfig()
+    p = sub.add_parser(
+        "demo", help="record sim demonstrations, build the feature cache, train, evaluate, report"
+    )
+    p.add_argument("--out", type=Path, default=d.out)
+    p.add_argument("--task", default=d.task, help="transfer_cube | insertion")
+    p.add_argument("--preset", default=d.preset, help="tiny (CPU, default) | paper (GPU)")
+    p.add_argument(
+        "--weights",
+        default=None,
+        choices=("random", "pretrained"),
+        help="default: random for tiny, pretrained otherwise",
+    )
+    p.add_argument("--episodes", type=int, default=d.episodes, help="demonstrations to record")
+    p.add_argument("--steps", type=int, default=d.steps, help="training micro-batches")
+    p.add_argument("--batch-size", type=int, default=d.batch_size)
+    p.add_argument("--lr", type=float, default=d.lr)
+    p.add_argument(
+        "--prompt-variant", default=d.prompt_variant, choices=("irrelevant", "concise", "detailed")
+    )
+    p.add_argument("--eval-episodes", type=int, default=d.eval_episodes)
+    p.add_argument("--eval-max-steps", type=int, default=None, help="cap on an evaluation episode's steps")
+    p.add_argument(
+        "--query-every", type=int, default=d.query_every, help="ticks between inference requests in eval"
+    )
+    p.add_argument("--videos", type=int, default=d.videos)
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from tvfdit.demo import DemoConfig, run_demo
+
+    weights = args.weights or ("random" if args.preset == "tiny" else "pretrained")
+    cfg = DemoConfig(
+        out=args.out, task=args.task, preset=args.preset, weights=weights, episodes=args.episodes, steps=args.steps,
+        batch_size=args.batch_size, lr=args.lr, prompt_variant=args.prompt_variant, eval_episodes=args.eval_episodes,
+        eval_max_steps=args.eval_max_steps, query_every=args.query_every, videos=args.videos, seed=args.seed,
+    )  # fmt: skip
+    report = run_demo(cfg, progress=not args.no_progress)
+    e = report["evaluation"]
+    print(f"tvfdit demo: {cfg.task} success {e['successes']}/{e['episodes']} in {report['wall_seconds'] / 60:.1f} min; "
+          f"report {cfg.out / 'report.md'}")  # fmt: skip
+    return 0

@@ -1,0 +1,242 @@
+"""``tvfdit demo``: the whole system on one machine, offline.
+
+Record scripted demonstrations in simulation -> build the frozen-feature cache -> train -> evaluate in
+closed loop, and write ``<out>/report.json``, ``report.md``, plots and videos. Each stage is skipped
+when its output is already complete, so an interrupted demo continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import platform
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    out: Path = Path("runs/demo")
+    task: str = "transfer_cube"
+    preset: str = "tiny"
+    weights: str = "random"
+    episodes: int = 30  # recorded demonstrations
+    steps: int = 3000  # training micro-batches
+    batch_size: int = 32
+    lr: float = 1e-3
+    prompt_variant: str = "detailed"  # the paper's prompt (c)
+    eval_episodes: int = 20
+    eval_seed: int = 100_000
+    eval_max_steps: int | None = None  # None: the task's episode length
+    query_every: int = 2
+    videos: int = 2
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "out", Path(self.out))
+        for name in ("episodes", "steps", "batch_size", "eval_episodes", "query_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"DemoConfig.{name}={getattr(self, name)} must be >= 1")
+        if self.prompt_variant not in ("irrelevant", "concise", "detailed"):
+            raise ValueError(
+                f"DemoConfig.prompt_variant={self.prompt_variant!r}: use irrelevant, concise or detailed"
+            )
+
+
+@contextlib.contextmanager
+def _stage(name: str, timings: dict[str, float], log: Any) -> Iterator[None]:
+    log(f"== {name}")
+    t = time.perf_counter()
+    yield
+    timings[name] = time.perf_counter() - t
+    log(f"== {name}: {timings[name]:.0f} s")
+
+
+def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[str, Any]:
+    import torch
+
+    from tvfdit.config import get_preset
+    from tvfdit.data.feature_cache import build_cache, default_cache_root
+    from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
+    from tvfdit.data.windows import SampleConfig, TrainingSamples
+    from tvfdit.eval.evaluate import EvalConfig, evaluate
+    from tvfdit.eval.rollout import RolloutConfig
+    from tvfdit.runtime.policy_io import load_inference
+    from tvfdit.sim import RecordConfig, prompt_variants, record_dataset
+    from tvfdit.train.config import get_train_preset
+    from tvfdit.train.trainer import Trainer, seeded_policy
+
+    out = cfg.out
+    out.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, float] = {}
+    policy_cfg = get_preset(cfg.preset, weights=cfg.weights)
+    prompt = prompt_variants(cfg.task)[cfg.prompt_variant]
+    data_dir, train_dir, eval_dir = out / "dataset", out / "train", out / "eval"
+    start = time.perf_counter()
+
+    with _stage("record demonstrations", timings, log):
+        image_size = policy_cfg.image_size[0]
+        rec_cfg = RecordConfig(
+            task=cfg.task, episodes=cfg.episodes, out=data_dir, seed=cfg.seed, image_size=image_size
+        )
+        if (data_dir / "meta" / "info.json").exists():
+            log(f"dataset {data_dir} exists: reusing it")
+            info = json.loads((data_dir / "meta" / "info.json").read_text())
+            expert = info.get("tvfdit", {}).get("expert_success_rate")
+        else:
+            rec = record_dataset(rec_cfg, resume=True, progress=progress)
+            expert = rec.expert_success_rate
+    dataset = LeRobotV3Dataset(data_dir)
+
+    with _stage("feature cache", timings, log):
+        if not policy_cfg.encoder.is_smolvlm:
+            samples = TrainingSamples(
+                dataset, SampleConfig.from_policy(policy_cfg, prompt=prompt), load_images=False
+            )
+            policy = seeded_policy(
+                policy_cfg, cfg.seed
+            )  # the trainer builds the same encoders from this seed
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+            build_cache(
+                samples,
+                policy.encoders.to(device),
+                policy_cfg,
+                default_cache_root(data_dir),
+                progress=progress,
+                log=log,
+            )
+            del policy
+
+    with _stage("train", timings, log):
+        recipe = get_train_preset(cfg.preset)
+        tcfg = dataclasses.replace(
+            recipe, steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, seed=cfg.seed,
+            checkpoint_every=0 if cfg.steps < 1000 else (cfg.steps // 4 // recipe.grad_accum) * recipe.grad_accum,
+            val_every=max(cfg.steps // 10, 1),
+        )  # fmt: skip
+        if (train_dir / "policy" / "model.safetensors").exists():
+            log(f"trained policy {train_dir / 'policy'} exists: reusing it")
+            history = json.loads((train_dir / "demo_history.json").read_text())
+        else:
+            trainer = Trainer(
+                tcfg,
+                policy_cfg,
+                dataset,
+                train_dir,
+                prompt=prompt,
+                cache="auto",
+                resume=True,
+                progress=progress,
+                log=log,
+            )
+            history = trainer.fit()
+            (train_dir / "demo_history.json").write_text(json.dumps(history))
+
+    with _stage("evaluate", timings, log):
+        infer = load_inference(train_dir / "policy", seed=cfg.seed)
+        rcfg = RolloutConfig(prompt=prompt, query_every=cfg.query_every, max_steps=cfg.eval_max_steps)
+        ecfg = EvalConfig(task=cfg.task, episodes=cfg.eval_episodes, seed=cfg.eval_seed, videos=cfg.videos)
+        meta = {"checkpoint": str(train_dir / "policy"), "preset": cfg.preset, "encoder_weights": cfg.weights}
+        evaluation = evaluate(infer, infer.spec, rcfg, ecfg, eval_dir, meta=meta, progress=progress)
+
+    report = _report(
+        cfg, timings, time.perf_counter() - start, expert, len(dataset.episodes), history, evaluation, prompt
+    )
+    (out / "report.json").write_text(json.dumps(report, indent=2))
+    (out / "report.md").write_text(_markdown(report))
+    log(f"demo report: {out / 'report.md'} (JSON: {out / 'report.json'}); plots and videos in {eval_dir}")
+    return report
+
+
+def _losses(history: list[dict], kind: str) -> dict[str, Any] | None:
+    recs = [r for r in history if r.get("kind") == kind]
+    if not recs:
+        return None
+    return {
+        "first_step": recs[0]["step"],
+        "first": recs[0]["loss"],
+        "last_step": recs[-1]["step"],
+        "last": recs[-1]["loss"],
+    }
+
+
+def _report(cfg, timings, wall, expert, episodes, history, evaluation, prompt) -> dict[str, Any]:
+    import torch
+
+    return {
+        "task": cfg.task,
+        "preset": cfg.preset,
+        "encoder_weights": cfg.weights,
+        "encoder_weights_note": "random-initialised frozen encoders (offline demo)"
+        if cfg.weights == "random"
+        else "pretrained",
+        "prompt": prompt,
+        "prompt_variant": cfg.prompt_variant,
+        "dataset": {"episodes": episodes, "expert_success_rate": expert},
+        "training": {
+            "steps": cfg.steps,
+            "batch_size": cfg.batch_size,
+            "lr": cfg.lr,
+            "train_loss": _losses(history, "train"),
+            "val_loss": _losses(history, "val"),
+        },
+        "evaluation": {
+            k: evaluation[k]
+            for k in (
+                "episodes",
+                "successes",
+                "success_rate",
+                "success_rate_wilson95",
+                "reward_stages",
+                "videos",
+                "plots",
+            )
+        },
+        "stage_seconds": timings,
+        "wall_seconds": wall,
+        "machine": {
+            "platform": platform.platform(),
+            "cpu_threads": torch.get_num_threads(),
+            "cuda": torch.cuda.is_available(),
+        },
+        "paths": {"dataset": "dataset", "policy": "train/policy", "eval_report": "eval/report.md"},
+    }
+
+
+def _markdown(r: dict[str, Any]) -> str:
+    e, t = r["evaluation"], r["training"]
+    lo, hi = e["success_rate_wilson95"]
+    lines = [
+        f"# tvfdit demo: {r['task']}",
+        "",
+        f"- policy: `{r['preset']}` preset, encoders: **{r['encoder_weights_note']}**",
+        f"- prompt ({r['prompt_variant']}): `{r['prompt']}`",
+        f"- demonstrations: {r['dataset']['episodes']} (scripted expert success {r['dataset']['expert_success_rate']})",
+    ]
+    if t["train_loss"]:
+        a = t["train_loss"]
+        lines.append(
+            f"- training: {t['steps']} steps x {t['batch_size']}; train loss {a['first']:.4f} -> {a['last']:.4f}"
+        )
+    if t["val_loss"]:
+        v = t["val_loss"]
+        lines.append(
+            f"- validation loss {v['first']:.4f} (step {v['first_step']}) -> {v['last']:.4f} (step {v['last_step']})"
+        )
+    lines += [
+        f"- **success {e['successes']}/{e['episodes']} = {e['success_rate']:.0%}** (95% Wilson interval {lo:.0%} - {hi:.0%})",
+        f"- reward stages: {e['reward_stages']}",
+        f"- wall time {r['wall_seconds'] / 60:.1f} min: "
+        + ", ".join(f"{k} {v:.0f} s" for k, v in r["stage_seconds"].items()),
+        "",
+        "![joint trajectories](eval/joint_trajectories.png)",
+        "",
+        "![end-effector paths](eval/ee_paths.png)",
+        "",
+    ]
+    lines += [f"- video: [eval/{v}](eval/{v})" for v in e["videos"]]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,32 @@
+"""`tvfdit demo` end to end at a tiny budget: record -> cache -> train -> eval -> report."""
+
+import json
+
+import pytest
+
+pytest.importorskip("gym_aloha")
+pytestmark = pytest.mark.slow
+
+
+def test_demo_end_to_end_tiny_budget(tmp_path, capsys):
+    from tvfdit.cli import main
+
+    out = tmp_path / "demo"
+    args = ["demo", "--out", str(out), "--episodes", "2", "--steps", "4", "--batch-size", "4",
+            "--eval-episodes", "1", "--eval-max-steps", "8", "--videos", "1", "--no-progress"]  # fmt: skip
+    assert main(args) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["encoder_weights"] == "random" and "random" in report["encoder_weights_note"]
+    assert report["dataset"]["episodes"] == 2
+    assert report["training"]["steps"] == 4 and report["training"]["val_loss"] is not None
+    assert report["evaluation"]["episodes"] == 1
+    assert set(report["stage_seconds"]) == {"record demonstrations", "feature cache", "train", "evaluate"}
+    assert (out / "train" / "policy" / "model.safetensors").is_file()
+    assert (out / "eval" / "report.json").is_file() and (out / "eval" / "joint_trajectories.png").is_file()
+    assert (out / "eval" / report["evaluation"]["videos"][0]).stat().st_size > 0
+    md = (out / "report.md").read_text()
+    assert "random-initialised" in md and "Wilson" in md
+    assert str(out / "report.md") in capsys.readouterr().out
+    # a second run reuses every finished stage
+    assert main(args) == 0
+    assert "reusing" in capsys.readouterr().out
