@@ -27,12 +27,12 @@ class ConfigError(ValueError):
     """A config value is invalid; the message names the field and the fix."""
 
 
-def _check(cond: bool, msg: str) -> None:
+def check(cond: bool, msg: str) -> None:
     if not cond:
         raise ConfigError(msg)
 
 
-def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+def check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
     if value not in choices:
         hint = difflib.get_close_matches(str(value), choices, n=1)
         extra = f" Did you mean {hint[0]!r}?" if hint else ""
@@ -40,8 +40,8 @@ def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
 
 
 def _check_heads(name: str, width: int, heads: int) -> None:
-    _check(width > 0 and heads > 0, f"{name}: width and heads must be positive, got {width}, {heads}")
-    _check(width % heads == 0, f"{name}: width {width} is not divisible by {heads} heads")
+    check(width > 0 and heads > 0, f"{name}: width and heads must be positive, got {width}, {heads}")
+    check(width % heads == 0, f"{name}: width {width} is not divisible by {heads} heads")
 
 
 # --------------------------------------------------------------------------------------------
@@ -59,7 +59,7 @@ class DinoV3Config:
     model_kwargs: tuple[tuple[str, Any], ...] = ()
 
     def __post_init__(self) -> None:
-        _check(
+        check(
             self.image_size % 16 == 0, f"DinoV3Config.image_size={self.image_size} must be a multiple of 16"
         )
 
@@ -90,14 +90,14 @@ class Siglip2Config:
     text_length: int = 64
 
     def __post_init__(self) -> None:
-        _check(self.use_vision or self.use_text, "Siglip2Config: use_vision and use_text are both False")
-        _check(
+        check(self.use_vision or self.use_text, "Siglip2Config: use_vision and use_text are both False")
+        check(
             self.image_size % self.patch_size == 0,
             f"Siglip2Config.image_size={self.image_size} must be a multiple of patch_size={self.patch_size}",
         )
         _check_heads("Siglip2Config vision", self.vision_width, self.vision_heads)
         _check_heads("Siglip2Config text", self.text_width, self.text_heads)
-        _check(
+        check(
             self.vocab_size >= 512, "Siglip2Config.vocab_size must be >= 512 (byte tokenizer needs 259 ids)"
         )
 
@@ -117,8 +117,8 @@ class SmolLM2Config:
 
     def __post_init__(self) -> None:
         _check_heads("SmolLM2Config", self.width, self.heads)
-        _check(self.heads % self.kv_heads == 0, "SmolLM2Config: heads must be a multiple of kv_heads")
-        _check(self.vocab_size >= 512, "SmolLM2Config.vocab_size must be >= 512")
+        check(self.heads % self.kv_heads == 0, "SmolLM2Config: heads must be a multiple of kv_heads")
+        check(self.vocab_size >= 512, "SmolLM2Config.vocab_size must be >= 512")
 
 
 @dataclass(frozen=True)
@@ -144,12 +144,12 @@ class SmolVLM2Config:
 
     def __post_init__(self) -> None:
         grid = self.image_size // self.patch_size
-        _check(
+        check(
             self.image_size % self.patch_size == 0,
             "SmolVLM2Config.image_size must be a multiple of patch_size",
         )
-        _check(grid % self.scale_factor == 0, "SmolVLM2Config: patch grid must be divisible by scale_factor")
-        _check(self.image_token_id < self.vocab_size, "SmolVLM2Config.image_token_id must be < vocab_size")
+        check(grid % self.scale_factor == 0, "SmolVLM2Config: patch grid must be divisible by scale_factor")
+        check(self.image_token_id < self.vocab_size, "SmolVLM2Config.image_token_id must be < vocab_size")
 
 
 @dataclass(frozen=True)
@@ -167,24 +167,24 @@ class EncoderConfig:
     smolvlm2: SmolVLM2Config | None = None
 
     def __post_init__(self) -> None:
-        _check_choice("EncoderConfig.weights", self.weights, _WEIGHTS)
+        check_choice("EncoderConfig.weights", self.weights, _WEIGHTS)
         if self.smolvlm2 is not None:
-            _check(
+            check(
                 self.dinov3 is None and self.siglip2 is None and self.smollm2 is None,
                 "EncoderConfig: smolvlm2 replaces the whole VL encoder; set dinov3, siglip2 and smollm2 to None",
             )
             return
         has_vision = self.dinov3 is not None or (self.siglip2 is not None and self.siglip2.use_vision)
-        _check(has_vision, "EncoderConfig: no vision tower (set dinov3 or siglip2 with use_vision=True)")
+        check(has_vision, "EncoderConfig: no vision tower (set dinov3 or siglip2 with use_vision=True)")
         siglip_text = self.siglip2 is not None and self.siglip2.use_text
-        _check(
+        check(
             siglip_text != (self.smollm2 is not None),
             "EncoderConfig: exactly one text tower is needed (siglip2 with use_text=True, or smollm2)",
         )
         if self.dinov3 is not None and self.siglip2 is not None and self.siglip2.use_vision:
             p_dino = self.dinov3.image_size // 16
             p_sig = self.siglip2.image_size // self.siglip2.patch_size
-            _check(
+            check(
                 p_dino == p_sig,
                 f"EncoderConfig: DINOv3 gives a {p_dino}x{p_dino} patch grid and SigLIP2 {p_sig}x{p_sig}; "
                 "their tokens are concatenated per patch, so the grids must match",
@@ -223,9 +223,9 @@ class AdapterConfig:
 
     def __post_init__(self) -> None:
         _check_heads("AdapterConfig", self.width, self.heads)
-        _check(self.layers >= 0, f"AdapterConfig.layers={self.layers} must be >= 0")
-        _check_choice("AdapterConfig.activation", self.activation, _ACTIVATIONS)
-        _check(0.0 <= self.dropout < 1.0, f"AdapterConfig.dropout={self.dropout} must be in [0, 1)")
+        check(self.layers >= 0, f"AdapterConfig.layers={self.layers} must be >= 0")
+        check_choice("AdapterConfig.activation", self.activation, _ACTIVATIONS)
+        check(0.0 <= self.dropout < 1.0, f"AdapterConfig.dropout={self.dropout} must be in [0, 1)")
 
 
 @dataclass(frozen=True)
@@ -244,11 +244,11 @@ class ActionExpertConfig:
 
     def __post_init__(self) -> None:
         _check_heads("ActionExpertConfig", self.width, self.heads)
-        _check(self.layers >= 1, f"ActionExpertConfig.layers={self.layers} must be >= 1")
-        _check(self.cross_every >= 1, f"ActionExpertConfig.cross_every={self.cross_every} must be >= 1")
-        _check(self.time_embed_dim % 2 == 0, "ActionExpertConfig.time_embed_dim must be even")
-        _check_choice("ActionExpertConfig.activation", self.activation, _ACTIVATIONS)
-        _check(0.0 <= self.dropout < 1.0, f"ActionExpertConfig.dropout={self.dropout} must be in [0, 1)")
+        check(self.layers >= 1, f"ActionExpertConfig.layers={self.layers} must be >= 1")
+        check(self.cross_every >= 1, f"ActionExpertConfig.cross_every={self.cross_every} must be >= 1")
+        check(self.time_embed_dim % 2 == 0, "ActionExpertConfig.time_embed_dim must be even")
+        check_choice("ActionExpertConfig.activation", self.activation, _ACTIVATIONS)
+        check(0.0 <= self.dropout < 1.0, f"ActionExpertConfig.dropout={self.dropout} must be in [0, 1)")
 
     @property
     def cross_blocks(self) -> tuple[int, ...]:
@@ -266,9 +266,9 @@ class FlowConfig:
     time_offset: float = 0.001
 
     def __post_init__(self) -> None:
-        _check(self.num_steps >= 1, f"FlowConfig.num_steps={self.num_steps} must be >= 1")
-        _check(self.beta_a > 0 and self.beta_b > 0, "FlowConfig: beta_a and beta_b must be positive")
-        _check(
+        check(self.num_steps >= 1, f"FlowConfig.num_steps={self.num_steps} must be >= 1")
+        check(self.beta_a > 0 and self.beta_b > 0, "FlowConfig: beta_a and beta_b must be positive")
+        check(
             self.time_offset >= 0 and self.time_offset + self.time_scale <= 1.0 + 1e-9,
             "FlowConfig: time_offset + time_scale must lie in [0, 1]",
         )
@@ -297,27 +297,25 @@ class PolicyConfig:
     flow: FlowConfig = field(default_factory=FlowConfig)
 
     def __post_init__(self) -> None:
-        _check(len(self.cameras) >= 1, "PolicyConfig.cameras is empty")
-        _check(
+        check(len(self.cameras) >= 1, "PolicyConfig.cameras is empty")
+        check(
             len(set(self.cameras)) == len(self.cameras),
             f"PolicyConfig.cameras has duplicates: {self.cameras}",
         )
-        _check(self.n_frames >= 1, f"PolicyConfig.n_frames={self.n_frames} must be >= 1")
-        _check(self.frame_stride >= 1, f"PolicyConfig.frame_stride={self.frame_stride} must be >= 1")
-        _check(
+        check(self.n_frames >= 1, f"PolicyConfig.n_frames={self.n_frames} must be >= 1")
+        check(self.frame_stride >= 1, f"PolicyConfig.frame_stride={self.frame_stride} must be >= 1")
+        check(
             len(self.image_size) == 2 and min(self.image_size) > 0, "PolicyConfig.image_size must be (H, W)"
         )
-        _check(self.action_dim >= 1, f"PolicyConfig.action_dim={self.action_dim} must be >= 1")
-        _check(self.chunk_size >= 1, f"PolicyConfig.chunk_size={self.chunk_size} must be >= 1")
-        _check(
+        check(self.action_dim >= 1, f"PolicyConfig.action_dim={self.action_dim} must be >= 1")
+        check(self.chunk_size >= 1, f"PolicyConfig.chunk_size={self.chunk_size} must be >= 1")
+        check(
             self.state_dim >= 0, f"PolicyConfig.state_dim={self.state_dim} must be >= 0 (0 = no state token)"
         )
-        _check_choice("PolicyConfig.normalization", self.normalization, ("soft_minmax", "quantile"))
-        _check(
-            0 <= self.norm_margin < 0.5, f"PolicyConfig.norm_margin={self.norm_margin} must be in [0, 0.5)"
-        )
+        check_choice("PolicyConfig.normalization", self.normalization, ("soft_minmax", "quantile"))
+        check(0 <= self.norm_margin < 0.5, f"PolicyConfig.norm_margin={self.norm_margin} must be in [0, 0.5)")
         if not self.encoder.is_smolvlm:
-            _check(
+            check(
                 self.adapter.width == self.expert.width,
                 f"adapter.width={self.adapter.width} must equal expert.width={self.expert.width} "
                 "(the adapter's tokens are the expert's cross-attention keys/values)",

@@ -12,15 +12,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from tvfdit.config import ConfigError
+from tvfdit.config import ConfigError, check, check_choice
 
 Schedule = Literal["constant", "cosine"]
 Precision = Literal["auto", "fp32", "bf16"]
-
-
-def _check(cond: bool, msg: str) -> None:
-    if not cond:
-        raise ConfigError(msg)
 
 
 @dataclass(frozen=True)
@@ -53,30 +48,28 @@ class TrainConfig:
         if isinstance(self.betas, list):
             object.__setattr__(self, "betas", tuple(self.betas))
         for name in ("steps", "batch_size", "grad_accum", "log_every", "keep_checkpoints", "val_samples"):
-            _check(getattr(self, name) >= 1, f"TrainConfig.{name}={getattr(self, name)} must be >= 1")
+            check(getattr(self, name) >= 1, f"TrainConfig.{name}={getattr(self, name)} must be >= 1")
         for name in ("warmup", "val_every", "checkpoint_every", "num_workers"):
-            _check(getattr(self, name) >= 0, f"TrainConfig.{name}={getattr(self, name)} must be >= 0")
-        _check(
+            check(getattr(self, name) >= 0, f"TrainConfig.{name}={getattr(self, name)} must be >= 0")
+        check(
             self.steps % self.grad_accum == 0,
             f"TrainConfig.steps={self.steps} must be a multiple of grad_accum={self.grad_accum} "
             "(steps count micro-batches; the last optimizer update would be partial)",
         )
-        _check(
+        check(
             self.checkpoint_every % self.grad_accum == 0,
             f"TrainConfig.checkpoint_every={self.checkpoint_every} must be a multiple of grad_accum="
             f"{self.grad_accum}: checkpoints are taken between optimizer updates",
         )
-        _check(self.lr > 0, f"TrainConfig.lr={self.lr} must be > 0")
-        _check(self.weight_decay >= 0, f"TrainConfig.weight_decay={self.weight_decay} must be >= 0")
-        _check(
-            len(self.betas) == 2 and all(0 <= b < 1 for b in self.betas), f"TrainConfig.betas={self.betas}"
-        )
-        _check(self.grad_clip > 0, f"TrainConfig.grad_clip={self.grad_clip} must be > 0")
-        _check(0 <= self.ema_decay < 1, f"TrainConfig.ema_decay={self.ema_decay} must be in [0, 1)")
-        _check(0 <= self.min_lr_ratio <= 1, f"TrainConfig.min_lr_ratio={self.min_lr_ratio} must be in [0, 1]")
-        _check(0 <= self.val_fraction < 1, f"TrainConfig.val_fraction={self.val_fraction} must be in [0, 1)")
-        _choice("schedule", self.schedule, ("constant", "cosine"))
-        _choice("precision", self.precision, ("auto", "fp32", "bf16"))
+        check(self.lr > 0, f"TrainConfig.lr={self.lr} must be > 0")
+        check(self.weight_decay >= 0, f"TrainConfig.weight_decay={self.weight_decay} must be >= 0")
+        check(len(self.betas) == 2 and all(0 <= b < 1 for b in self.betas), f"TrainConfig.betas={self.betas}")
+        check(self.grad_clip > 0, f"TrainConfig.grad_clip={self.grad_clip} must be > 0")
+        check(0 <= self.ema_decay < 1, f"TrainConfig.ema_decay={self.ema_decay} must be in [0, 1)")
+        check(0 <= self.min_lr_ratio <= 1, f"TrainConfig.min_lr_ratio={self.min_lr_ratio} must be in [0, 1]")
+        check(0 <= self.val_fraction < 1, f"TrainConfig.val_fraction={self.val_fraction} must be in [0, 1)")
+        check_choice("TrainConfig.schedule", self.schedule, ("constant", "cosine"))
+        check_choice("TrainConfig.precision", self.precision, ("auto", "fp32", "bf16"))
 
     @property
     def updates(self) -> int:
@@ -96,13 +89,6 @@ class TrainConfig:
         if unknown:
             raise ConfigError(f"unknown TrainConfig fields {unknown}")
         return cls(**data)
-
-
-def _choice(name: str, value: str, choices: tuple[str, ...]) -> None:
-    if value not in choices:
-        hint = difflib.get_close_matches(str(value), choices, n=1)
-        extra = f" Did you mean {hint[0]!r}?" if hint else ""
-        raise ConfigError(f"TrainConfig.{name}={value!r} is not one of {list(choices)}.{extra}")
 
 
 def _paper() -> TrainConfig:
