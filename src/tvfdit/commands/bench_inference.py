@@ -15,7 +15,9 @@ import time
 
 
 def register_bench(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("inference", help="chunk latency, memory and throughput of the plain and optimised paths")
+    p = sub.add_parser(
+        "inference", help="chunk latency, memory and throughput of the plain and optimised paths"
+    )
     p.add_argument("--preset", default="paper")
     p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
     p.add_argument("--weights", default="random", choices=["random", "pretrained"])
@@ -58,7 +60,9 @@ def _observations(cfg, n: int, device):
     g = torch.Generator().manual_seed(0)
     h, w = cfg.image_size
     span = (cfg.n_frames - 1) * cfg.frame_stride
-    frames = {c: torch.randint(0, 256, (n + span, 3, h, w), generator=g, dtype=torch.uint8) for c in cfg.cameras}
+    frames = {
+        c: torch.randint(0, 256, (n + span, 3, h, w), generator=g, dtype=torch.uint8) for c in cfg.cameras
+    }
     for k in range(n):
         ids = [k + i * cfg.frame_stride for i in range(cfg.n_frames)]
         images = {c: frames[c][ids][None].to(device) for c in cfg.cameras}
@@ -69,7 +73,11 @@ def _percentiles(xs: list[float]) -> dict[str, float]:
     import numpy as np
 
     a = np.asarray(xs) * 1e3
-    return {"p50_ms": float(np.percentile(a, 50)), "p95_ms": float(np.percentile(a, 95)), "p99_ms": float(np.percentile(a, 99))}
+    return {
+        "p50_ms": float(np.percentile(a, 50)),
+        "p95_ms": float(np.percentile(a, 95)),
+        "p99_ms": float(np.percentile(a, 99)),
+    }
 
 
 def _measure(engine, cfg, device, iters: int, warmup: int, use_ids: bool) -> dict:
@@ -146,7 +154,9 @@ def bench(args: argparse.Namespace) -> dict:
             ref = result["matmul_gflops"]["fp32" if name == "plain" else key]
             result[name]["throughput_vs_matmul"] = result[name]["achieved_gflops"] / ref
     if "plain" in result:
-        result["latency_ratio_p50"] = result["optimised"]["latency"]["p50_ms"] / result["plain"]["latency"]["p50_ms"]
+        result["latency_ratio_p50"] = (
+            result["optimised"]["latency"]["p50_ms"] / result["plain"]["latency"]["p50_ms"]
+        )
     if device.type == "cuda":
         result["peak_memory_bytes"] = torch.cuda.max_memory_allocated(device)
     else:
@@ -156,9 +166,13 @@ def bench(args: argparse.Namespace) -> dict:
 
 def _print(r: dict) -> None:
     gib = 2**30
-    print(f"tvfdit bench inference  preset={r['preset']}  device={r['device']} ({r['device_name']}, {r['threads']} threads)")
+    print(
+        f"tvfdit bench inference  preset={r['preset']}  device={r['device']} ({r['device_name']}, {r['threads']} threads)"
+    )
     m = r["matmul_gflops"]
-    print(f"matmul 2048x2048: fp32 {m['fp32']:.0f} GFLOP/s, bf16 {m['bf16']:.0f} GFLOP/s (bf16 matrix units: {r['cpu_bf16_matmul']})")
+    print(
+        f"matmul 2048x2048: fp32 {m['fp32']:.0f} GFLOP/s, bf16 {m['bf16']:.0f} GFLOP/s (bf16 matrix units: {r['cpu_bf16_matmul']})"
+    )
     print(f"parameters {r['parameters'] / 1e6:.1f}M; deployment (no text tower) {r['deployment_parameters'] / 1e6:.1f}M "
           f"= {r['deployment_weight_bytes_bf16'] / gib:.2f} GiB in bf16")  # fmt: skip
     print(f"{'path':<10}{'dtype':>9}{'p50 ms':>9}{'p95 ms':>9}{'p99 ms':>9}{'enc ms':>9}{'adapt ms':>9}{'denoise':>9}"
