@@ -6,7 +6,8 @@ Two scenes per task, both from the package's assets and task classes, driven thr
 - the **joint** scene (``bimanual_viperx_<task>.xml``): 14-D joint-position action (6 joints + a
   gripper normalised 0 closed .. 1 open, per arm, left first);
 - the **mocap** scene (``bimanual_viperx_end_effector_<task>.xml``): 16-D action, per arm a mocap
-  pose (x, y, z, qw, qx, qy, qz) and a gripper; the scripted experts plan here.
+  pose (x, y, z, qw, qx, qy, qz) and a gripper; the scripted experts plan here. Its welds are made
+  near-rigid (:func:`stiffen_welds`): as written they let the grippers trail the mocap by 5-12 cm.
 
 Our task classes differ from the package's in two ways only: the initial object poses come from
 the instance (set by the wrapper from its seed) instead of the module-level
@@ -96,31 +97,70 @@ def set_object_poses(physics: Any, poses: dict[str, np.ndarray]) -> None:
         physics.data.qvel[vadr : vadr + 6] = 0.0
 
 
+# The welds' impedance in the XML (solimp ".25 .25 0.001") is too soft for the arms' joint friction
+# (frictionloss 30-60) and gravity: the grippers trail their mocap targets by 5-12 cm (measured with
+# MuJoCo 3.x). A near-rigid impedance with the XML's own time constant tracks to a few millimetres.
+WELD_SOLIMP = (0.99, 0.99, 0.001, 0.5, 2.0)
+WELD_SOLREF = (0.01, 1.0)
+HANDS = ("left", "right")  # mocap body i drives hand HANDS[i]
+
+
+def stiffen_welds(physics: dm_mujoco.Physics) -> None:
+    """Give every weld equality of ``physics`` the impedance :data:`WELD_SOLIMP` / :data:`WELD_SOLREF`."""
+    model = physics.model
+    for i in range(model.neq):
+        if model.eq_type[i] == mujoco.mjtEq.mjEQ_WELD:
+            model.eq_solimp[i] = WELD_SOLIMP
+            model.eq_solref[i] = WELD_SOLREF
+
+
+@dataclass(frozen=True)
+class WeldOffset:
+    """Where the weld ``mocap_<side> -> vx300s_<side>/gripper_link`` holds the gripper relative to
+    its mocap frame: ``p_g = p_m + R_m relpos``, ``q_g = q_m * relquat``."""
+
+    relpos: np.ndarray  # (3,)
+    relquat: np.ndarray  # (4,) w, x, y, z
+
+
+def weld_offsets(model: Any) -> dict[str, WeldOffset]:
+    """The weld offset of each hand (``{"left": ..., "right": ...}``) of a mocap scene's model.
+
+    The welds have no ``relpose`` in the XML, so MuJoCo keeps the relative pose of the reference
+    configuration: the gripper link sits 13.5 cm back along the fingers from the mocap frame, whose
+    origin is thus between the fingers, 2 cm short of their tips (the grasp point).
+    """
+    out = {}
+    for i in range(model.neq):
+        mocap = model.body_mocapid[model.eq_obj1id[i]]
+        if model.eq_type[i] == mujoco.mjtEq.mjEQ_WELD and mocap >= 0:
+            out[HANDS[mocap]] = WeldOffset(model.eq_data[i, 3:6].copy(), model.eq_data[i, 6:10].copy())
+    return out
+
+
+def hand_pose(physics: Any, side: str, offset: WeldOffset) -> tuple[np.ndarray, np.ndarray]:
+    """The mocap pose ((3,), (4,)) at which the weld ``offset`` holds ``side``'s gripper where it is
+    now; works in the joint scene too (same arms), so the two scenes' hands can be compared."""
+    body = physics.model.name2id(f"vx300s_{side}/gripper_link", "body")
+    inv, q_m = np.empty(4), np.empty(4)
+    mujoco.mju_negQuat(inv, offset.relquat)
+    mujoco.mju_mulQuat(q_m, physics.data.xquat[body], inv)
+    r_m = np.empty(9)
+    mujoco.mju_quat2Mat(r_m, q_m)
+    return physics.data.xpos[body] - r_m.reshape(3, 3) @ offset.relpos, q_m
+
+
 def align_mocap_to_grippers(physics: dm_mujoco.Physics) -> None:
     """Put each mocap body where its weld holds the gripper at its current pose.
 
-    The weld ``mocap_* -> vx300s_*/gripper_link`` has no ``relpose`` in the XML, so MuJoCo keeps the
-    relative pose of the reference configuration: the gripper sits ``relpos`` (13.5 cm back along
-    its fingers) and ``relquat`` from the mocap frame; the mocap point is thus between the
-    fingertips (the grasp point). The package's ``initialize_robots`` puts the mocap bodies at the
-    gripper links instead, which yanks both arms 13.5 cm on the first step; we place them where the
-    weld is already satisfied. Weld: ``p_g = p_m + R_m relpos``, ``q_g = q_m * relquat``.
+    The package's ``initialize_robots`` puts the mocap bodies at the gripper links instead, which
+    yanks both arms 13.5 cm on the first step (:func:`weld_offsets`); we place them where the weld
+    is already satisfied.
     """
     physics.forward()
-    model, data = physics.model, physics.data
-    for i in range(model.neq):
-        mocap = model.body_mocapid[model.eq_obj1id[i]]
-        if model.eq_type[i] != mujoco.mjtEq.mjEQ_WELD or mocap < 0:
-            continue
-        grip = model.eq_obj2id[i]
-        relpos, relquat = model.eq_data[i, 3:6], model.eq_data[i, 6:10]
-        inv, q_m = np.empty(4), np.empty(4)
-        mujoco.mju_negQuat(inv, relquat)
-        mujoco.mju_mulQuat(q_m, data.xquat[grip], inv)
-        r_m = np.empty(9)
-        mujoco.mju_quat2Mat(r_m, q_m)
-        data.mocap_pos[mocap] = data.xpos[grip] - r_m.reshape(3, 3) @ relpos
-        data.mocap_quat[mocap] = q_m
+    for side, offset in weld_offsets(physics.model).items():
+        mocap = HANDS.index(side)
+        physics.data.mocap_pos[mocap], physics.data.mocap_quat[mocap] = hand_pose(physics, side, offset)
 
 
 class _OwnedPoses:
@@ -181,6 +221,8 @@ def make_environment(task: str, mocap: bool = False) -> control.Environment:
     ``env.task.poses`` before ``env.reset()``."""
     spec = task_spec(task)
     physics = load_physics(spec.mocap_xml if mocap else spec.joint_xml)
+    if mocap:
+        stiffen_welds(physics)
     return control.Environment(
         physics,
         _TASK_CLASSES[task, mocap](),
