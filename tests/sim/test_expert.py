@@ -7,10 +7,20 @@ import pytest
 
 pytest.importorskip("gym_aloha")
 
-from tvfdit.sim.expert import ScriptedExpert, interpolate, min_jerk, plan_waypoints, quat_axis_angle, slerp
+from tvfdit.sim import scenes
+from tvfdit.sim.expert import (
+    PUSHED,
+    ScriptedExpert,
+    interpolate,
+    min_jerk,
+    plan_waypoints,
+    quat_axis_angle,
+    quat_mul,
+    slerp,
+)
 
-# seeds on which the experts are known to succeed (see tvfdit bench sim --expert-seeds for the rate)
-SEEDS = {"transfer_cube": 4, "insertion": None}
+# fixed seeds; both experts succeed on 50 of seeds 0..49 (tvfdit bench sim --expert-seeds 50)
+SEEDS = (0, 7, 31)
 
 
 def test_interpolation_hits_waypoints_smoothly() -> None:
@@ -28,20 +38,62 @@ def test_interpolation_hits_waypoints_smoothly() -> None:
 
 
 @pytest.mark.parametrize("task", ["transfer_cube", "insertion"])
-def test_expert_succeeds_on_fixed_seed(task: str) -> None:
-    seed = SEEDS[task]
-    if seed is None:
-        pytest.xfail(f"no seed of the first 50 on which the {task} expert succeeds yet")
+def test_expert_succeeds_on_fixed_seeds(task: str) -> None:
     expert = ScriptedExpert(task)
-    ep = expert.episode(seed)
-    assert ep.mocap_max_reward == 4
-    assert ep.success and ep.max_reward == 4
+    for seed in SEEDS:
+        ep = expert.episode(seed)
+        assert ep.success and ep.max_reward == 4, f"{task} seed {seed}: replay reached stage {ep.max_reward}"
     assert ep.actions.shape == (400, 14) and ep.actions.dtype == np.float32
     assert ep.states.shape == (400, 14)
     assert ep.actions[:, [6, 13]].min() >= 0.0 and ep.actions[:, [6, 13]].max() <= 1.0  # normalised grippers
     again = expert.episode(seed)  # deterministic: the recording can re-render a validated replay
     np.testing.assert_array_equal(again.actions, ep.actions)
     np.testing.assert_array_equal(again.rewards, ep.rewards)
+
+
+def test_mocap_welds_hold_the_grippers_close() -> None:
+    """With the XML's soft welds the grippers trail their mocap targets by 5-12 cm."""
+    env = scenes.make_environment("transfer_cube", mocap=True)
+    env.task.poses = scenes.object_poses("transfer_cube", 0)
+    env.reset()
+    physics, offsets = env.physics, scenes.weld_offsets(env.physics.model)
+    target = [
+        np.concatenate([physics.data.mocap_pos[i], physics.data.mocap_quat[i], [0.0]]) for i in range(2)
+    ]
+    target[1][:3] += (-0.08, 0.05, -0.1)  # the right hand forwards, down and in
+    for _ in range(50):
+        env.step(np.concatenate(target))
+    for i, side in enumerate(scenes.HANDS):
+        pos, _ = scenes.hand_pose(physics, side, offsets[side])
+        assert np.linalg.norm(pos - target[i][:3]) < 0.01, side
+
+
+def test_insertion_aims_the_peg_at_where_the_socket_is() -> None:
+    """Seen at the checkpoint: socket 2 cm off its planned place, turned 5 degrees about z; the
+    right hand holds the peg's centre 1 cm below its grasp point. The push must end with the peg's
+    centre ``PUSHED`` along the socket's axis."""
+    poses = scenes.object_poses("insertion", 0)
+    start = {s: (np.zeros(3), np.array([1.0, 0, 0, 0])) for s in scenes.HANDS}
+    planned = plan_waypoints("insertion", poses, start)
+    socket, yaw = np.array([-0.1, 0.52, 0.16]), quat_axis_angle((0, 0, 1), 5)
+    hand = np.array(planned["right"][5].xyz)  # where the plan holds the right hand at the check
+    peg = hand + np.array([0, 0, -0.01])
+    level = np.array([1.0, 0, 0, 0])
+    seen = {
+        "blue_socket_joint": np.concatenate([socket, yaw]),
+        "red_peg_joint": np.concatenate([peg, level]),
+        "right": np.concatenate([hand, level]),
+        "left": np.concatenate([planned["left"][-1].xyz, level]),
+    }
+    aimed = plan_waypoints("insertion", poses, start, seen)
+    assert [w.xyz for w in aimed["right"][:6]] == [w.xyz for w in planned["right"][:6]]  # the past stays
+    push = aimed["right"][-1]
+    axis = np.array([np.cos(np.deg2rad(5)), np.sin(np.deg2rad(5)), 0.0])
+    turned_offset = np.array([0, 0, -0.01])  # a turn about z leaves a vertical offset as it is
+    np.testing.assert_allclose(np.array(push.xyz) + turned_offset, socket + PUSHED * axis, atol=1e-9)
+    np.testing.assert_allclose(
+        np.abs(np.dot(push.quat, quat_mul(yaw, planned["right"][-1].quat))), 1.0, atol=1e-9
+    )
 
 
 def test_plan_depends_on_object_pose() -> None:

@@ -1,20 +1,29 @@
 """Scripted experts: end-effector waypoints on the mocap scene, joints replayed in the joint scene.
 
 For a seed, the object poses are known (:func:`tvfdit.sim.scenes.object_poses`). The planner turns
-them into a few timed waypoints per arm (gripper pose and opening); between waypoints the gripper
-follows a minimum-jerk profile (zero velocity and acceleration at every waypoint) with slerp for
-the orientation. The mocap scene executes the plan (the mocap bodies drag the grippers through weld
-constraints); its joint positions after each control step, with the *commanded* gripper openings,
-form the 14-D joint trajectory. Replayed as joint targets in the joint-controlled scene it yields
-the demonstration; an episode counts only if the replay reaches the top reward stage (4).
+them into a few timed waypoints per arm (grasp-point pose and gripper opening); between waypoints
+the hand follows a minimum-jerk profile (zero velocity and acceleration at every waypoint) with
+slerp for the orientation. The mocap scene executes the plan (the mocap bodies drag the grippers
+through near-rigid welds, :func:`tvfdit.sim.scenes.stiffen_welds`); its joint positions after each
+control step, with the *commanded* gripper openings, are the 14-D joint targets.
 
-Plans (world frame: x to the right arm, y away from the robots' bases, z up; meters):
+The joint scene runs in lockstep on those targets. At one checkpoint (:data:`CHECK`), once the
+hands hold their objects, the expert looks at the *joint* scene (where the demonstration happens:
+objects sit in the hands a little differently there than in the mocap scene) and re-aims the rest
+of the plan at where the objects and hands really are. The episode's joint targets, replayed in a
+fresh joint scene from the same seed, reproduce that run exactly; it counts only if it reaches the
+top reward stage (4).
 
-- transfer_cube: the right arm tilts down, opens, descends on the cube, grasps it and carries it to
-  a meeting point above the table centre; the left arm, turned sideways, comes in from the left,
-  grasps the cube there; the right arm lets go and backs off to the right.
-- insertion: both arms tilt down and grasp their object at once (right: the peg, left: the socket),
-  lift them to the meeting point and push the peg into the socket along x.
+Plans (world frame: x to the right arm, y away from the robots' bases, z up; meters). The mocap
+point of each hand is its grasp point, between the fingers 2 cm short of their tips:
+
+- transfer_cube: the right hand, fingers pitched 60 degrees down, descends on the cube, grasps it
+  and carries it to the hand-over point (0, 0.5, 0.25); the left hand, turned on its side (jaws
+  closing vertically), waits left of it, then closes on the cube where it is, the right hand lets
+  go and backs off, the left pulls the cube away.
+- insertion: both hands pitch down and grasp their object at once (right: the peg, left: the
+  socket), lift them to either side of (0, 0.5, 0.15); the right hand turns the peg onto the
+  socket's axis and pushes it in until it meets the pin.
 """
 
 from __future__ import annotations
@@ -72,7 +81,7 @@ def min_jerk(s: float) -> float:
 
 @dataclass(frozen=True)
 class Waypoint:
-    """The gripper of one arm at control step ``t``: position (3,), orientation (w, x, y, z), opening 0..1."""
+    """The grasp point of one hand at control step ``t``: position (3,), orientation (w, x, y, z), opening 0..1."""
 
     t: int
     xyz: tuple[float, ...]
@@ -87,74 +96,97 @@ def _wp(t: int, xyz: np.ndarray | tuple[float, ...], quat: np.ndarray | tuple, g
     return Waypoint(t, tuple(float(v) for v in xyz), tuple(float(v) for v in quat), float(grip))
 
 
-# Orientations of the mocap frames (w, x, y, z). At rest each arm's fingers point along the mocap
-# frame's x axis towards the other arm (left: +x, right: -x); the mocap point is at the fingertips.
-_PITCH_DOWN = {"left": quat_axis_angle((0, 1, 0), 60), "right": quat_axis_angle((0, 1, 0), -60)}
-_ROLLED = quat_axis_angle((1, 0, 0), 90)  # left gripper turned on its side: jaws close along z
-# Control step at which the expert looks where the held objects are and aims the rest of the plan there.
-HANDOVER_CHECK = {"transfer_cube": 250, "insertion": 285}
-_REST_Z = {"red_box_joint": 0.02, "red_peg_joint": 0.01, "blue_socket_joint": 0.022}  # centres at rest
-
-
 def _v(x: float, y: float, z: float) -> np.ndarray:
     """An offset (3,) in the world frame."""
     return np.array([x, y, z])
 
 
-def _fingers(quat: np.ndarray, side: str) -> np.ndarray:
-    """Unit vector along which the fingers of ``side`` point for mocap orientation ``quat``."""
+def _pitched(side: str, degrees: float) -> np.ndarray:
+    """Orientation of ``side``'s mocap frame with the fingers ``degrees`` below horizontal, pointing
+    towards the other arm (at rest the mocap x axis is level; the left fingers point along +x, the
+    right ones along -x)."""
+    return quat_axis_angle((0, 1, 0), degrees if side == "left" else -degrees)
+
+
+def _x_axis(quat: np.ndarray) -> np.ndarray:
+    """The x axis (3,) of a frame with orientation ``quat``."""
     r = np.empty(9)
-    mujoco.mju_quat2Mat(r, quat)
-    return r.reshape(3, 3)[:, 0] * (1.0 if side == "left" else -1.0)
+    mujoco.mju_quat2Mat(r, np.asarray(quat, dtype=np.float64))
+    return r.reshape(3, 3)[:, 0]
 
 
-def _rest(poses: dict[str, np.ndarray], joint: str) -> np.ndarray:
-    """Where an object's centre lies once it has dropped onto the table (the sampler says z = 0.05)."""
-    return np.array([poses[joint][0], poses[joint][1], _REST_Z[joint]])
+def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation (quaternion) taking unit vector ``a`` onto unit vector ``b``."""
+    axis = np.cross(a, b)
+    s = np.linalg.norm(axis)
+    if s < 1e-9:
+        return np.array([1.0, 0.0, 0.0, 0.0])
+    return quat_axis_angle(tuple(axis / s), np.rad2deg(np.arctan2(s, float(np.dot(a, b)))))
 
 
-def _grasp(centre: np.ndarray, quat: np.ndarray, side: str, depth: float, back: float = 0.0) -> np.ndarray:
-    """Fingertip (mocap) position that puts ``centre`` ``depth`` m inside the jaws, ``back`` m retracted."""
-    return centre + (depth - back) * _fingers(quat, side)
+def _rotate(quat: np.ndarray, v: np.ndarray) -> np.ndarray:
+    out = np.empty(3)
+    mujoco.mju_rotVecQuat(out, np.asarray(v, dtype=np.float64), np.asarray(quat, dtype=np.float64))
+    return out
+
+
+_DOWN = {"left": _pitched("left", 60), "right": _pitched("right", 60)}
+_SIDEWAYS = quat_axis_angle((1, 0, 0), 90)  # left hand on its side: the jaws close along z
+# Height of the grasp point when a hand closes on an object lying on the table (its centre's x, y).
+_GRASP_Z = {"red_box_joint": 0.035, "red_peg_joint": 0.02, "blue_socket_joint": 0.02}
+# Control step at which the expert looks where the held objects and the hands are (in the joint
+# scene) and re-aims the rest of the plan; the waypoints up to it do not depend on what it sees.
+CHECK = {"transfer_cube": 240, "insertion": 300}
+HANDOVER = np.array([0.0, 0.5, 0.25])  # transfer_cube: the right hand brings the cube here
+MEET = np.array([0.0, 0.5, 0.15])  # insertion: the socket waits 10 cm left of it
+# insertion: the peg's centre on the socket's axis, this far from the socket's centre: lined up
+# (tip 3 cm from the mouth), then pushed in (its tip 5 mm past where it meets the 4 cm pin's end)
+LINE_UP, PUSHED = 0.15, 0.095
+
+
+def _pick(poses: dict[str, np.ndarray], joint: str, above: float = 0.0) -> np.ndarray:
+    """Grasp point over an object lying on the table, ``above`` m higher than the grasp itself."""
+    return np.array([poses[joint][0], poses[joint][1], _GRASP_Z[joint] + above])
+
+
+def _tracking_error(seen: dict[str, np.ndarray], side: str, planned: np.ndarray) -> np.ndarray:
+    """Planned minus actual grasp point of ``side`` at the checkpoint (the joint scene's lag)."""
+    return planned - seen[side][:3]
 
 
 def _plan_transfer_cube(
     poses: dict[str, np.ndarray], start: dict[str, Pose], seen: dict[str, np.ndarray] | None
 ) -> dict[str, list[Waypoint]]:
-    cube = _rest(poses, "red_box_joint")
-    held = np.array([0.0, 0.5, 0.25])  # planned cube centre at the hand-over
-    if seen is not None:  # where the right hand actually holds it at the checkpoint
-        held_seen = seen["red_box_joint"]
-    else:
-        held_seen = held
-    down, side = _PITCH_DOWN["right"], _ROLLED
     (l0, lq0), (r0, rq0) = start["left"], start["right"]
-    grip_r = _grasp(cube, down, "right", 0.03)
-    pre_r = _grasp(cube, down, "right", 0.03, back=0.06) + _v(0, 0, 0.04)
-    hand_r = _grasp(held, down, "right", 0.03)
-    wait_l = _grasp(held, side, "left", 0.015, back=0.10)
-    grip_l = _grasp(held_seen, side, "left", 0.015)
+    down, side = _DOWN["right"], _SIDEWAYS
+    wait_l = HANDOVER + _v(-0.1, 0, -0.02)  # left of the cube, at its height, open
+    # the left hand closes 1.5 cm right of and 1.8 cm above the cube's centre: planned, the cube
+    # hangs 4 cm below the right hand's grasp point; seen, where it really is
+    cube = HANDOVER + _v(0.005, 0, -0.038) if seen is None else seen["red_box_joint"][:3]
+    grip_l = cube + _v(0.015, 0, 0.018)
+    if seen is not None:
+        grip_l = grip_l + _tracking_error(seen, "left", wait_l)
     right = [
         _wp(0, r0, rq0, 0.0),
-        _wp(90, pre_r, down, 1.0),  # above and behind the cube, open
-        _wp(130, grip_r, down, 1.0),  # fingers around it
-        _wp(160, grip_r, down, 0.0),  # grasp
-        _wp(180, grip_r + _v(0, 0, 0.05), down, 0.0),  # lift
-        _wp(250, hand_r, down, 0.0),  # carry to the hand-over point
-        _wp(325, hand_r, down, 0.0),
-        _wp(345, hand_r, down, 1.0),  # let go once the left arm holds it
-        _wp(370, hand_r + _v(0.08, 0, 0.06), down, 1.0),  # back off
-        _wp(400, hand_r + _v(0.08, 0, 0.06), down, 1.0),
+        _wp(90, _pick(poses, "red_box_joint", above=0.095), down, 1.0),  # above the cube, open
+        _wp(130, _pick(poses, "red_box_joint"), down, 1.0),  # fingers around it
+        _wp(170, _pick(poses, "red_box_joint"), down, 0.0),  # grasp
+        _wp(200, HANDOVER + _v(0.05, 0, 0), down, 0.0),  # lift and carry
+        _wp(220, HANDOVER, down, 0.0),
+        _wp(310, HANDOVER, down, 0.0),  # hold until the left hand has it
+        _wp(330, HANDOVER, down, 1.0),  # let go
+        _wp(365, HANDOVER + _v(0.1, 0, 0), down, 1.0),  # back off
+        _wp(400, HANDOVER + _v(0.1, 0, 0), down, 1.0),
     ]
     left = [
         _wp(0, l0, lq0, 0.0),
-        _wp(120, wait_l, side, 1.0),  # wait beside the hand-over point, open
-        _wp(HANDOVER_CHECK["transfer_cube"], wait_l, side, 1.0),
-        _wp(290, grip_l, side, 1.0),  # slide in around the cube where it is
-        _wp(320, grip_l, side, 0.0),  # grasp
-        _wp(350, grip_l, side, 0.0),
-        _wp(385, grip_l + _v(-0.08, 0, 0), side, 0.0),  # pull it away
-        _wp(400, grip_l + _v(-0.08, 0, 0), side, 0.0),
+        _wp(100, wait_l, side, 1.0),
+        _wp(CHECK["transfer_cube"], wait_l, side, 1.0),
+        _wp(280, grip_l, side, 1.0),  # jaws around the cube where it is
+        _wp(305, grip_l, side, 0.0),  # grasp
+        _wp(335, grip_l, side, 0.0),  # while the right hand lets go
+        _wp(375, grip_l + _v(-0.1, 0, 0), side, 0.0),  # pull it away
+        _wp(400, grip_l + _v(-0.1, 0, 0), side, 0.0),
     ]
     return {"left": left, "right": right}
 
@@ -162,45 +194,44 @@ def _plan_transfer_cube(
 def _plan_insertion(
     poses: dict[str, np.ndarray], start: dict[str, Pose], seen: dict[str, np.ndarray] | None
 ) -> dict[str, list[Waypoint]]:
-    peg, socket = _rest(poses, "red_peg_joint"), _rest(poses, "blue_socket_joint")
-    dr, dl = _PITCH_DOWN["right"], _PITCH_DOWN["left"]
     (l0, lq0), (r0, rq0) = start["left"], start["right"]
-    meet = np.array([0.0, 0.5, 0.2])
-    peg_at, socket_at = meet + _v(0.16, 0, 0), meet + _v(-0.06, 0, 0)  # planned centres, facing each other
-    tip_r, tip_l = _grasp(peg_at, dr, "right", 0.02), _grasp(socket_at, dl, "left", 0.02)
-    # The push: the socket moves to meet - 4.5 cm, the peg to 9 cm right of it (peg tip 1 cm past the
-    # pin's end), both on the socket's axis. With the objects seen at the checkpoint, correct for
-    # where each hand actually holds its object.
-    socket_end = meet + _v(-0.045, 0, 0)
-    peg_end = socket_end + _v(0.09, 0, 0)
-    seen_peg = seen["red_peg_joint"] if seen is not None else peg_at
-    seen_socket = seen["blue_socket_joint"] if seen is not None else socket_at
-    push_l = tip_l + (socket_end - seen_socket)
-    line_r = tip_r + (socket_end + _v(0.16, 0, 0) - seen_peg)  # on the socket's axis, 7 cm out
-    push_r = tip_r + (peg_end - seen_peg)
-    check = HANDOVER_CHECK["insertion"]
-    right = [
-        _wp(0, r0, rq0, 0.0),
-        _wp(110, _grasp(peg, dr, "right", 0.02, back=0.06) + _v(0, 0, 0.04), dr, 1.0),
-        _wp(150, _grasp(peg, dr, "right", 0.02), dr, 1.0),
-        _wp(180, _grasp(peg, dr, "right", 0.02), dr, 0.0),
-        _wp(200, _grasp(peg, dr, "right", 0.02) + _v(0, 0, 0.05), dr, 0.0),  # lift
-        _wp(260, tip_r, dr, 0.0),  # facing the socket
-        _wp(check, tip_r, dr, 0.0),
-        _wp(310, line_r, dr, 0.0),  # line up with the socket's axis
-        _wp(370, push_r, dr, 0.0),  # push in
-        _wp(400, push_r, dr, 0.0),
-    ]
+    dl, dr = _DOWN["left"], _DOWN["right"]
+    hold_l, hold_r = MEET + _v(-0.1, 0, 0), MEET + _v(LINE_UP - 0.1, 0, 0)
+    if seen is None:  # planned: the objects' centres at the hands' grasp points, level
+        socket, axis = hold_l, _v(1, 0, 0)
+        peg, turn = hold_r, np.array([1.0, 0, 0, 0])
+        hand = hold_r
+    else:  # turn the peg parallel to the socket's axis (about the grasp point) and put it on it
+        socket, axis = seen["blue_socket_joint"][:3], _x_axis(seen["blue_socket_joint"][3:])
+        axis = axis if axis[0] > 0 else -axis  # from the socket's centre out through its right mouth
+        peg_axis = _x_axis(seen["red_peg_joint"][3:])
+        peg_axis = peg_axis if np.dot(peg_axis, axis) > 0 else -peg_axis
+        turn = _rotation_between(peg_axis, axis)
+        peg, hand = seen["red_peg_joint"][:3], seen["right"][:3]
+    held = _rotate(turn, peg - hand)  # the peg's centre from the grasp point, once turned
+    lag = _tracking_error(seen, "right", hold_r) if seen is not None else 0.0
+    line_r = socket + LINE_UP * axis - held + lag
+    push_r = socket + PUSHED * axis - held + lag
+    dr_turned = quat_mul(turn, dr)
+    check = CHECK["insertion"]
     left = [
         _wp(0, l0, lq0, 0.0),
-        _wp(110, _grasp(socket, dl, "left", 0.02, back=0.06) + _v(0, 0, 0.04), dl, 1.0),
-        _wp(150, _grasp(socket, dl, "left", 0.02), dl, 1.0),
-        _wp(180, _grasp(socket, dl, "left", 0.02), dl, 0.0),
-        _wp(200, _grasp(socket, dl, "left", 0.02) + _v(0, 0, 0.05), dl, 0.0),
-        _wp(260, tip_l, dl, 0.0),
-        _wp(check, tip_l, dl, 0.0),
-        _wp(310, push_l, dl, 0.0),
-        _wp(400, push_l, dl, 0.0),
+        _wp(120, _pick(poses, "blue_socket_joint", above=0.11), dl, 1.0),  # above the socket, open
+        _wp(170, _pick(poses, "blue_socket_joint"), dl, 1.0),  # fingers around its wall
+        _wp(220, _pick(poses, "blue_socket_joint"), dl, 0.0),  # grasp
+        _wp(285, hold_l, dl, 0.0),  # lift it to the meeting point and hold it there
+        _wp(400, hold_l, dl, 0.0),
+    ]
+    right = [
+        _wp(0, r0, rq0, 0.0),
+        _wp(120, _pick(poses, "red_peg_joint", above=0.11), dr, 1.0),  # above the peg, open
+        _wp(170, _pick(poses, "red_peg_joint"), dr, 1.0),
+        _wp(220, _pick(poses, "red_peg_joint"), dr, 0.0),  # grasp
+        _wp(285, hold_r, dr, 0.0),  # lift it to face the socket
+        _wp(check, hold_r, dr, 0.0),
+        _wp(330, line_r, dr_turned, 0.0),  # on the socket's axis, tip 3 cm from its mouth
+        _wp(390, push_r, dr_turned, 0.0),  # push in, slowly
+        _wp(400, push_r, dr_turned, 0.0),
     ]
     return {"left": left, "right": right}
 
@@ -211,12 +242,14 @@ def plan_waypoints(
     start: dict[str, Pose],
     seen: dict[str, np.ndarray] | None = None,
 ) -> dict[str, list[Waypoint]]:
-    """The waypoints of each arm (``{"left": [...], "right": [...]}``) for objects at ``poses``
+    """The waypoints of each hand (``{"left": [...], "right": [...]}``) for objects at ``poses``
     (:func:`tvfdit.sim.scenes.object_poses`), from the mocap poses ``start`` (side -> (xyz, quat)).
 
-    ``seen``: the objects' centres (joint -> (3,)) observed at step ``HANDOVER_CHECK[task]``, once
-    the hands hold them; the waypoints after that step then aim at where the objects really are
-    (those up to it do not depend on ``seen``).
+    ``seen``: what the expert saw in the joint scene at step ``CHECK[task]``, once the hands hold
+    their objects: each object's pose (free joint -> (7,) x, y, z, qw, qx, qy, qz) and each hand's
+    grasp-point pose (``"left"`` / ``"right"`` -> (7,), :func:`tvfdit.sim.scenes.hand_pose`). The
+    waypoints after that step then aim at where the objects really are (those up to it do not
+    depend on ``seen``).
     """
     scenes.task_spec(task)
     plan = _plan_transfer_cube if task == "transfer_cube" else _plan_insertion
@@ -276,35 +309,51 @@ class ExpertEpisode:
         return len(self.actions)
 
 
+# The joint scene's position servos (no damping, kp 10-50 at the wrist) lag the mocap scene's joints
+# while the arms move, enough to tilt a held peg off the socket's axis. Each target is led by this
+# fraction of the twin's current lag (where it should be minus where it is; arm joints only, the
+# grippers get their commanded opening). Measured over seeds 0..99 of insertion: 0.3 -> 85%,
+# 0.5 .. 1.0 -> 100% (0 -> 0%).
+LAG_GAIN = 0.8
+_ARM = np.r_[0:6, 7:13]  # the 12 arm joints of the 14-D vector
+
+
 class ScriptedExpert:
-    """Plans and executes the scripted demonstration of ``task`` for a seed (the mocap scene is
-    built once and reused)."""
+    """Plans and executes the scripted demonstration of ``task`` for a seed (the mocap scene and
+    its joint-scene twin are built once and reused)."""
 
     def __init__(self, task: str) -> None:
         self.task = task
         self.spec = scenes.task_spec(task)
         self._mocap = scenes.make_environment(task, mocap=True)
+        self._twin = scenes.make_environment(task, mocap=False)
+        self._offsets = scenes.weld_offsets(self._mocap.physics.model)
 
     def joint_trajectory(self, seed: int) -> tuple[np.ndarray, int]:
-        """Run the plan in the mocap scene: ((N, 14) float32 joint targets, best reward stage)."""
+        """Run the plan in the mocap scene and the joint scene in lockstep: ((N, 14) float32 joint
+        targets, best reward stage in the mocap scene).
+
+        Target t is the mocap scene's joints after step t, plus :data:`LAG_GAIN` times the joint
+        scene's lag behind the mocap scene's previous joints, with the commanded gripper openings.
+        """
         from gym_aloha.constants import normalize_puppet_gripper_position, unnormalize_puppet_gripper_position
 
         poses = scenes.object_poses(self.task, seed)
-        self._mocap.task.poses = poses
-        self._mocap.reset()
+        for env in (self._mocap, self._twin):
+            env.task.poses = poses
+            env.reset()
         data = self._mocap.physics.data
-        start = {
-            s: (data.mocap_pos[i].copy(), data.mocap_quat[i].copy()) for i, s in enumerate(("left", "right"))
-        }
-        n, check = self.spec.episode_len, HANDOVER_CHECK[self.task]
+        start = {s: (data.mocap_pos[i].copy(), data.mocap_quat[i].copy()) for i, s in enumerate(scenes.HANDS)}
+        n = self.spec.episode_len
         plan = plan_waypoints(self.task, poses, start)
         left, right = interpolate(plan["left"], n), interpolate(plan["right"], n)  # (N, 8) each
         joints = np.empty((n, 14), dtype=np.float32)
         best = 0
+        previous = self._mocap.task.get_qpos(self._mocap.physics)  # (14,) the mocap scene's joints
+        reached = self._twin.task.get_qpos(self._twin.physics)  # (14,) the joint scene's
         for t in range(n):
-            if t == check:  # look where the hands hold the objects; re-aim the rest of the plan
-                seen = {j: self._object_centre(j) for j in self.spec.objects}
-                plan = plan_waypoints(self.task, poses, start, seen)
+            if t == CHECK[self.task]:  # look where the objects and hands are; re-aim the rest of the plan
+                plan = plan_waypoints(self.task, poses, start, self._look(self._twin.physics))
                 left, right = interpolate(plan["left"], n), interpolate(plan["right"], n)
             step = self._mocap.step(np.concatenate([left[t], right[t]]))  # (16,)
             best = max(best, int(step.reward))
@@ -312,12 +361,21 @@ class ScriptedExpert:
             # the commanded opening, not the fingers' lagging position (as the ctrl reads it back)
             for i, g in ((6, left[t, 7]), (13, right[t, 7])):
                 joints[t, i] = normalize_puppet_gripper_position(unnormalize_puppet_gripper_position(g))
+            joints[t, _ARM] += LAG_GAIN * (previous - reached)[_ARM]  # lead by the joint scene's lag
+            previous = step.observation["qpos"]
+            # the joint scene takes the target as a replay sends it (float32 -> float64)
+            reached = self._twin.step(joints[t].astype(np.float64)).observation["qpos"]
         return joints, best
 
-    def _object_centre(self, joint: str) -> np.ndarray:
-        physics = self._mocap.physics
-        adr = physics.model.jnt_qposadr[physics.model.name2id(joint, "joint")]
-        return physics.data.qpos[adr : adr + 3].copy()
+    def _look(self, physics: object) -> dict[str, np.ndarray]:
+        """Object poses (free joint -> (7,)) and hand grasp-point poses (side -> (7,)) in ``physics``."""
+        seen = {}
+        for joint in self.spec.objects:
+            adr = physics.model.jnt_qposadr[physics.model.name2id(joint, "joint")]
+            seen[joint] = physics.data.qpos[adr : adr + 7].copy()
+        for side, offset in self._offsets.items():
+            seen[side] = np.concatenate(scenes.hand_pose(physics, side, offset))
+        return seen
 
     def episode(self, seed: int, sim: AlohaSim | None = None) -> ExpertEpisode:
         """Plan, execute on the mocap scene, replay the joints in ``sim`` (a joint scene of the same
