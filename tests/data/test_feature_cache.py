@@ -46,7 +46,7 @@ def _build(samples, policy, root, **kw):
 
 def test_cached_features_equal_online_encoders(tiny, tmp_path):
     _, policy, samples = tiny
-    cache = _build(samples, policy, tmp_path / "cache", batch_size=4)
+    cache = _build(samples, policy, tmp_path / "cache", batch_size=4, compute_dtype="fp32")
     cached = CachedSamples(samples, cache)
     for i in (0, 4, 7, len(samples) - 1):  # window clamped at the start, interior, last episode
         online = samples[i]
@@ -63,7 +63,7 @@ def test_cached_features_equal_online_encoders(tiny, tmp_path):
 def test_cached_batch_gives_the_online_loss(tiny, tmp_path):
     ds, policy, samples = tiny
     policy.set_normalization(policy_stats(dataset_stats(ds, "action")))
-    cached = CachedSamples(samples, _build(samples, policy, tmp_path / "cache"))
+    cached = CachedSamples(samples, _build(samples, policy, tmp_path / "cache", compute_dtype="fp32"))
     idx = [0, 3, 8, 12]
     collate = torch.utils.data.default_collate
     online = collate([samples[i] for i in idx])
@@ -77,8 +77,23 @@ def test_cached_batch_gives_the_online_loss(tiny, tmp_path):
     assert abs(float(l_other) - float(l_cached)) > 1e-3 * float(l_cached)  # the check can tell them apart
 
 
-def test_interrupted_build_resumes_without_recomputing(tiny, tmp_path):
+def test_compute_dtype_is_part_of_the_fingerprint(tiny, tmp_path):
+    """bf16 features (the deployment dtype on bf16-capable CPUs) never stand in for fp32 ones."""
     _, policy, samples = tiny
+    cache = _build(samples, policy, tmp_path / "cache", compute_dtype="bf16")
+    assert cache.fingerprint["compute_dtype"] == "bfloat16"
+    assert next(policy.encoders.parameters()).dtype == torch.float32  # built on a cast copy
+    FeatureCache.open(tmp_path / "cache", policy.encoders, policy.config, samples, compute_dtype="bf16")
+    with pytest.raises(CacheMismatchError, match="compute_dtype"):
+        FeatureCache.open(tmp_path / "cache", policy.encoders, policy.config, samples, compute_dtype="fp32")
+    ref = _build(samples, policy, tmp_path / "fp32", compute_dtype="fp32")
+    key = samples.config.cameras[0][1]
+    diff = np.abs(cache.vision(key, 0).astype(np.float32) - ref.vision(key, 0).astype(np.float32))
+    assert 0 < diff.mean() < 0.05  # bf16 rounding, not different features
+
+
+def test_interrupted_build_resumes_without_recomputing(tiny, tmp_path):
+    _, policy, samples = tiny  # fp32 compute: the counting stand-in encodes with the fp32 encoders
     enc = policy.encoders
     original = enc.encode_images
     calls = []
@@ -92,8 +107,8 @@ def test_interrupted_build_resumes_without_recomputing(tiny, tmp_path):
     # units: 2 episodes x 3 cameras; batch 3 -> episode 0 (6 frames) = 2 calls, episode 1 (9) = 3 calls
     enc.encode_images = lambda x: counting(x, fail_at=8)  # dies inside the 4th unit (episode 1, camera 0)
     with pytest.raises(KeyboardInterrupt):
-        _build(samples, policy, tmp_path / "cache", batch_size=3)
-    fp = encoder_fingerprint(enc, policy.config)
+        _build(samples, policy, tmp_path / "cache", batch_size=3, compute_dtype="fp32")
+    fp = encoder_fingerprint(enc, policy.config, "fp32")
     unit_dir = tmp_path / "cache" / fingerprint_key(fp) / "vision"
     done = sorted(p.name for p in unit_dir.rglob("episode_*.npy"))
     assert done == ["episode_000000.npy"] * 3
@@ -101,14 +116,14 @@ def test_interrupted_build_resumes_without_recomputing(tiny, tmp_path):
 
     calls.clear()
     enc.encode_images = lambda x: counting(x)
-    cache = _build(samples, policy, tmp_path / "cache", batch_size=3)
+    cache = _build(samples, policy, tmp_path / "cache", batch_size=3, compute_dtype="fp32")
     assert calls == [3, 3, 3] * 3  # only the three units of episode 1
     calls.clear()
-    _build(samples, policy, tmp_path / "cache", batch_size=3)
+    _build(samples, policy, tmp_path / "cache", batch_size=3, compute_dtype="fp32")
     assert calls == []  # complete: nothing to do
 
     enc.encode_images = original
-    fresh = _build(samples, policy, tmp_path / "fresh", batch_size=5)
+    fresh = _build(samples, policy, tmp_path / "fresh", batch_size=5, compute_dtype="fp32")
     for _, key in samples.config.cameras:
         for ep in (0, 1):
             np.testing.assert_array_equal(cache.vision(key, ep), fresh.vision(key, ep))

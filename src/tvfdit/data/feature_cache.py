@@ -16,6 +16,7 @@ leaves only finished units behind and a rerun computes just the missing ones.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import os
@@ -54,8 +55,18 @@ def weights_digest(module: torch.nn.Module) -> str:
     return h.hexdigest()
 
 
-def encoder_fingerprint(encoders: Any, policy_config: Any) -> dict[str, Any]:
-    """Everything the cached tokens depend on: encoder config, weights, input resolution, format."""
+def resolve_compute_dtype(encoders: Any, compute_dtype: str = "auto") -> torch.dtype:
+    """The dtype the encoders run in while caching: ``auto`` is the deployment rule of the
+    :class:`~tvfdit.models.inference.InferenceEngine` (bf16 on CUDA and on CPUs with bf16 matrix
+    units, else fp32), so the policy trains on features computed as they are at deployment."""
+    from tvfdit.models.inference import resolve_dtype
+
+    return resolve_dtype(compute_dtype, next(encoders.parameters()).device)
+
+
+def encoder_fingerprint(encoders: Any, policy_config: Any, compute_dtype: str = "auto") -> dict[str, Any]:
+    """Everything the cached tokens depend on: encoder config, weights, compute dtype, input resolution,
+    format."""
     if policy_config.encoder.is_smolvlm:
         raise ValueError(
             "the SmolVLM2 baseline encodes images and prompt jointly, so its features cannot be cached "
@@ -68,6 +79,7 @@ def encoder_fingerprint(encoders: Any, policy_config: Any) -> dict[str, Any]:
         "encoder": asdict(policy_config.encoder),
         "image_size": list(policy_config.image_size),
         "weights_sha256": weights_digest(encoders),
+        "compute_dtype": str(resolve_compute_dtype(encoders, compute_dtype)).replace("torch.", ""),
         "vision_dim": int(encoders.vision_dim),
         "num_patches": int(encoders.num_patches),
         "text_dim": int(encoders.text_dim),
@@ -276,6 +288,7 @@ def build_cache(
     batch_size: int = 64,
     progress: bool = True,
     log: Any = print,
+    compute_dtype: str = "auto",
 ) -> FeatureCache:
     """Encode every frame of every camera of ``samples``' episodes once; resumes an interrupted build.
 
@@ -284,9 +297,12 @@ def build_cache(
     """
     from tqdm.auto import tqdm
 
-    fp = encoder_fingerprint(encoders, policy_config)
+    fp = encoder_fingerprint(encoders, policy_config, compute_dtype)
     plan = plan_cache(samples, fp, root)
     log(plan.describe())
+    dtype = resolve_compute_dtype(encoders, compute_dtype)
+    if (plan.todo or plan.prompts_todo) and dtype != next(encoders.parameters()).dtype:
+        encoders = copy.deepcopy(encoders).to(dtype)  # a cast copy: the caller's weights stay as they are
     plan.dir.mkdir(parents=True, exist_ok=True)
     _check_or_write_meta(plan.dir, fp, dataset_signature(samples))
     _build_text(encoders, plan.dir, plan.prompts_todo)
@@ -332,7 +348,12 @@ class FeatureCache:
 
     @classmethod
     def open(
-        cls, root: str | os.PathLike, encoders: Any, policy_config: Any, samples: TrainingSamples
+        cls,
+        root: str | os.PathLike,
+        encoders: Any,
+        policy_config: Any,
+        samples: TrainingSamples,
+        compute_dtype: str = "auto",
     ) -> FeatureCache:
         """The cache under ``root`` that matches these encoders and covers ``samples``.
 
@@ -340,7 +361,7 @@ class FeatureCache:
         what differs) or of another dataset, :class:`CacheIncompleteError` when units are missing.
         """
         root = Path(root)
-        fp = encoder_fingerprint(encoders, policy_config)
+        fp = encoder_fingerprint(encoders, policy_config, compute_dtype)
         dir = root / fingerprint_key(fp)
         if not (dir / "fingerprint.json").exists():
             raise _no_match_error(root, fp)
