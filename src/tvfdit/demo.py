@@ -24,15 +24,15 @@ class DemoConfig:
     task: str = "transfer_cube"
     preset: str = "tiny"
     weights: str = "random"
-    episodes: int = 30  # recorded demonstrations
-    steps: int = 3000  # training micro-batches
+    episodes: int = 50  # recorded demonstrations
+    steps: int = 1200  # training micro-batches
     batch_size: int = 32
     lr: float = 1e-3
     prompt_variant: str = "detailed"  # the paper's prompt (c)
     eval_episodes: int = 20
     eval_seed: int = 100_000
     eval_max_steps: int | None = None  # None: the task's episode length
-    query_every: int = 2
+    query_every: int = 4
     videos: int = 2
     seed: int = 0
 

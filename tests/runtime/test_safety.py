@@ -71,3 +71,12 @@ def test_watchdog_trips_holds_reports_and_clears():
 def test_config_validation():
     with pytest.raises(ValueError, match="action_timeout_s=0"):
         SafetyConfig(action_timeout_s=0)
+
+
+def test_rate_limit_leaves_allowed_moves_exactly_as_asked():
+    prev = np.array([0.1, 0.2, 0.3], dtype=np.float32)
+    action = prev + np.array([0.01, -0.02, 0.5], dtype=np.float32)  # only the last exceeds 0.05
+    out, n = limit_rate(action, prev, np.full(3, 0.05, dtype=np.float32))
+    assert n == 1
+    assert out[0] == action[0] and out[1] == action[1]  # bit-exact: no float round-off counted as a change
+    assert out[2] == pytest.approx(0.35)

@@ -28,9 +28,9 @@ def clamp_to_limits(action: np.ndarray, low: np.ndarray, high: np.ndarray) -> tu
 
 def limit_rate(action: np.ndarray, previous: np.ndarray, max_delta: np.ndarray) -> tuple[np.ndarray, int]:
     """Limit ``|action - previous|`` to ``max_delta`` per joint (A,); returns it and #joints limited."""
-    delta = np.clip(action - previous, -max_delta, max_delta)
-    out = previous + delta
-    return out, int(np.count_nonzero(out != action))
+    over = np.abs(action - previous) > max_delta  # only these change (no float round-off elsewhere)
+    out = np.where(over, previous + np.clip(action - previous, -max_delta, max_delta), action)
+    return out, int(np.count_nonzero(over))
 
 
 @dataclass(frozen=True)
