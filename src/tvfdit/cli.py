@@ -21,7 +21,12 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "tvfdit.commands.demo",
     "tvfdit.sim.commands",
 )
-_BENCH_MODULES: tuple[str, ...] = ("tvfdit.runtime.bench", "tvfdit.commands.bench_inference", "tvfdit.train.bench", "tvfdit.sim.bench")
+_BENCH_MODULES: tuple[str, ...] = (
+    "tvfdit.runtime.bench",
+    "tvfdit.commands.bench_inference",
+    "tvfdit.train.bench",
+    "tvfdit.sim.bench",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
