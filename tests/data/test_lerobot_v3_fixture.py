@@ -1,4 +1,4 @@
-"""Reading a dataset written by lerobot 0.6.1 itself (see /work/shared/fixtures/README.md)."""
+"""Reading a dataset written by lerobot 0.6.1 itself (see tests/fixtures/README.md)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
 from tvfdit.data.stats import policy_stats
 from tvfdit.data.windows import ALOHA_CAMERAS
 
-FIXTURE = Path("/work/shared/fixtures/lerobot_v3_aloha_small")
+FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "lerobot_v3_aloha_small"
 CAMS = tuple(key for _, key in ALOHA_CAMERAS)
 LENGTHS = [30, 45, 20, 60, 35]
 TASKS = {

@@ -12,7 +12,7 @@ from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
 from tvfdit.data.stats import array_stats
 from tvfdit.data.windows import ALOHA_CAMERAS
 
-FIXTURE = Path("/work/shared/fixtures/lerobot_v3_aloha_small")
+FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "lerobot_v3_aloha_small"
 CAMS = tuple(key for _, key in ALOHA_CAMERAS)
 
 
