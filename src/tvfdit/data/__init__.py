@@ -7,8 +7,7 @@ lazily so that ``tvfdit --help`` does not load torch or PyAV.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from tvfdit._lazy import lazy_getattr
 
 _EXPORTS = {
     "LeRobotV3Dataset": "lerobot_v3",
@@ -26,8 +25,4 @@ _EXPORTS = {
 
 __all__ = sorted(_EXPORTS)
 
-
-def __getattr__(name: str) -> Any:
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(f"tvfdit.data.{_EXPORTS[name]}"), name)
-    raise AttributeError(f"module 'tvfdit.data' has no attribute {name!r}")
+__getattr__ = lazy_getattr("tvfdit.data", _EXPORTS)

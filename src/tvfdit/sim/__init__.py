@@ -11,10 +11,10 @@ Rendering is headless: ``MUJOCO_GL`` defaults to ``egl`` on Linux unless it is a
 
 from __future__ import annotations
 
-import importlib
 import os
 import sys
-from typing import Any
+
+from tvfdit._lazy import lazy_getattr
 
 if sys.platform.startswith("linux"):
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -43,10 +43,10 @@ _EXPORTS = {
     "SimConfig": "aloha",
     "AlohaSim": "aloha",
     "make_sim": "aloha",
-    "ExpertConfig": "expert",
+    "ScriptedExpert": "expert",
     "ExpertEpisode": "expert",
     "plan_waypoints": "expert",
-    "run_expert": "expert",
+    "interpolate": "expert",
     "PROMPTS": "prompts",
     "prompt_variants": "prompts",
     "RecordConfig": "record",
@@ -55,8 +55,4 @@ _EXPORTS = {
 
 __all__ = sorted(_EXPORTS)
 
-
-def __getattr__(name: str) -> Any:
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(f"tvfdit.sim.{_EXPORTS[name]}"), name)
-    raise AttributeError(f"module 'tvfdit.sim' has no attribute {name!r}")
+__getattr__ = lazy_getattr("tvfdit.sim", _EXPORTS)

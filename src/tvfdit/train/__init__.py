@@ -5,8 +5,7 @@ Imported lazily so that ``tvfdit --help`` does not load torch.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from tvfdit._lazy import lazy_getattr
 
 _EXPORTS = {
     "TrainConfig": "config",
@@ -19,8 +18,4 @@ _EXPORTS = {
 
 __all__ = sorted(_EXPORTS)
 
-
-def __getattr__(name: str) -> Any:
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(f"tvfdit.train.{_EXPORTS[name]}"), name)
-    raise AttributeError(f"module 'tvfdit.train' has no attribute {name!r}")
+__getattr__ = lazy_getattr("tvfdit.train", _EXPORTS)
