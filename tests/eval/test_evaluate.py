@@ -69,3 +69,23 @@ def test_disturbance_moves_the_object(infer, tmp_path):
         rollout(sim, infer, infer.spec, rcfg, seed=3)
         after = sim.object_pose(name)
         assert after[0] - before[0] == pytest.approx(0.1, abs=0.02)
+
+
+def test_rollout_feeds_the_measured_joints_to_a_state_token_policy(infer):
+    import dataclasses
+
+    from tvfdit.eval.rollout import rollout
+    from tvfdit.sim import make_sim
+
+    spec = dataclasses.replace(infer.spec, state_dim=14)
+    seen = []
+
+    def fake(model_input):
+        seen.append(model_input["state"].copy())
+        return np.repeat(model_input["state"][None], spec.chunk_size, axis=0)  # hold the current pose
+
+    with make_sim("transfer_cube", seed=5, image_size=spec.image_size) as sim:
+        r = rollout(sim, fake, spec, RolloutConfig(prompt="x", query_every=2, max_steps=5), seed=5)
+    assert len(seen) == 3 and all(s.dtype == np.float32 and s.shape == (14,) for s in seen)
+    np.testing.assert_allclose(seen[0], r.qpos[0], atol=1e-6)  # tick 0: the reset pose
+    np.testing.assert_allclose(seen[1], r.qpos[2], atol=1e-6)

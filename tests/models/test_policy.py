@@ -78,12 +78,32 @@ def test_dinov3_smollm2_baseline_shapes():
 def test_state_token_is_appended():
     cfg = get_preset("tiny").replace(state_dim=14)
     policy = TVFDiTPolicy(cfg).eval()
-    policy.set_normalization(unit_stats(14))
+    policy.set_normalization(unit_stats(14), unit_stats(14))
     obs = make_observation(cfg, batch=2)
     assert policy.condition(obs).shape == (2, 17, 128)
     del obs["state"]
     with pytest.raises(ObservationError, match="state"):
         policy.condition(obs)
+
+
+def test_state_is_normalised_with_its_own_statistics(tmp_path):
+    cfg = get_preset("tiny").replace(state_dim=2, norm_margin=0.0)
+    policy = TVFDiTPolicy(cfg).eval()
+    policy.set_normalization(unit_stats(14))
+    state = torch.tensor([[0.5, 10.0]])
+    with pytest.raises(MissingStatisticError, match="state normalisation statistics"):
+        policy.state_token(state, torch.float32)
+    policy.set_normalization(unit_stats(14), {"min": np.array([0.0, 0.0]), "max": np.array([1.0, 20.0])})
+    # [0.5, 10] is the middle of [0, 1] x [0, 20]: normalised to (0, 0) up to the 1e-6 margin
+    w, b = policy.state_proj.weight, policy.state_proj.bias
+    want = (torch.tensor([[0.0, 0.0]]) @ w.T + b).unsqueeze(1)
+    torch.testing.assert_close(policy.state_token(state, torch.float32), want, atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="state_dim=2"):
+        policy.set_normalization(unit_stats(14), unit_stats(3))
+    policy.save_pretrained(tmp_path / "p")
+    loaded = TVFDiTPolicy.from_pretrained(tmp_path / "p")
+    torch.testing.assert_close(loaded.state_token(state, torch.float32), want, atol=1e-5, rtol=0)
+    assert loaded.state_stats["max"] == [1.0, 20.0]
 
 
 def test_tiny_overfits_one_batch():

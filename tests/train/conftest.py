@@ -21,6 +21,7 @@ def write_dataset(root: Path, lengths=LENGTHS, seed: int = 0) -> Path:
     rng = np.random.default_rng(seed)
     feats = {key: video_feature(*SIZE) for _, key in ALOHA_CAMERAS}
     feats["action"] = vector_feature(14)
+    feats["observation.state"] = vector_feature(14)
     with LeRobotV3Writer(root, 50, feats, robot_type="aloha", encoding=VideoEncoding(lossless=True)) as w:
         for ep, n in enumerate(lengths):
             t = np.arange(n)[:, None]
@@ -32,6 +33,7 @@ def write_dataset(root: Path, lengths=LENGTHS, seed: int = 0) -> Path:
                 img[..., 2] = rng.integers(0, 50)
                 data[key] = img
             data["action"] = np.sin(0.3 * t + 0.5 * ep + np.arange(14)[None]).astype(np.float32)
+            data["observation.state"] = (3.0 * data["action"] + 1.0).astype(np.float32)
             w.add_episode(data, task="transfer the cube")
     return root
 

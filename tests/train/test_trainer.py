@@ -62,6 +62,25 @@ def test_resumed_run_matches_an_uninterrupted_one(dataset_root, small_recipe, tm
     ]
 
 
+def test_state_token_is_trained_with_the_training_split_state_statistics(
+    dataset_root, small_recipe, tmp_path
+):
+    from tvfdit.data.stats import dataset_stats
+
+    ds = LeRobotV3Dataset(dataset_root)
+    policy_cfg = get_preset("tiny").replace(state_dim=14)
+    trainer = Trainer(small_recipe.replace(steps=2, val_every=0, checkpoint_every=0), policy_cfg, ds, tmp_path / "run",
+                      progress=False, log=lambda *a: None)  # fmt: skip
+    want = dataset_stats(ds, "observation.state", trainer.data.train_episodes)
+    assert list(trainer.data.train_episodes) != ds.episode_indices  # the statistics exclude validation
+    assert trainer.policy.state_stats["min"] == pytest.approx(want["min"].tolist())
+    assert trainer.policy.state_stats["max"] == pytest.approx(want["max"].tolist())
+    trainer.fit()
+    loaded = TVFDiTPolicy.from_pretrained(tmp_path / "run" / "policy")
+    assert loaded.config.state_dim == 14
+    assert loaded.state_stats["max"] == pytest.approx(want["max"].tolist())
+
+
 @pytest.mark.slow
 def test_cli_cache_then_train_reduces_train_and_val_loss(dataset_root, tmp_path, capsys):
     root = tmp_path / "ds"

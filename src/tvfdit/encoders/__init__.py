@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
 
 import torch
@@ -115,7 +117,8 @@ class VisionLanguageEncoders(FrozenModule):
             d = path / "siglip2"
             d.mkdir(parents=True, exist_ok=True)
             tower = self.siglip2_text or self.siglip2_vision
-            tower.hf_config.save_pretrained(str(d))
+            with _quiet_transformers():  # its diff against SiglipTextConfig() warns about that default's ids
+                tower.hf_config.save_pretrained(str(d))
             if self.siglip2_text is not None and isinstance(self.siglip2_text.tokenizer, HFTokenizer):
                 self.siglip2_text.tokenizer.save(d)
         for name in ("smollm2", "smolvlm2"):
@@ -139,3 +142,16 @@ def _saved_width(saved: Path | None, default: int) -> int:
     import json
 
     return int(json.loads((saved / "config.json").read_text())["hidden_size"])
+
+
+@contextlib.contextmanager
+def _quiet_transformers() -> Iterator[None]:
+    """transformers logging at error level inside the block."""
+    from transformers.utils import logging as hf_logging
+
+    level = hf_logging.get_verbosity()
+    hf_logging.set_verbosity_error()
+    try:
+        yield
+    finally:
+        hf_logging.set_verbosity(level)

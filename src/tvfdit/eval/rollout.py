@@ -118,6 +118,8 @@ def rollout(
             frames.append(_video_frame(obs["images"], config.video_camera))
         if k % config.query_every == 0:
             model_input = {"images": history.stack(history.snapshot()), "prompt": config.prompt, "tick": k}
+            if spec.state_dim > 0:  # as the runtime does: the state token reads the measured joints
+                model_input["state"] = np.asarray(obs["qpos"][: spec.state_dim], dtype=np.float32)
             pending.append((k + config.latency_ticks, k, infer(model_input)))
         for item in [p for p in pending if p[0] <= k]:
             buffer.add(item[1], item[2])

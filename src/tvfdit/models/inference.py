@@ -141,8 +141,7 @@ class InferenceEngine:
         cond = policy.adapter(vision, text)
         state = inputs.check_state(observation, cfg, cond.shape[0])
         if state is not None:
-            token = policy.state_proj(state.to(self.device, cond.dtype)).unsqueeze(1)
-            cond = torch.cat([cond, token], dim=1)
+            cond = torch.cat([cond, policy.state_token(state, cond.dtype)], dim=1)
         _sync(self.device)
         self.last_timings.update(encoders=t1 - t0, adapter=time.perf_counter() - t1)
         return cond

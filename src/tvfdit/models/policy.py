@@ -52,7 +52,11 @@ class TVFDiTPolicy(nn.Module):
         self.expert = ActionExpert(cfg.expert, cfg.action_dim, cfg.chunk_size)
         self.register_buffer("action_low", torch.full((cfg.action_dim,), float("nan")))
         self.register_buffer("action_high", torch.full((cfg.action_dim,), float("nan")))
+        if cfg.state_dim:  # the state token's input is normalised like the actions
+            self.register_buffer("state_low", torch.full((cfg.state_dim,), float("nan")))
+            self.register_buffer("state_high", torch.full((cfg.state_dim,), float("nan")))
         self.stats: dict[str, list[float]] = {}
+        self.state_stats: dict[str, list[float]] = {}
         # prompt -> text features (L, Dt): precomputed ones of a deployment checkpoint (no text tower) ...
         self.prompt_table: dict[str, torch.Tensor] = {}
         # ... and, when ``cache_prompts``, those computed so far (the text tower is frozen: they never change)
@@ -60,13 +64,28 @@ class TVFDiTPolicy(nn.Module):
         self._prompt_cache: dict[tuple[str, torch.device, torch.dtype], torch.Tensor] = {}
 
     # ------------------------------------------------------------------ normalisation
-    def set_normalization(self, stats: Mapping[str, Any]) -> None:
-        """Action statistics of the training set (``min``/``max``, or ``q01``/``q99`` for quantile mode)."""
-        low, high = bounds_from_stats(stats, self.config.normalization, self.config.norm_margin)
-        if low.numel() != self.config.action_dim:
+    def set_normalization(
+        self, stats: Mapping[str, Any], state_stats: Mapping[str, Any] | None = None
+    ) -> None:
+        """Action statistics of the training set (``min``/``max``, or ``q01``/``q99`` for quantile mode),
+        and, for a policy with a state token (``state_dim > 0``), those of the state."""
+        cfg = self.config
+        low, high = bounds_from_stats(stats, cfg.normalization, cfg.norm_margin)
+        if low.numel() != cfg.action_dim:
             raise ValueError(
-                f"action statistics have {low.numel()} dims, the policy has action_dim={self.config.action_dim}"
+                f"action statistics have {low.numel()} dims, the policy has action_dim={cfg.action_dim}"
             )
+        if state_stats is not None:
+            if not cfg.state_dim:
+                raise ValueError("state statistics given, but the policy has no state token (state_dim=0)")
+            s_low, s_high = bounds_from_stats(state_stats, cfg.normalization, cfg.norm_margin)
+            if s_low.numel() != cfg.state_dim:
+                raise ValueError(
+                    f"state statistics have {s_low.numel()} dims, the policy has state_dim={cfg.state_dim}"
+                )
+            self.state_low.copy_(s_low)
+            self.state_high.copy_(s_high)
+            self.state_stats = {k: np.asarray(v, dtype=np.float64).tolist() for k, v in state_stats.items()}
         self.action_low.copy_(low)
         self.action_high.copy_(high)
         self.stats = {k: np.asarray(v, dtype=np.float64).tolist() for k, v in stats.items()}
@@ -82,6 +101,16 @@ class TVFDiTPolicy(nn.Module):
                 "the training set's action statistics (min/max) before training, or load a trained checkpoint"
             )
         return self.action_low.float(), self.action_high.float()
+
+    def _state_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        low, high = self.state_low, self.state_high
+        if not (torch.isfinite(low).all() and torch.isfinite(high).all()):
+            raise MissingStatisticError(
+                f"the policy has a state token (state_dim={self.config.state_dim}) but no state "
+                "normalisation statistics: call policy.set_normalization(action_stats, state_stats) with "
+                "the training set's state statistics, or load a trained checkpoint"
+            )
+        return low.float(), high.float()
 
     # ------------------------------------------------------------------ conditioning
     @property
@@ -142,9 +171,14 @@ class TVFDiTPolicy(nn.Module):
             cond = self.adapter(vision, text)  # (B, L, D)
         state = inputs.check_state(obs, cfg, cond.shape[0])
         if state is not None:
-            token = self.state_proj(state.to(self.device, cond.dtype)).unsqueeze(1)  # (B, 1, D)
-            cond = torch.cat([cond, token], dim=1)
+            cond = torch.cat([cond, self.state_token(state, cond.dtype)], dim=1)
         return cond
+
+    def state_token(self, state: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+        """Robot state (B, S) in robot units -> the condition's state token (B, 1, D)."""
+        s_low, s_high = self._state_bounds()
+        state = normalize(state.to(self.device).float(), s_low, s_high)  # (B, S) in [-1, 1]
+        return self.state_proj(state.to(dtype)).unsqueeze(1)
 
     # ------------------------------------------------------------------ training
     def compute_loss(
@@ -251,7 +285,8 @@ class TVFDiTPolicy(nn.Module):
                 "text_tower": deploy_prompts is None and self.encoders.text_tower is not None,
             }
             (tmp / "config.json").write_text(json.dumps(meta, indent=2))
-            (tmp / "normalization.json").write_text(json.dumps({"action": self.stats}, indent=2))
+            norm = {"action": self.stats, **({"state": self.state_stats} if self.state_stats else {})}
+            (tmp / "normalization.json").write_text(json.dumps(norm, indent=2))
             if meta["text_tower"]:
                 save_model(self, str(tmp / "model.safetensors"))
             else:
@@ -320,7 +355,8 @@ class TVFDiTPolicy(nn.Module):
             policy.prompt_table = _load_prompt_table(path / "prompts.safetensors")
         norm_file = path / "normalization.json"
         if norm_file.is_file():
-            policy.stats = json.loads(norm_file.read_text()).get("action", {})
+            norm = json.loads(norm_file.read_text())
+            policy.stats, policy.state_stats = norm.get("action", {}), norm.get("state", {})
         policy.eval()
         return policy.to(device) if device is not None else policy
 

@@ -49,6 +49,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--weights", default=None, choices=("pretrained", "random"),
                    help="encoder weights (default: random for tiny, pretrained otherwise)")  # fmt: skip
     p.add_argument("--prompt", default=None, help="replace every task by this prompt")
+    p.add_argument("--state-dim", type=int, default=None,
+                   help="add a state token over observation.state, N = its width (14 for ALOHA); default: "
+                        "the preset's, 0 = images and prompt only, as in the paper")  # fmt: skip
     p.add_argument(
         "--cache", default=None, help="feature cache root (default: next to the dataset, if there)"
     )
@@ -69,7 +72,7 @@ def _configs(args: argparse.Namespace):
     overrides = {f: getattr(args, f) for f, _ in _OVERRIDES.values() if getattr(args, f) is not None}
     last = latest_checkpoint(Path(args.out) / "checkpoints") if args.resume else None
     if last is not None:  # the run's own settings; only --steps may extend it
-        extra = sorted(set(overrides) - {"steps"})
+        extra = sorted(set(overrides) - {"steps"}) + (["state_dim"] if args.state_dim is not None else [])
         if extra:
             raise ConfigError(
                 f"--resume takes the run's saved settings; drop {extra} (only --steps may change)"
@@ -79,7 +82,10 @@ def _configs(args: argparse.Namespace):
         return cfg, PolicyConfig.from_dict(state["policy_config"]), state["prompt"]
     weights = args.weights or default_weights(args.preset)
     cfg = get_train_preset(args.recipe or args.preset).replace(**overrides)
-    return cfg, get_preset(args.preset, weights=weights), args.prompt
+    policy_config = get_preset(args.preset, weights=weights)
+    if args.state_dim is not None:
+        policy_config = policy_config.replace(state_dim=args.state_dim)
+    return cfg, policy_config, args.prompt
 
 
 def run(args: argparse.Namespace) -> int:

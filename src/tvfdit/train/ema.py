@@ -27,8 +27,9 @@ class EMA:
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
         params = dict(model.named_parameters())
-        for name, s in self.shadow.items():
-            s.lerp_(params[name].detach().float(), 1.0 - self.decay)  # s + (1 - d) (p - s)
+        shadows = list(self.shadow.values())
+        current = [params[name].detach().float() for name in self.shadow]
+        torch._foreach_lerp_(shadows, current, 1.0 - self.decay)  # s + (1 - d) (p - s), one fused call
         self.num_updates += 1
 
     @torch.no_grad()

@@ -105,12 +105,17 @@ class Trainer:
         self.policy = self._build_policy(policy_config, start)
         self.data = build_split(dataset, self.policy, cfg.val_fraction, cfg.seed, prompt, cache, self.log)
         if start is None:
-            stats = dataset_stats(dataset, self.data.sample_config.action_key, self.data.train_episodes)
-            self.policy.set_normalization(policy_stats(stats))  # exact statistics of the training split
+            sc, episodes = self.data.sample_config, self.data.train_episodes
+            stats = dataset_stats(dataset, sc.action_key, episodes)  # exact statistics of the training split
+            state_stats = None
+            if sc.state_key is not None:
+                state_stats = policy_stats(dataset_stats(dataset, sc.state_key, episodes), sc.state_key)
+            self.policy.set_normalization(policy_stats(stats), state_stats)
         self.policy.to(self.device).train()
         self.optimizer = torch.optim.AdamW(
             [p for p in self.policy.parameters() if p.requires_grad],
             lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay,
+            fused=self.device.type in ("cpu", "cuda"),  # one kernel for all parameters (CPU default: a loop)
         )  # fmt: skip
         self.ema = EMA(self.policy, cfg.ema_decay)
         self.noise = torch.Generator().manual_seed(cfg.seed * 1_000_003 + self.acc.process_index)
