@@ -90,3 +90,23 @@ def test_deployment_checkpoint_without_text_tower(tiny_cfg, tiny_policy, tmp_pat
     obs["prompt"] = ["scrub the tube", "insert the peg"]
     with pytest.raises(ObservationError, match=r"'scrub the tube'.*unknown to this deployment checkpoint"):
         deployed.sample_actions(obs)
+
+
+@pytest.mark.slow
+def test_compiled_path_equals_plain_path(tiny_cfg):
+    """torch.compile of towers, adapter and expert (inductor freezing on the CPU) changes no action."""
+    from helpers import unit_stats
+
+    torch.manual_seed(0)
+    policy = _perturbed(TVFDiTPolicy(tiny_cfg))
+    policy.set_normalization(unit_stats(tiny_cfg.action_dim))
+    plain = InferenceEngine(policy, PLAIN)
+    want = [
+        plain.sample_actions(o, torch.Generator().manual_seed(k))
+        for k, (o, _) in enumerate(_stream(tiny_cfg, 2))
+    ]
+    fast = InferenceEngine(policy, InferenceOptions(dtype="fp32", compile=True))
+    for k, (obs, ids) in enumerate(_stream(tiny_cfg, 2)):  # 9 new frames, then 3: two compiled shapes
+        out = fast.sample_actions(obs, torch.Generator().manual_seed(k), frame_ids=ids)
+        assert torch.allclose(out, want[k], atol=1e-4), (k, (out - want[k]).abs().max())
+    assert "_orig_mod" not in "".join(policy.state_dict())  # compiled in place: checkpoint keys unchanged

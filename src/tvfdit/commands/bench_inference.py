@@ -24,7 +24,11 @@ def register_bench(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--iters", type=int, default=10, help="timed chunks per path")
     p.add_argument("--warmup", type=int, default=2, help="untimed chunks per path")
     p.add_argument("--dtype", default="auto", choices=["auto", "fp32", "bf16", "fp16"], help="optimised path")
-    p.add_argument("--compile", action="store_true", help="torch.compile the action expert (optimised path)")
+    p.add_argument(
+        "--compile",
+        action="store_true",
+        help="torch.compile vision towers, adapter and action expert (optimised path; CPU: with freezing)",
+    )
     p.add_argument("--cuda-graphs", action="store_true", help="CUDA graphs for the denoising loop")
     p.add_argument("--skip-plain", action="store_true", help="only the optimised path")
     p.add_argument("--json", action="store_true", help="print one JSON object")

@@ -73,6 +73,11 @@ class Siglip2VisionEncoder(FrozenModule):
         super().__init__()
         self.cfg = cfg
         self.model = vision_model
+        # The pooling head's output is not used (we take the tokens before it). Its weights stay, so the
+        # parameter count and checkpoint keys match the hub model, but it is not run: on the CPU its
+        # nn.MultiheadAttention expands the key/value weights per token and took 60% of the tower's time.
+        if getattr(vision_model, "use_head", False):
+            vision_model.use_head = False
         self.hf_config = hf_config
         self.out_dim = int(hf_config.vision_config.hidden_size)
         self.image_size = int(hf_config.vision_config.image_size)

@@ -7,8 +7,11 @@
   all denoising times, are computed once per chunk (the plain path recomputes them every step);
 - ``dtype``: the weights are cast to bf16/fp16 (``auto``: bf16 on CUDA and on CPUs with bf16 matrix
   units, fp32 otherwise); the flow integration and the normalisation stay in fp32;
-- ``compile`` / ``cuda_graphs``: ``torch.compile`` of the action expert (``reduce-overhead`` mode, i.e.
-  CUDA graphs, for the denoising loop on a GPU).
+- ``compile``: ``torch.compile`` of the vision towers, the adapter and the action expert. On the CPU
+  with inductor's freezing (the frozen weights become constants: pre-packed for the matrix units and
+  folded), which takes the first chunk some tens of seconds;
+- ``cuda_graphs``: the action expert in ``reduce-overhead`` mode, i.e. CUDA graphs for the denoising
+  loop on a GPU.
 
 Attention always runs on fused scaled-dot-product attention.
 """
@@ -87,8 +90,21 @@ class InferenceEngine:
         self.last_timings: dict[str, float] = {}
         self._velocity = policy.expert
         if options.compile or options.cuda_graphs:
-            mode = "reduce-overhead" if options.cuda_graphs else "default"
-            self._velocity = torch.compile(policy.expert, mode=mode, dynamic=False)
+            self._compile(options)
+
+    def _compile(self, options: InferenceOptions) -> None:
+        policy = self.policy
+        kw: dict[str, Any] = {"dynamic": False}
+        if self.device.type == "cpu":
+            kw["options"] = {"freezing": True}  # weights are constants here: pre-pack and fold them
+        if options.compile:  # in place: the modules keep their names and state-dict keys
+            towers = [t for t in (policy.encoders.dinov3, policy.encoders.siglip2_vision) if t is not None]
+            for module in (*towers, policy.adapter):
+                if module is not None:
+                    module.compile(**kw)
+        if options.cuda_graphs:
+            kw = {"dynamic": False, "mode": "reduce-overhead"}
+        self._velocity = torch.compile(policy.expert, **kw)
 
     @property
     def device(self) -> torch.device:

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 _DEFAULTS = {  # preset -> (batch, warm-up steps, timed steps, episodes, frames per episode)
-    "tiny": (8, 2, 8, 3, 40),
+    "tiny": (8, 2, 16, 3, 40),
     "paper": (2, 1, 3, 2, 12),
 }
 
@@ -60,11 +60,18 @@ def synthetic_dataset(
 
 
 def measure(trainer: Any, warmup: int, steps: int) -> float:
-    """Seconds for ``steps`` micro-batches after ``warmup`` untimed ones."""
-    trainer.fit(stop_at=trainer.step + warmup)
-    t0 = time.perf_counter()
-    trainer.fit(stop_at=trainer.step + steps)
-    return time.perf_counter() - t0
+    """Seconds for ``steps`` micro-batches after ``warmup`` untimed ones, in one steady run.
+
+    The trainer logs every step (``log_every=1``) with the wall time of that step, data loading,
+    forward, backward and optimizer update included; the sum over the timed steps is returned (the
+    run's start-up, such as the loader and the TensorBoard writer, is not a training step).
+    """
+    start = len(trainer.history)
+    trainer.fit(stop_at=trainer.step + warmup + steps)
+    recs = [r for r in trainer.history[start:] if r["kind"] == "train"][warmup:]
+    if len(recs) != steps:
+        raise RuntimeError(f"expected {steps} timed steps in the training log, got {len(recs)}")
+    return sum(trainer.cfg.batch_size / r["samples_per_s"] for r in recs)
 
 
 def bench(preset: str, dataset: str | None = None, batch: int | None = None, warmup: int | None = None,
@@ -86,7 +93,7 @@ def bench(preset: str, dataset: str | None = None, batch: int | None = None, war
     # steps past the timed ones, so the run never reaches its end (no final checkpoint)
     recipe = get_train_preset(preset).replace(
         steps=warmup + steps + 1, batch_size=batch, grad_accum=1, val_fraction=0.0, checkpoint_every=0,
-        log_every=10**6, num_workers=0, warmup=0,
+        log_every=1, num_workers=0, warmup=0,
     )  # fmt: skip
     quiet = lambda *a, **k: None  # noqa: E731
     with tempfile.TemporaryDirectory(prefix="tvfdit-bench-") as tmp:
@@ -106,7 +113,7 @@ def bench(preset: str, dataset: str | None = None, batch: int | None = None, war
         out: dict[str, Any] = {"preset": preset, "weights": weights, "device": str(acc.device), "batch_size": batch,
                                "timed_steps": steps, "cache_build_s": cache_s,
                                "cache_frames_per_s": ds.num_frames * len(cfg.cameras) / cache_s}  # fmt: skip
-        for mode, cache in (("online", None), ("cached", Path(tmp) / "cache")):
+        for mode, cache in (("cached", Path(tmp) / "cache"), ("online", None)):
             trainer = Trainer(recipe, cfg, ds, Path(tmp) / f"run-{mode}", cache=cache, accelerator=acc,
                               progress=False, log=quiet)  # fmt: skip
             seconds = measure(trainer, warmup, steps)
