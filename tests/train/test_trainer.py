@@ -133,3 +133,15 @@ def test_two_process_accelerate_run_keeps_replicas_identical(dataset_root, tmp_p
     d2 = json.loads((run / "checkpoints" / "step-000000002" / "rng_rank0.json").read_text())["weights_sha256"]
     assert d2 != digests[0]  # and the weights did train between the checkpoints
     assert (run / "policy" / "model.safetensors").is_file()
+
+
+@pytest.mark.slow
+def test_compiled_training_step_matches_eager(dataset_root, small_recipe, tmp_path):
+    recipe = small_recipe.replace(steps=2, val_every=0, checkpoint_every=0)
+    cache = _build_cache(dataset_root, tmp_path / "cache", recipe.seed)
+    eager = _trainer(recipe, dataset_root, tmp_path / "a", cache=cache).fit()
+    compiled = _trainer(recipe.replace(compile=True), dataset_root, tmp_path / "b", cache=cache).fit()
+    a, b = _losses(eager), _losses(compiled)
+    assert a.keys() == b.keys() and len(a) == 2
+    for k in a:
+        assert abs(a[k] - b[k]) <= 1e-4, (k, a[k], b[k])

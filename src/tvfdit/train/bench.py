@@ -30,6 +30,7 @@ def register_bench(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default=None, help="cpu | cuda (default: cuda if available)")
     p.add_argument("--weights", default="random", choices=("random", "pretrained"),
                    help="encoder weights (default random: the speed does not depend on their values)")  # fmt: skip
+    p.add_argument("--compile", action="store_true", help="torch.compile the training step (both modes)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
 
@@ -75,7 +76,8 @@ def measure(trainer: Any, warmup: int, steps: int) -> float:
 
 
 def bench(preset: str, dataset: str | None = None, batch: int | None = None, warmup: int | None = None,
-          steps: int | None = None, device: str | None = None, weights: str = "random") -> dict[str, Any]:  # fmt: skip
+          steps: int | None = None, device: str | None = None, weights: str = "random",
+          compile: bool = False) -> dict[str, Any]:  # fmt: skip
     import torch
     from accelerate import Accelerator
 
@@ -93,7 +95,7 @@ def bench(preset: str, dataset: str | None = None, batch: int | None = None, war
     # steps past the timed ones, so the run never reaches its end (no final checkpoint)
     recipe = get_train_preset(preset).replace(
         steps=warmup + steps + 1, batch_size=batch, grad_accum=1, val_fraction=0.0, checkpoint_every=0,
-        log_every=1, num_workers=0, warmup=0,
+        log_every=1, num_workers=0, warmup=0, compile=compile,
     )  # fmt: skip
     quiet = lambda *a, **k: None  # noqa: E731
     with tempfile.TemporaryDirectory(prefix="tvfdit-bench-") as tmp:
@@ -111,6 +113,7 @@ def bench(preset: str, dataset: str | None = None, batch: int | None = None, war
         cache_s = time.perf_counter() - t0
         del policy
         out: dict[str, Any] = {"preset": preset, "weights": weights, "device": str(acc.device), "batch_size": batch,
+                               "compile": compile,
                                "timed_steps": steps, "cache_build_s": cache_s,
                                "cache_frames_per_s": ds.num_frames * len(cfg.cameras) / cache_s}  # fmt: skip
         for mode, cache in (("cached", Path(tmp) / "cache"), ("online", None)):
@@ -126,13 +129,20 @@ def bench(preset: str, dataset: str | None = None, batch: int | None = None, war
 
 def run(args: argparse.Namespace) -> int:
     r = bench(
-        args.preset, args.dataset, args.batch_size, args.warmup_steps, args.steps, args.device, args.weights
+        args.preset,
+        args.dataset,
+        args.batch_size,
+        args.warmup_steps,
+        args.steps,
+        args.device,
+        args.weights,
+        args.compile,
     )
     if args.json:
         print(json.dumps(r))
         return 0
     print(f"tvfdit bench train: preset {r['preset']}, {r['device']}, micro-batch {r['batch_size']}, "
-          f"{r['timed_steps']} timed steps")  # fmt: skip
+          f"{r['timed_steps']} timed steps{', compiled' if r['compile'] else ''}")  # fmt: skip
     print(f"{'mode':<10}{'samples/s':>12}")
     print(f"{'online':<10}{r['online_samples_per_s']:>12.2f}")
     print(f"{'cached':<10}{r['cached_samples_per_s']:>12.2f}")

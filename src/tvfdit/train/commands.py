@@ -59,6 +59,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--cpu", action="store_true", help="train on the CPU even if a GPU is there")
+    p.add_argument("--compile", action="store_const", const=True, default=None, dest="compile",
+                   help="torch.compile the training step (about 1.5x faster steps; the first ones compile)")  # fmt: skip
     for flag, (field, tp) in _OVERRIDES.items():
         p.add_argument(flag, type=tp, default=None, dest=field, help=f"TrainConfig.{field}")
     p.set_defaults(func=run)
@@ -70,6 +72,8 @@ def _configs(args: argparse.Namespace):
     from tvfdit.train.config import TrainConfig, get_train_preset
 
     overrides = {f: getattr(args, f) for f, _ in _OVERRIDES.values() if getattr(args, f) is not None}
+    if getattr(args, "compile", None):
+        overrides["compile"] = True
     last = latest_checkpoint(Path(args.out) / "checkpoints") if args.resume else None
     if last is not None:  # the run's own settings; only --steps may extend it
         extra = sorted(set(overrides) - {"steps"}) + (["state_dim"] if args.state_dim is not None else [])

@@ -35,6 +35,7 @@ class TrainConfig:
     schedule: Schedule = "constant"
     min_lr_ratio: float = 0.0
     precision: Precision = "auto"
+    compile: bool = False  # torch.compile the training forward/backward (the first steps compile)
     seed: int = 0
     val_fraction: float = 0.1
     val_every: int = 4_000

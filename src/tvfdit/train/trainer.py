@@ -124,6 +124,7 @@ class Trainer:
         if start is not None:
             self._load(start)
         self.model, self.optimizer = self.acc.prepare(PolicyLoss(self.policy), self.optimizer)
+        self._forward = torch.compile(self.model) if cfg.compile else self.model
 
     # ------------------------------------------------------------------------------------------ setup
     @property
@@ -188,7 +189,7 @@ class Trainer:
         sync = (self.step + 1) % self.cfg.grad_accum == 0
         with nullcontext() if sync else self.acc.no_sync(self.model):
             with self.autocast():
-                loss = self.model(batch, self.noise)
+                loss = self._forward(batch, self.noise)
             self.acc.backward(loss / self.cfg.grad_accum)
         if sync:
             self._optimizer_step()
