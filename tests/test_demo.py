@@ -13,7 +13,8 @@ def test_demo_end_to_end_tiny_budget(tmp_path, capsys):
 
     out = tmp_path / "demo"
     args = ["demo", "--out", str(out), "--episodes", "2", "--steps", "4", "--batch-size", "4",
-            "--eval-episodes", "1", "--eval-max-steps", "8", "--videos", "1", "--no-progress"]  # fmt: skip
+            "--eval-episodes", "1", "--eval-max-steps", "8", "--videos", "1", "--no-progress",
+            "--state-dim", "14"]  # fmt: skip
     assert main(args) == 0
     report = json.loads((out / "report.json").read_text())
     assert report["encoder_weights"] == "random" and "random" in report["encoder_weights_note"]
@@ -22,6 +23,10 @@ def test_demo_end_to_end_tiny_budget(tmp_path, capsys):
     assert report["evaluation"]["episodes"] == 1
     assert set(report["stage_seconds"]) == {"record demonstrations", "feature cache", "train", "evaluate"}
     assert (out / "train" / "policy" / "model.safetensors").is_file()
+    assert report["training"]["state_dim"] == 14  # the state token path: stats, training, rollout input
+    policy_meta = json.loads((out / "train" / "policy" / "config.json").read_text())["policy"]
+    assert policy_meta["state_dim"] == 14
+    assert "state" in json.loads((out / "train" / "policy" / "normalization.json").read_text())
     assert (out / "eval" / "report.json").is_file() and (out / "eval" / "joint_trajectories.png").is_file()
     assert (out / "eval" / report["evaluation"]["videos"][0]).stat().st_size > 0
     md = (out / "report.md").read_text()

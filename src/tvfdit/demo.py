@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import os
 import platform
 import time
 from collections.abc import Iterator
@@ -35,9 +36,16 @@ class DemoConfig:
     query_every: int = 4
     videos: int = 2
     seed: int = 0
+    state_dim: int = 0  # > 0: a state token over the measured joints (14 for ALOHA); 0 = the paper's inputs
+    compile: bool = False  # torch.compile the training step
+    record_workers: int = 0  # processes recording demonstrations at once; 0 = one per CPU core, up to 4
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "out", Path(self.out))
+        if self.record_workers < 0:
+            raise ValueError(
+                f"DemoConfig.record_workers={self.record_workers} must be >= 0 (0: one per core)"
+            )
         for name in ("episodes", "steps", "batch_size", "eval_episodes", "query_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"DemoConfig.{name}={getattr(self, name)} must be >= 1")
@@ -73,7 +81,7 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
     out = cfg.out
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
-    policy_cfg = get_preset(cfg.preset, weights=cfg.weights)
+    policy_cfg = get_preset(cfg.preset, weights=cfg.weights).replace(state_dim=cfg.state_dim)
     prompt = prompt_variants(cfg.task)[cfg.prompt_variant]
     data_dir, train_dir, eval_dir = out / "dataset", out / "train", out / "eval"
     start = time.perf_counter()
@@ -88,7 +96,8 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
             info = json.loads((data_dir / "meta" / "info.json").read_text())
             expert = info.get("tvfdit", {}).get("expert_success_rate")
         else:
-            rec = record_dataset(rec_cfg, resume=True, progress=progress)
+            workers = cfg.record_workers or min(os.cpu_count() or 1, 4)
+            rec = record_dataset(rec_cfg, resume=True, progress=progress, workers=workers)
             expert = rec.expert_success_rate
     dataset = LeRobotV3Dataset(data_dir)
 
@@ -114,7 +123,7 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
     with _stage("train", timings, log):
         recipe = get_train_preset(cfg.preset)
         tcfg = dataclasses.replace(
-            recipe, steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, seed=cfg.seed,
+            recipe, steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, seed=cfg.seed, compile=cfg.compile,
             checkpoint_every=0 if cfg.steps < 1000 else (cfg.steps // 4 // recipe.grad_accum) * recipe.grad_accum,
             val_every=max(cfg.steps // 10, 1),
         )  # fmt: skip
@@ -181,6 +190,8 @@ def _report(cfg, timings, wall, expert, episodes, history, evaluation, prompt) -
             "steps": cfg.steps,
             "batch_size": cfg.batch_size,
             "lr": cfg.lr,
+            "state_dim": cfg.state_dim,
+            "compile": cfg.compile,
             "train_loss": _losses(history, "train"),
             "val_loss": _losses(history, "val"),
         },

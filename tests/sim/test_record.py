@@ -78,3 +78,19 @@ def test_dataset_reads_back(resumed) -> None:
     assert detailed == {concise: prompt_variants("transfer_cube")["detailed"]}
     samples = TrainingSamples(ds, SampleConfig(prompt=detailed), load_images=False)
     assert samples[0]["prompt"] == prompt_variants("transfer_cube")["detailed"]
+
+
+def test_parallel_recording_gives_the_same_dataset(resumed, tmp_path) -> None:
+    """Two worker processes keep the first successful seeds in order, with the same episodes."""
+    from tvfdit.data import LeRobotV3Dataset
+
+    config, result, _ = resumed
+    par = RecordConfig(task="transfer_cube", episodes=2, out=tmp_path / "ds", seed=SEED, image_size=SIZE)
+    got = record_dataset(par, progress=False, workers=2)
+    assert got.kept_seeds == result.kept_seeds and got.failed_seeds == result.failed_seeds
+    a, b = LeRobotV3Dataset(config.out), LeRobotV3Dataset(par.out)
+    for ep in range(2):
+        for key in ("action", "observation.state"):
+            np.testing.assert_array_equal(a.episode_column(key, ep), b.episode_column(key, ep))
+    with pytest.raises(ValueError, match="workers"):
+        record_dataset(par, progress=False, overwrite=True, workers=0)

@@ -28,6 +28,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     rec.add_argument("--overwrite", action="store_true", help="replace an existing dataset / staging folder")
     rec.add_argument("--keep-staging", action="store_true", help="keep <out>.staging/ after writing")
+    rec.add_argument("--workers", type=int, default=1,
+                     help="seeds recorded at once, one process each (up to the CPU cores)")  # fmt: skip
     rec.set_defaults(func=record_command)
 
 
@@ -48,8 +50,9 @@ def record_command(args: argparse.Namespace) -> int:
         raise ConfigError(str(err)) from err
     try:
         result = record_dataset(
-            config, resume=args.resume, overwrite=args.overwrite, keep_staging=args.keep_staging
-        )
+            config, resume=args.resume, overwrite=args.overwrite, keep_staging=args.keep_staging,
+            workers=args.workers,
+        )  # fmt: skip
     except (FileExistsError, ValueError, RuntimeError) as err:
         raise ConfigError(str(err)) from err
     except KeyboardInterrupt:

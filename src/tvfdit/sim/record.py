@@ -21,7 +21,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -169,6 +169,50 @@ def _load_staged(staging: Path, seed: int) -> dict[str, np.ndarray]:
 # ---------------------------------------------------------------------------------- recording
 
 
+class _SeedRecorder:
+    """Runs the expert for one seed and stages the result; owns its sims (one per process)."""
+
+    def __init__(self, config: RecordConfig) -> None:
+        from tvfdit.sim.aloha import AlohaSim, SimConfig
+        from tvfdit.sim.expert import ScriptedExpert
+
+        size = (config.image_size, config.image_size)
+        self.config = config
+        self.sim = AlohaSim(SimConfig(task=config.task, cameras=config.cameras, image_size=size))
+        self.blind = AlohaSim(SimConfig(task=config.task, cameras=()))
+        self.expert = ScriptedExpert(config.task)
+
+    def __call__(self, seed: int) -> bool:
+        ep = self.expert.episode(seed, self.blind)  # cheap: no rendering for the seeds that fail
+        if ep.success:  # the sim is deterministic: the same replay again, with the cameras
+            ep = self.expert.replay(seed, ep.actions, ep.mocap_max_reward, self.sim)
+        if ep.success:
+            _stage_episode(self.config.staging, ep)
+        else:
+            _atomic_write(_stage_path(self.config.staging, seed, False), lambda f: f.write(b""))
+        return bool(ep.success)
+
+    def close(self) -> None:
+        for s in (self.sim, self.blind):
+            s.close()
+
+
+_WORKER: _SeedRecorder | None = None
+
+
+def _worker_init(config: RecordConfig) -> None:
+    global _WORKER
+    # one software-GL renderer per process: rasterise in the calling thread (Mesa llvmpipe's own
+    # threads would compete with the other workers for the same cores)
+    os.environ.setdefault("LP_NUM_THREADS", "0")
+    _WORKER = _SeedRecorder(config)
+
+
+def _worker_record(seed: int) -> tuple[int, bool]:
+    assert _WORKER is not None
+    return seed, _WORKER(seed)
+
+
 def record_dataset(
     config: RecordConfig,
     *,
@@ -177,56 +221,53 @@ def record_dataset(
     keep_staging: bool = False,
     progress: bool = True,
     on_episode: Callable[[int, bool], None] | None = None,
+    workers: int = 1,
 ) -> RecordResult:
     """Record ``config.episodes`` successful expert demonstrations and write the dataset.
 
+    ``workers`` > 1 records that many seeds at once in worker processes (each with its own sims and
+    renderer); the dataset is the same as with one: the first ``episodes`` successful seeds in order.
     ``on_episode(seed, kept)`` is called after each seed is staged (a hook for progress or tests).
     """
     from tqdm import tqdm
 
-    from tvfdit.sim.aloha import AlohaSim, SimConfig
-    from tvfdit.sim.expert import ScriptedExpert
-
+    if workers < 1:
+        raise ValueError(f"workers={workers} must be >= 1")
     done = _open_staging(config, resume, overwrite)
     result = RecordResult(out=config.out)
     seeds = range(config.seed, config.seed + config.attempts)
     kept = [s for s in seeds if done.get(s)]
-    sim: Any = None
-    blind: Any = None
-    expert: Any = None
     bar = tqdm(total=config.episodes, initial=min(len(kept), config.episodes), desc=f"record {config.task}",
                unit="ep", disable=not progress)  # fmt: skip
+
+    def n_kept() -> int:
+        return sum(done.get(s, False) for s in seeds)
+
+    def finished(seed: int, ok: bool) -> None:
+        done[seed] = ok
+        result.recorded_seeds.append(seed)
+        bar.update(int(ok))
+        bar.set_postfix(expert_success=f"{sum(done.values())}/{len(done)}")
+        if on_episode is not None:
+            on_episode(seed, ok)
+
+    todo = (s for s in seeds if s not in done)
     try:
-        for seed in seeds:
-            if sum(done.get(s, False) for s in seeds) >= config.episodes:
-                break
-            if seed in done:
-                continue
-            if sim is None:
-                size = (config.image_size, config.image_size)
-                sim = AlohaSim(
-                    SimConfig(task=config.task, cameras=config.cameras, image_size=size), seed=seed
-                )
-                blind = AlohaSim(SimConfig(task=config.task, cameras=()), seed=seed)
-                expert = ScriptedExpert(config.task)
-            ep = expert.episode(seed, blind)  # cheap: no rendering for the seeds that fail
-            if ep.success:  # the sim is deterministic: the same replay again, with the cameras
-                ep = expert.replay(seed, ep.actions, ep.mocap_max_reward, sim)
-            if ep.success:
-                _stage_episode(config.staging, ep)
-                bar.update(1)
-            else:
-                _atomic_write(_stage_path(config.staging, seed, False), lambda f: f.write(b""))
-            done[seed] = ep.success
-            result.recorded_seeds.append(seed)
-            bar.set_postfix(expert_success=f"{sum(done.values())}/{len(done)}")
-            if on_episode is not None:
-                on_episode(seed, ep.success)
+        if workers == 1:
+            recorder: _SeedRecorder | None = None
+            try:
+                for seed in todo:
+                    if n_kept() >= config.episodes:
+                        break
+                    recorder = recorder or _SeedRecorder(config)
+                    finished(seed, recorder(seed))
+            finally:
+                if recorder is not None:
+                    recorder.close()
+        else:
+            _record_parallel(config, todo, n_kept, finished, workers)
     finally:
         bar.close()
-        for s in (sim, blind):
-            if s is not None:
-                s.close()
     kept = sorted(s for s in seeds if done.get(s))[: config.episodes]
     result.kept_seeds = kept
     result.failed_seeds = sorted(
@@ -242,6 +283,39 @@ def record_dataset(
     if not keep_staging:
         shutil.rmtree(config.staging)
     return result
+
+
+def _record_parallel(
+    config: RecordConfig,
+    todo: Iterator[int],
+    n_kept: Callable[[], int],
+    finished: Callable[[int, bool], None],
+    workers: int,
+) -> None:
+    """Keep ``workers`` seeds in flight, in seed order, until enough have succeeded (spawned processes:
+    a GL context does not survive a fork)."""
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    ctx = mp.get_context("spawn")
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init, initargs=(config,)) as pool:
+        flying: set = set()
+        try:
+            while True:
+                while len(flying) < workers and n_kept() + len(flying) < config.episodes:
+                    seed = next(todo, None)
+                    if seed is None:
+                        break
+                    flying.add(pool.submit(_worker_record, seed))
+                if not flying:
+                    return
+                ready, flying = wait(flying, return_when=FIRST_COMPLETED)
+                for fut in sorted(ready, key=lambda f: f.result()[0]):
+                    finished(*fut.result())
+        except BaseException:
+            for fut in flying:
+                fut.cancel()
+            raise
 
 
 def _write_dataset(config: RecordConfig, result: RecordResult, progress: bool) -> None:
