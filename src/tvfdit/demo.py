@@ -39,6 +39,7 @@ class DemoConfig:
     state_dim: int = 0  # > 0: a state token over the measured joints (14 for ALOHA); 0 = the paper's inputs
     compile: bool = False  # torch.compile the training step
     record_workers: int = 0  # processes recording demonstrations at once; 0 = one per CPU core, up to 4
+    approach_noise: float = 0.0  # metres: the expert's first waypoint above the cube is off by up to this
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "out", Path(self.out))
@@ -89,8 +90,9 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
     with _stage("record demonstrations", timings, log):
         image_size = policy_cfg.image_size[0]
         rec_cfg = RecordConfig(
-            task=cfg.task, episodes=cfg.episodes, out=data_dir, seed=cfg.seed, image_size=image_size
-        )
+            task=cfg.task, episodes=cfg.episodes, out=data_dir, seed=cfg.seed, image_size=image_size,
+            approach_noise=cfg.approach_noise,
+        )  # fmt: skip
         if (data_dir / "meta" / "info.json").exists():
             log(f"dataset {data_dir} exists: reusing it")
             info = json.loads((data_dir / "meta" / "info.json").read_text())
@@ -185,7 +187,11 @@ def _report(cfg, timings, wall, expert, episodes, history, evaluation, prompt) -
         else "pretrained",
         "prompt": prompt,
         "prompt_variant": cfg.prompt_variant,
-        "dataset": {"episodes": episodes, "expert_success_rate": expert},
+        "dataset": {
+            "episodes": episodes,
+            "expert_success_rate": expert,
+            "approach_noise": cfg.approach_noise,
+        },
         "training": {
             "steps": cfg.steps,
             "batch_size": cfg.batch_size,

@@ -104,3 +104,31 @@ def test_plan_depends_on_object_pose() -> None:
     b = plan_waypoints("transfer_cube", object_poses("transfer_cube", 1), start)
     assert a["right"][2].xyz != b["right"][2].xyz  # the grasp follows the cube
     assert a["left"][1].xyz == b["left"][1].xyz  # the hand-over point does not
+
+
+def test_approach_noise_moves_only_the_first_waypoint_above_the_object() -> None:
+    from tvfdit.sim.scenes import object_poses
+
+    start = {s: (np.zeros(3), np.array([1.0, 0, 0, 0])) for s in ("left", "right")}
+    poses = object_poses("transfer_cube", 3)
+    noisy = ScriptedExpert("transfer_cube", approach_noise=0.05)
+    off = noisy.approach_offsets(3)
+    assert all(np.linalg.norm(v) <= 0.05 and v[2] == 0.0 for v in off.values())
+    assert np.linalg.norm(off["right"]) > 0 and np.array_equal(
+        off["right"], noisy.approach_offsets(3)["right"]
+    )
+    assert not np.array_equal(off["right"], noisy.approach_offsets(4)["right"])  # each seed its own
+    assert all(not v.any() for v in ScriptedExpert("transfer_cube").approach_offsets(3).values())
+    a = plan_waypoints("transfer_cube", poses, start)
+    b = plan_waypoints("transfer_cube", poses, start, approach=off)
+    np.testing.assert_allclose(np.subtract(b["right"][1].xyz, a["right"][1].xyz), off["right"])
+    assert [w.xyz for w in b["right"][2:]] == [w.xyz for w in a["right"][2:]]  # the grasp is unchanged
+    with pytest.raises(ValueError, match="approach_noise"):
+        ScriptedExpert("transfer_cube", approach_noise=-0.01)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", ["transfer_cube", "insertion"])
+def test_expert_with_approach_noise_still_succeeds(task: str) -> None:
+    ep = ScriptedExpert(task, approach_noise=0.05).episode(SEEDS[0])
+    assert ep.success, (task, ep.max_reward)

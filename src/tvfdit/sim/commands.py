@@ -28,6 +28,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     rec.add_argument("--overwrite", action="store_true", help="replace an existing dataset / staging folder")
     rec.add_argument("--keep-staging", action="store_true", help="keep <out>.staging/ after writing")
+    rec.add_argument("--approach-noise", type=float, default=0.0,
+                     help="metres: the expert first goes to a point up to this far off above the object, "
+                          "then corrects (demonstrations that show recovery); default 0")  # fmt: skip
     rec.add_argument("--workers", type=int, default=1,
                      help="seeds recorded at once, one process each (up to the CPU cores)")  # fmt: skip
     rec.set_defaults(func=record_command)
@@ -45,6 +48,7 @@ def record_command(args: argparse.Namespace) -> int:
             seed=args.seed,
             image_size=args.image_size,
             max_attempts=args.max_attempts,
+            approach_noise=args.approach_noise,
         )
     except ValueError as err:
         raise ConfigError(str(err)) from err

@@ -155,7 +155,10 @@ def _tracking_error(seen: dict[str, np.ndarray], side: str, planned: np.ndarray)
 
 
 def _plan_transfer_cube(
-    poses: dict[str, np.ndarray], start: dict[str, Pose], seen: dict[str, np.ndarray] | None
+    poses: dict[str, np.ndarray],
+    start: dict[str, Pose],
+    seen: dict[str, np.ndarray] | None,
+    approach: dict[str, np.ndarray],
 ) -> dict[str, list[Waypoint]]:
     (l0, lq0), (r0, rq0) = start["left"], start["right"]
     down, side = _DOWN["right"], _SIDEWAYS
@@ -168,7 +171,7 @@ def _plan_transfer_cube(
         grip_l = grip_l + _tracking_error(seen, "left", wait_l)
     right = [
         _wp(0, r0, rq0, 0.0),
-        _wp(90, _pick(poses, "red_box_joint", above=0.095), down, 1.0),  # above the cube, open
+        _wp(90, _pick(poses, "red_box_joint", above=0.095) + approach["right"], down, 1.0),  # above it, open
         _wp(130, _pick(poses, "red_box_joint"), down, 1.0),  # fingers around it
         _wp(170, _pick(poses, "red_box_joint"), down, 0.0),  # grasp
         _wp(200, HANDOVER + _v(0.05, 0, 0), down, 0.0),  # lift and carry
@@ -192,7 +195,10 @@ def _plan_transfer_cube(
 
 
 def _plan_insertion(
-    poses: dict[str, np.ndarray], start: dict[str, Pose], seen: dict[str, np.ndarray] | None
+    poses: dict[str, np.ndarray],
+    start: dict[str, Pose],
+    seen: dict[str, np.ndarray] | None,
+    approach: dict[str, np.ndarray],
 ) -> dict[str, list[Waypoint]]:
     (l0, lq0), (r0, rq0) = start["left"], start["right"]
     dl, dr = _DOWN["left"], _DOWN["right"]
@@ -216,7 +222,9 @@ def _plan_insertion(
     check = CHECK["insertion"]
     left = [
         _wp(0, l0, lq0, 0.0),
-        _wp(120, _pick(poses, "blue_socket_joint", above=0.11), dl, 1.0),  # above the socket, open
+        _wp(
+            120, _pick(poses, "blue_socket_joint", above=0.11) + approach["left"], dl, 1.0
+        ),  # above the socket
         _wp(170, _pick(poses, "blue_socket_joint"), dl, 1.0),  # fingers around its wall
         _wp(220, _pick(poses, "blue_socket_joint"), dl, 0.0),  # grasp
         _wp(285, hold_l, dl, 0.0),  # lift it to the meeting point and hold it there
@@ -224,7 +232,7 @@ def _plan_insertion(
     ]
     right = [
         _wp(0, r0, rq0, 0.0),
-        _wp(120, _pick(poses, "red_peg_joint", above=0.11), dr, 1.0),  # above the peg, open
+        _wp(120, _pick(poses, "red_peg_joint", above=0.11) + approach["right"], dr, 1.0),  # above the peg
         _wp(170, _pick(poses, "red_peg_joint"), dr, 1.0),
         _wp(220, _pick(poses, "red_peg_joint"), dr, 0.0),  # grasp
         _wp(285, hold_r, dr, 0.0),  # lift it to face the socket
@@ -241,6 +249,7 @@ def plan_waypoints(
     poses: dict[str, np.ndarray],
     start: dict[str, Pose],
     seen: dict[str, np.ndarray] | None = None,
+    approach: dict[str, np.ndarray] | None = None,
 ) -> dict[str, list[Waypoint]]:
     """The waypoints of each hand (``{"left": [...], "right": [...]}``) for objects at ``poses``
     (:func:`tvfdit.sim.scenes.object_poses`), from the mocap poses ``start`` (side -> (xyz, quat)).
@@ -249,11 +258,15 @@ def plan_waypoints(
     their objects: each object's pose (free joint -> (7,) x, y, z, qw, qx, qy, qz) and each hand's
     grasp-point pose (``"left"`` / ``"right"`` -> (7,), :func:`tvfdit.sim.scenes.hand_pose`). The
     waypoints after that step then aim at where the objects really are (those up to it do not
-    depend on ``seen``).
+    depend on ``seen``). ``approach``: side -> (3,) offset of the waypoint above the object a hand
+    goes to first (None: none); the hand then corrects to the grasp itself, so a demonstration shows
+    how to recover from an approach that is off.
     """
     scenes.task_spec(task)
     plan = _plan_transfer_cube if task == "transfer_cube" else _plan_insertion
-    return plan(poses, start, seen)
+    zero = np.zeros(3)
+    approach = {side: np.asarray((approach or {}).get(side, zero), dtype=np.float64) for side in scenes.HANDS}
+    return plan(poses, start, seen, approach)
 
 
 def interpolate(waypoints: list[Waypoint], n_steps: int) -> np.ndarray:
@@ -322,8 +335,11 @@ class ScriptedExpert:
     """Plans and executes the scripted demonstration of ``task`` for a seed (the mocap scene and
     its joint-scene twin are built once and reused)."""
 
-    def __init__(self, task: str) -> None:
+    def __init__(self, task: str, approach_noise: float = 0.0) -> None:
+        if approach_noise < 0:
+            raise ValueError(f"approach_noise={approach_noise} must be >= 0 (metres)")
         self.task = task
+        self.approach_noise = float(approach_noise)
         self.spec = scenes.task_spec(task)
         self._mocap = scenes.make_environment(task, mocap=True)
         self._twin = scenes.make_environment(task, mocap=False)
@@ -345,7 +361,8 @@ class ScriptedExpert:
         data = self._mocap.physics.data
         start = {s: (data.mocap_pos[i].copy(), data.mocap_quat[i].copy()) for i, s in enumerate(scenes.HANDS)}
         n = self.spec.episode_len
-        plan = plan_waypoints(self.task, poses, start)
+        approach = self.approach_offsets(seed)
+        plan = plan_waypoints(self.task, poses, start, approach=approach)
         left, right = interpolate(plan["left"], n), interpolate(plan["right"], n)  # (N, 8) each
         joints = np.empty((n, 14), dtype=np.float32)
         best = 0
@@ -353,7 +370,7 @@ class ScriptedExpert:
         reached = self._twin.task.get_qpos(self._twin.physics)  # (14,) the joint scene's
         for t in range(n):
             if t == CHECK[self.task]:  # look where the objects and hands are; re-aim the rest of the plan
-                plan = plan_waypoints(self.task, poses, start, self._look(self._twin.physics))
+                plan = plan_waypoints(self.task, poses, start, self._look(self._twin.physics), approach)
                 left, right = interpolate(plan["left"], n), interpolate(plan["right"], n)
             step = self._mocap.step(np.concatenate([left[t], right[t]]))  # (16,)
             best = max(best, int(step.reward))
@@ -366,6 +383,17 @@ class ScriptedExpert:
             # the joint scene takes the target as a replay sends it (float32 -> float64)
             reached = self._twin.step(joints[t].astype(np.float64)).observation["qpos"]
         return joints, best
+
+    def approach_offsets(self, seed: int) -> dict[str, np.ndarray]:
+        """Side -> (3,) horizontal offset of the first waypoint above an object, uniform in a disc of
+        radius ``approach_noise``, fixed by the seed (all zero without noise)."""
+        rng = np.random.default_rng([seed, 0x61707072])  # its own stream: the object poses are unchanged
+        out = {}
+        for side in scenes.HANDS:
+            r = self.approach_noise * np.sqrt(rng.uniform())
+            a = rng.uniform(0.0, 2 * np.pi)
+            out[side] = np.array([r * np.cos(a), r * np.sin(a), 0.0])
+        return out
 
     def _look(self, physics: object) -> dict[str, np.ndarray]:
         """Object poses (free joint -> (7,)) and hand grasp-point poses (side -> (7,)) in ``physics``."""

@@ -57,6 +57,7 @@ class RecordConfig:
     image_size: int = 224
     cameras: tuple[str, ...] = CAMERAS
     max_attempts: int | None = None
+    approach_noise: float = 0.0  # metres: the expert's first waypoint above an object is off by up to this
 
     def __post_init__(self) -> None:
         scenes.task_spec(self.task)
@@ -68,6 +69,8 @@ class RecordConfig:
             raise ValueError(f"RecordConfig.image_size={self.image_size} must be even and >= 8 (H.264)")
         if not 0 <= self.seed < 2**31:
             raise ValueError(f"RecordConfig.seed={self.seed} must be in [0, 2**31)")
+        if self.approach_noise < 0:
+            raise ValueError(f"RecordConfig.approach_noise={self.approach_noise} must be >= 0 (metres)")
         unknown = [c for c in self.cameras if c not in CAMERA_KEYS]
         if unknown:
             raise ValueError(f"RecordConfig.cameras: {unknown} have no dataset key; use {list(CAMERA_KEYS)}")
@@ -87,6 +90,7 @@ class RecordConfig:
             "seed": self.seed,
             "image_size": self.image_size,
             "cameras": list(self.cameras),
+            "approach_noise": self.approach_noise,
         }
 
 
@@ -140,6 +144,7 @@ def _open_staging(config: RecordConfig, resume: bool, overwrite: bool) -> dict[i
     path = staging / "manifest.json"
     if path.exists():
         old = json.loads(path.read_text())
+        old.setdefault("approach_noise", 0.0)  # staged before the option existed
         if old != manifest:
             diff = {k: (old.get(k), v) for k, v in manifest.items() if old.get(k) != v}
             raise ValueError(
@@ -180,7 +185,7 @@ class _SeedRecorder:
         self.config = config
         self.sim = AlohaSim(SimConfig(task=config.task, cameras=config.cameras, image_size=size))
         self.blind = AlohaSim(SimConfig(task=config.task, cameras=()))
-        self.expert = ScriptedExpert(config.task)
+        self.expert = ScriptedExpert(config.task, config.approach_noise)
 
     def __call__(self, seed: int) -> bool:
         ep = self.expert.episode(seed, self.blind)  # cheap: no rendering for the seeds that fail
