@@ -95,7 +95,9 @@ class TVFDiTPolicy(nn.Module):
         return bool(torch.isfinite(self.action_low).all() and torch.isfinite(self.action_high).all())
 
     def _bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
-        if not self.has_normalization:
+        # the check reads tensor values: eager only (a compiled training step would break its graph on
+        # it every step; the trainer sets the statistics before it compiles)
+        if not torch.compiler.is_compiling() and not self.has_normalization:
             raise MissingStatisticError(
                 "the policy has no action normalisation statistics: call policy.set_normalization(stats) with "
                 "the training set's action statistics (min/max) before training, or load a trained checkpoint"
@@ -104,7 +106,9 @@ class TVFDiTPolicy(nn.Module):
 
     def _state_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
         low, high = self.state_low, self.state_high
-        if not (torch.isfinite(low).all() and torch.isfinite(high).all()):
+        if not torch.compiler.is_compiling() and not (
+            torch.isfinite(low).all() and torch.isfinite(high).all()
+        ):
             raise MissingStatisticError(
                 f"the policy has a state token (state_dim={self.config.state_dim}) but no state "
                 "normalisation statistics: call policy.set_normalization(action_stats, state_stats) with "
