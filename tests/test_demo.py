@@ -14,7 +14,7 @@ def test_demo_end_to_end_tiny_budget(tmp_path, capsys):
     out = tmp_path / "demo"
     args = ["demo", "--out", str(out), "--episodes", "2", "--steps", "4", "--batch-size", "4",
             "--eval-episodes", "1", "--eval-max-steps", "8", "--videos", "1", "--no-progress",
-            "--state-dim", "14"]  # fmt: skip
+            "--state-dim", "14", "--no-compile"]  # fmt: skip
     assert main(args) == 0
     report = json.loads((out / "report.json").read_text())
     assert report["encoder_weights"] == "random" and "random" in report["encoder_weights_note"]

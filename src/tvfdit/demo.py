@@ -25,8 +25,8 @@ class DemoConfig:
     task: str = "transfer_cube"
     preset: str = "tiny"
     weights: str = "random"
-    episodes: int = 50  # recorded demonstrations
-    steps: int = 1200  # training micro-batches
+    episodes: int = 75  # recorded demonstrations
+    steps: int = 1500  # training micro-batches
     batch_size: int = 32
     lr: float = 1e-3
     prompt_variant: str = "detailed"  # the paper's prompt (c)
@@ -36,10 +36,10 @@ class DemoConfig:
     query_every: int = 4
     videos: int = 2
     seed: int = 0
-    state_dim: int = 0  # > 0: a state token over the measured joints (14 for ALOHA); 0 = the paper's inputs
-    compile: bool = False  # torch.compile the training step
+    state_dim: int = 14  # a state token over the measured joints (0 = the paper's inputs: images, prompt)
+    compile: bool = True  # torch.compile the training step (about 1.5x faster on the CPU)
     record_workers: int = 0  # processes recording demonstrations at once; 0 = one per CPU core, up to 4
-    approach_noise: float = 0.0  # metres: the expert's first waypoint above the cube is off by up to this
+    approach_noise: float = 0.05  # metres: the expert's first waypoint above the cube is off by up to this
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "out", Path(self.out))
