@@ -35,19 +35,24 @@ def register_bench(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def matmul_gflops(device, dtype, n: int = 2048, reps: int = 10) -> float:
+def matmul_gflops(device, dtype, n: int = 2048, reps: int = 10, trials: int = 5) -> float:
+    """The best of ``trials`` timings of ``reps`` n x n matmuls: the machine's peak, not its average
+    under whatever else runs (a lower peak would flatter the achieved fraction)."""
     import torch
 
     a = torch.randn(n, n, device=device).to(dtype)
     b = torch.randn(n, n, device=device).to(dtype)
     for _ in range(3):
         a @ b
-    _sync(device)
-    start = time.perf_counter()
-    for _ in range(reps):
-        a @ b
-    _sync(device)
-    return 2 * n**3 * reps / (time.perf_counter() - start) / 1e9
+    best = 0.0
+    for _ in range(trials):
+        _sync(device)
+        start = time.perf_counter()
+        for _ in range(reps):
+            a @ b
+        _sync(device)
+        best = max(best, 2 * n**3 * reps / (time.perf_counter() - start) / 1e9)
+    return best
 
 
 def _sync(device) -> None:

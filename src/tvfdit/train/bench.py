@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 _DEFAULTS = {  # preset -> (batch, warm-up steps, timed steps, episodes, frames per episode)
-    "tiny": (8, 2, 16, 3, 40),
+    "tiny": (8, 2, 24, 3, 40),
     "paper": (2, 1, 3, 2, 12),
 }
 
@@ -61,18 +61,26 @@ def synthetic_dataset(
 
 
 def measure(trainer: Any, warmup: int, steps: int) -> float:
-    """Seconds for ``steps`` micro-batches after ``warmup`` untimed ones, in one steady run.
+    """Seconds per micro-batch: the median over ``steps`` timed ones after ``warmup`` untimed ones.
 
-    The trainer logs every step (``log_every=1``) with the wall time of that step, data loading,
-    forward, backward and optimizer update included; the sum over the timed steps is returned (the
-    run's start-up, such as the loader and the TensorBoard writer, is not a training step).
+    Each timed step is the trainer's own: fetch the next batch from its loader, move it to the
+    device, forward, backward and optimizer update (``grad_accum=1``). Logging, validation and
+    checkpoints are not part of it, and the median keeps a step that another process on the machine
+    delayed from skewing the rate.
     """
-    start = len(trainer.history)
-    trainer.fit(stop_at=trainer.step + warmup + steps)
-    recs = [r for r in trainer.history[start:] if r["kind"] == "train"][warmup:]
-    if len(recs) != steps:
-        raise RuntimeError(f"expected {steps} timed steps in the training log, got {len(recs)}")
-    return sum(trainer.cfg.batch_size / r["samples_per_s"] for r in recs)
+    import statistics
+
+    from tvfdit.train.trainer import to_device
+
+    batches = iter(trainer._loader())
+    times = []
+    for i in range(warmup + steps):
+        t0 = time.perf_counter()
+        loss = trainer._micro_step(to_device(next(batches), trainer.device))
+        float(loss)  # the step is done (the CPU is synchronous; on CUDA this waits for it)
+        if i >= warmup:
+            times.append(time.perf_counter() - t0)
+    return statistics.median(times)
 
 
 def bench(preset: str, dataset: str | None = None, batch: int | None = None, warmup: int | None = None,
@@ -95,7 +103,7 @@ def bench(preset: str, dataset: str | None = None, batch: int | None = None, war
     # steps past the timed ones, so the run never reaches its end (no final checkpoint)
     recipe = get_train_preset(preset).replace(
         steps=warmup + steps + 1, batch_size=batch, grad_accum=1, val_fraction=0.0, checkpoint_every=0,
-        log_every=1, num_workers=0, warmup=0, compile=compile,
+        log_every=10**6, num_workers=0, warmup=0, compile=compile,
     )  # fmt: skip
     quiet = lambda *a, **k: None  # noqa: E731
     with tempfile.TemporaryDirectory(prefix="tvfdit-bench-") as tmp:
@@ -119,8 +127,7 @@ def bench(preset: str, dataset: str | None = None, batch: int | None = None, war
         for mode, cache in (("cached", Path(tmp) / "cache"), ("online", None)):
             trainer = Trainer(recipe, cfg, ds, Path(tmp) / f"run-{mode}", cache=cache, accelerator=acc,
                               progress=False, log=quiet)  # fmt: skip
-            seconds = measure(trainer, warmup, steps)
-            out[f"{mode}_samples_per_s"] = batch * steps / seconds
+            out[f"{mode}_samples_per_s"] = batch / measure(trainer, warmup, steps)
             del trainer
         ds.close()
     out["speedup"] = out["cached_samples_per_s"] / out["online_samples_per_s"]
@@ -142,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(r))
         return 0
     print(f"tvfdit bench train: preset {r['preset']}, {r['device']}, micro-batch {r['batch_size']}, "
-          f"{r['timed_steps']} timed steps{', compiled' if r['compile'] else ''}")  # fmt: skip
+          f"{r['timed_steps']} timed steps (median){', compiled' if r['compile'] else ''}")  # fmt: skip
     print(f"{'mode':<10}{'samples/s':>12}")
     print(f"{'online':<10}{r['online_samples_per_s']:>12.2f}")
     print(f"{'cached':<10}{r['cached_samples_per_s']:>12.2f}")
