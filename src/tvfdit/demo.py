@@ -225,6 +225,8 @@ def _report(cfg, timings, wall, expert, episodes, history, evaluation, prompt) -
 
 
 def _markdown(r: dict[str, Any]) -> str:
+    from tvfdit.eval.evaluate import media_markdown
+
     e, t = r["evaluation"], r["training"]
     lo, hi = e["success_rate_wilson95"]
     lines = [
@@ -249,11 +251,6 @@ def _markdown(r: dict[str, Any]) -> str:
         f"- reward stages: {e['reward_stages']}",
         f"- wall time {r['wall_seconds'] / 60:.1f} min: "
         + ", ".join(f"{k} {v:.0f} s" for k, v in r["stage_seconds"].items()),
-        "",
-        "![joint trajectories](eval/joint_trajectories.png)",
-        "",
-        "![end-effector paths](eval/ee_paths.png)",
-        "",
     ]
-    lines += [f"- video: [eval/{v}](eval/{v})" for v in e["videos"]]
+    lines += media_markdown(e["videos"], "eval")
     return "\n".join(lines) + "\n"

@@ -135,12 +135,19 @@ def render_markdown(r: dict[str, Any]) -> str:
         f"| {e['seed']} | {'yes' if e['success'] else 'no'} | {e['max_reward']} | {e['steps']} |"
         for e in r["per_episode"]
     ]
-    lines += [
+    lines += media_markdown(r["videos"])
+    return "\n".join(lines) + "\n"
+
+
+def media_markdown(videos: list[str], folder: str = "") -> list[str]:
+    """Markdown lines showing an evaluation's plots and linking its videos; ``folder``: the evaluation
+    folder relative to the document (``""``: the document is in it)."""
+    prefix = f"{folder}/" if folder else ""
+    lines = [
         "",
-        "![joint trajectories](joint_trajectories.png)",
+        f"![joint trajectories]({prefix}joint_trajectories.png)",
         "",
-        "![end-effector paths](ee_paths.png)",
+        f"![end-effector paths]({prefix}ee_paths.png)",
         "",
     ]
-    lines += [f"- video: [{v}]({v})" for v in r["videos"]]
-    return "\n".join(lines) + "\n"
+    return lines + [f"- video: [{prefix}{v}]({prefix}{v})" for v in videos]

@@ -98,8 +98,7 @@ class InferenceEngine:
         if self.device.type == "cpu":
             kw["options"] = {"freezing": True}  # weights are constants here: pre-pack and fold them
         if options.compile:  # in place: the modules keep their names and state-dict keys
-            towers = [t for t in (policy.encoders.dinov3, policy.encoders.siglip2_vision) if t is not None]
-            for module in (*towers, policy.adapter):
+            for module in (policy.encoders.dinov3, policy.encoders.siglip2_vision, policy.adapter):
                 if module is not None:
                     module.compile(**kw)
         if options.cuda_graphs:

@@ -92,29 +92,22 @@ class TVFDiTPolicy(nn.Module):
 
     @property
     def has_normalization(self) -> bool:
-        return bool(torch.isfinite(self.action_low).all() and torch.isfinite(self.action_high).all())
+        return _finite(self.action_low, self.action_high)
 
     def _bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
-        # the check reads tensor values: eager only (a compiled training step would break its graph on
-        # it every step; the trainer sets the statistics before it compiles)
-        if not torch.compiler.is_compiling() and not self.has_normalization:
-            raise MissingStatisticError(
-                "the policy has no action normalisation statistics: call policy.set_normalization(stats) with "
-                "the training set's action statistics (min/max) before training, or load a trained checkpoint"
-            )
-        return self.action_low.float(), self.action_high.float()
+        return _checked_bounds(
+            self.action_low, self.action_high,
+            "the policy has no action normalisation statistics: call policy.set_normalization(stats) with "
+            "the training set's action statistics (min/max) before training, or load a trained checkpoint",
+        )  # fmt: skip
 
     def _state_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
-        low, high = self.state_low, self.state_high
-        if not torch.compiler.is_compiling() and not (
-            torch.isfinite(low).all() and torch.isfinite(high).all()
-        ):
-            raise MissingStatisticError(
-                f"the policy has a state token (state_dim={self.config.state_dim}) but no state "
-                "normalisation statistics: call policy.set_normalization(action_stats, state_stats) with "
-                "the training set's state statistics, or load a trained checkpoint"
-            )
-        return low.float(), high.float()
+        return _checked_bounds(
+            self.state_low, self.state_high,
+            f"the policy has a state token (state_dim={self.config.state_dim}) but no state "
+            "normalisation statistics: call policy.set_normalization(action_stats, state_stats) with "
+            "the training set's state statistics, or load a trained checkpoint",
+        )  # fmt: skip
 
     # ------------------------------------------------------------------ conditioning
     @property
@@ -363,6 +356,21 @@ class TVFDiTPolicy(nn.Module):
             policy.stats, policy.state_stats = norm.get("action", {}), norm.get("state", {})
         policy.eval()
         return policy.to(device) if device is not None else policy
+
+
+def _finite(low: torch.Tensor, high: torch.Tensor) -> bool:
+    return bool(torch.isfinite(low).all() and torch.isfinite(high).all())
+
+
+def _checked_bounds(low: torch.Tensor, high: torch.Tensor, missing: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(low, high)`` in fp32, or :class:`MissingStatisticError` with ``missing`` while they are NaN.
+
+    The check reads tensor values, so it runs eagerly only (a compiled training step would break its
+    graph on it every step; the trainer sets the statistics before it compiles).
+    """
+    if not torch.compiler.is_compiling() and not _finite(low, high):
+        raise MissingStatisticError(missing)
+    return low.float(), high.float()
 
 
 def _load_prompt_table(file: Path) -> dict[str, torch.Tensor]:

@@ -100,10 +100,10 @@ def bench(preset: str, dataset: str | None = None, batch: int | None = None, war
     batch, warmup, steps = batch or d_batch, warmup or d_warm, steps or d_steps
     cfg = get_preset(preset, weights=weights)
     use_cpu = (device or ("cuda" if torch.cuda.is_available() else "cpu")) == "cpu"
-    # steps past the timed ones, so the run never reaches its end (no final checkpoint)
+    # measure() drives the trainer's steps itself: no fit(), so no logging, validation or checkpoints
     recipe = get_train_preset(preset).replace(
-        steps=warmup + steps + 1, batch_size=batch, grad_accum=1, val_fraction=0.0, checkpoint_every=0,
-        log_every=10**6, num_workers=0, warmup=0, compile=compile,
+        batch_size=batch, grad_accum=1, val_fraction=0.0, checkpoint_every=0, num_workers=0, warmup=0,
+        compile=compile,
     )  # fmt: skip
     quiet = lambda *a, **k: None  # noqa: E731
     with tempfile.TemporaryDirectory(prefix="tvfdit-bench-") as tmp:
