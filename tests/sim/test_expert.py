@@ -51,6 +51,18 @@ def test_expert_succeeds_on_fixed_seeds(task: str) -> None:
     np.testing.assert_array_equal(again.rewards, ep.rewards)
 
 
+@pytest.mark.parametrize("task", ["transfer_cube", "insertion"])
+def test_wrist_keeps_one_joint_solution(task: str) -> None:
+    """Seed 11 passes the wrist singularity on the flipped branch (forearm roll ~ +-pi, wrist
+    rotation ~ -+pi) without the forearm-roll spring; with it, every demonstration stays on the
+    roll ~ 0 branch, so the same hand motion is always the same joint trajectory."""
+    expert = ScriptedExpert(task)
+    roll = [3, 10]  # left, right forearm roll in the 14-D vector
+    assert np.abs(expert.joint_trajectory(11)[0][:, roll]).max() < 1.5
+    scenes.spring_forearm_rolls(expert._mocap.physics, stiffness=0.0)  # the same scene without it
+    assert np.abs(expert.joint_trajectory(11)[0][:, roll]).max() > 2.5
+
+
 def test_mocap_welds_hold_the_grippers_close() -> None:
     """With the XML's soft welds the grippers trail their mocap targets by 5-12 cm."""
     env = scenes.make_environment("transfer_cube", mocap=True)

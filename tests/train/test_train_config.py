@@ -43,12 +43,13 @@ def test_warmup_then_cosine():
 def test_precision_defaults_to_bf16_on_cuda_and_fp32_on_cpu():
     import torch
 
-    from tvfdit.train.trainer import cpu_supports_bf16, resolve_precision
+    from tvfdit.models.inference import cpu_has_bf16_matmul
+    from tvfdit.train.trainer import resolve_precision
 
     assert resolve_precision("auto", torch.device("cpu")) is None
     assert resolve_precision("auto", torch.device("cuda")) is torch.bfloat16
     assert resolve_precision("fp32", torch.device("cuda")) is None
-    if cpu_supports_bf16():
+    if cpu_has_bf16_matmul():
         assert resolve_precision("bf16", torch.device("cpu")) is torch.bfloat16
     else:
         with pytest.raises(ConfigError, match="native bf16"):

@@ -182,6 +182,11 @@ class TVFDiTPolicy(nn.Module):
         self, batch: Mapping[str, Any], generator: torch.Generator | None = None
     ) -> tuple[torch.Tensor, dict[str, float]]:
         """Flow-matching loss (fp32 scalar) over the valid steps, and metrics."""
+        loss = self.flow_loss(batch, generator)
+        return loss, {"loss": float(loss.detach())}
+
+    def flow_loss(self, batch: Mapping[str, Any], generator: torch.Generator | None = None) -> torch.Tensor:
+        """The flow-matching loss alone: no host sync, so a compiled training step has no graph break."""
         cfg = self.config
         b = inputs.batch_size_of(batch, cfg)
         actions, pad = inputs.check_actions(batch, cfg, b)
@@ -200,8 +205,7 @@ class TVFDiTPolicy(nn.Module):
         x_tau = flow.interpolate(target_actions, noise, tau)
         u = flow.velocity_target(target_actions, noise)
         v = self.expert(x_tau, tau, cond=self.condition(batch))
-        loss = flow.masked_mse(v, u, pad.to(self.device) if pad is not None else None)
-        return loss, {"loss": float(loss.detach())}
+        return flow.masked_mse(v, u, pad.to(self.device) if pad is not None else None)
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()

@@ -7,7 +7,9 @@ Two scenes per task, both from the package's assets and task classes, driven thr
   gripper normalised 0 closed .. 1 open, per arm, left first);
 - the **mocap** scene (``bimanual_viperx_end_effector_<task>.xml``): 16-D action, per arm a mocap
   pose (x, y, z, qw, qx, qy, qz) and a gripper; the scripted experts plan here. Its welds are made
-  near-rigid (:func:`stiffen_welds`): as written they let the grippers trail the mocap by 5-12 cm.
+  near-rigid (:func:`stiffen_welds`): as written they let the grippers trail the mocap by 5-12 cm;
+  a weak spring on each forearm roll picks one of the wrist's two joint solutions
+  (:func:`spring_forearm_rolls`).
 
 Our task classes differ from the package's in two ways only: the initial object poses come from
 the instance (set by the wrapper from its seed) instead of the module-level
@@ -104,6 +106,15 @@ WELD_SOLIMP = (0.99, 0.99, 0.001, 0.5, 2.0)
 WELD_SOLREF = (0.01, 1.0)
 HANDS = ("left", "right")  # mocap body i drives hand HANDS[i]
 
+# A weld fixes a hand's pose, not the joints that reach it. Where the wrist angle passes 0, the
+# forearm roll and the wrist rotation line up and only their sum is fixed, so the physics picks
+# either of two branches: roll ~0, or roll ~+-pi with the wrist rotation ~-+pi and the wrist angle
+# mirrored. The same hand motion, two joint trajectories that nothing in the first images tells
+# apart: a policy trained on both averages them into a wrist that is neither. Without a spring,
+# 4 of 20 transfer_cube seeds took the second branch (approach noise 5 cm); a spring of 10 N m/rad
+# towards roll 0 (mocap scene only) leaves 0 of 50, at 49/50 expert successes (50 N m/rad: 17/20).
+FOREARM_SPRING = 10.0  # N m / rad
+
 
 def stiffen_welds(physics: dm_mujoco.Physics) -> None:
     """Give every weld equality of ``physics`` the impedance :data:`WELD_SOLIMP` / :data:`WELD_SOLREF`."""
@@ -112,6 +123,16 @@ def stiffen_welds(physics: dm_mujoco.Physics) -> None:
         if model.eq_type[i] == mujoco.mjtEq.mjEQ_WELD:
             model.eq_solimp[i] = WELD_SOLIMP
             model.eq_solref[i] = WELD_SOLREF
+
+
+def spring_forearm_rolls(physics: dm_mujoco.Physics, stiffness: float = FOREARM_SPRING) -> None:
+    """A spring of ``stiffness`` N m/rad pulling each arm's forearm roll towards 0 (see
+    :data:`FOREARM_SPRING`)."""
+    model = physics.model
+    for j in range(model.njnt):
+        if model.joint(j).name.endswith("/forearm_roll"):
+            model.jnt_stiffness[j] = stiffness
+            model.qpos_spring[model.jnt_qposadr[j]] = 0.0
 
 
 @dataclass(frozen=True)
@@ -223,6 +244,7 @@ def make_environment(task: str, mocap: bool = False) -> control.Environment:
     physics = load_physics(spec.mocap_xml if mocap else spec.joint_xml)
     if mocap:
         stiffen_welds(physics)
+        spring_forearm_rolls(physics)
     return control.Environment(
         physics,
         _TASK_CLASSES[task, mocap](),

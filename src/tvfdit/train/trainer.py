@@ -22,6 +22,7 @@ from torch import nn
 from tvfdit.config import ConfigError, PolicyConfig
 from tvfdit.data.stats import dataset_stats, policy_stats
 from tvfdit.models import TVFDiTPolicy
+from tvfdit.models.inference import cpu_has_bf16_matmul
 from tvfdit.train import checkpoint as ckpt
 from tvfdit.train.batches import ResumableBatchSampler, build_split, to_device, val_subset
 from tvfdit.train.config import TrainConfig, lr_at
@@ -36,7 +37,7 @@ class PolicyLoss(nn.Module):
         self.policy = policy
 
     def forward(self, batch: Mapping[str, Any], generator: torch.Generator) -> torch.Tensor:
-        return self.policy.compute_loss(batch, generator)[0]
+        return self.policy.flow_loss(batch, generator)
 
 
 def seeded_policy(config: PolicyConfig, seed: int) -> TVFDiTPolicy:
@@ -45,20 +46,11 @@ def seeded_policy(config: PolicyConfig, seed: int) -> TVFDiTPolicy:
     return TVFDiTPolicy(config)
 
 
-def cpu_supports_bf16() -> bool:
-    """True when the CPU has native bf16 (AMX or AVX512-BF16) per ``/proc/cpuinfo``."""
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-    return "amx_bf16" in flags or "avx512_bf16" in flags
-
-
 def resolve_precision(precision: str, device: torch.device) -> torch.dtype | None:
     """The autocast dtype (None: fp32). ``auto`` = bf16 on CUDA, fp32 on CPU."""
     if precision == "fp32" or (precision == "auto" and device.type != "cuda"):
         return None
-    if device.type == "cpu" and not cpu_supports_bf16():
+    if device.type == "cpu" and not cpu_has_bf16_matmul():
         raise ConfigError(
             "precision=bf16 on a CPU without native bf16 (AMX / AVX512-BF16) would be slower than fp32; "
             "use --precision fp32"
