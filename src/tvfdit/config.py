@@ -220,6 +220,9 @@ class AdapterConfig:
     activation: Activation = "leaky_gelu"
     leaky_slope: float = 0.01
     dropout: float = 0.0
+    # add a fixed 2-D sine-cosine embedding of each patch's row and column to the image tokens: for
+    # encoders whose tokens carry no usable absolute position (random weights; DINOv3's RoPE)
+    patch_position: bool = False
 
     def __post_init__(self) -> None:
         _check_heads("AdapterConfig", self.width, self.heads)

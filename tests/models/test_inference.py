@@ -54,6 +54,20 @@ def test_bf16_path_is_close(tiny_cfg, tiny_policy):
     assert out.dtype == torch.float32 and policy.expert.action_in.weight.dtype == torch.bfloat16
     assert policy.action_low.dtype == torch.float32  # normalisation stays fp32
     assert (out - ref).abs().mean() < 0.05
+    # SigLIP2's tanh-approximate GELU became the exact one (the CPU's bf16 kernel for it is slow)
+    from transformers.activations import GELUTanh
+
+    acts = [getattr(m, "activation_fn", None) for m in policy.encoders.modules()]
+    assert sum(a is not None for a in acts) > 0 and not any(isinstance(a, GELUTanh) for a in acts)
+
+
+def test_fp32_path_keeps_the_tanh_gelu(tiny_cfg):
+    from transformers.activations import GELUTanh
+
+    torch.manual_seed(0)
+    policy = TVFDiTPolicy(tiny_cfg)
+    InferenceEngine(policy, InferenceOptions(dtype="fp32"))
+    assert any(isinstance(getattr(m, "activation_fn", None), GELUTanh) for m in policy.encoders.modules())
 
 
 def test_frame_ids_need_batch_one(tiny_cfg, tiny_policy):

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import Iterator
 from pathlib import Path
 
 import torch
@@ -14,7 +12,12 @@ from tvfdit.encoders.dinov3 import DinoV3Encoder
 from tvfdit.encoders.frozen import FrozenModule
 from tvfdit.encoders.hub import PretrainedWeightsError, resolve_pretrained
 from tvfdit.encoders.preprocess import to_unit_float
-from tvfdit.encoders.siglip2 import Siglip2TextEncoder, Siglip2VisionEncoder, build_siglip2
+from tvfdit.encoders.siglip2 import (
+    Siglip2TextEncoder,
+    Siglip2VisionEncoder,
+    build_siglip2,
+    quiet_transformers,
+)
 from tvfdit.encoders.smollm2 import SmolLM2TextEncoder
 from tvfdit.encoders.smolvlm2 import SmolVLM2Encoder
 from tvfdit.encoders.tokenizer import ByteTokenizer, HFTokenizer
@@ -117,7 +120,7 @@ class VisionLanguageEncoders(FrozenModule):
             d = path / "siglip2"
             d.mkdir(parents=True, exist_ok=True)
             tower = self.siglip2_text or self.siglip2_vision
-            with _quiet_transformers():  # its diff against SiglipTextConfig() warns about that default's ids
+            with quiet_transformers():  # its diff against SiglipTextConfig() warns about that default's ids
                 tower.hf_config.save_pretrained(str(d))
             if self.siglip2_text is not None and isinstance(self.siglip2_text.tokenizer, HFTokenizer):
                 self.siglip2_text.tokenizer.save(d)
@@ -142,16 +145,3 @@ def _saved_width(saved: Path | None, default: int) -> int:
     import json
 
     return int(json.loads((saved / "config.json").read_text())["hidden_size"])
-
-
-@contextlib.contextmanager
-def _quiet_transformers() -> Iterator[None]:
-    """transformers logging at error level inside the block."""
-    from transformers.utils import logging as hf_logging
-
-    level = hf_logging.get_verbosity()
-    hf_logging.set_verbosity_error()
-    try:
-        yield
-    finally:
-        hf_logging.set_verbosity(level)

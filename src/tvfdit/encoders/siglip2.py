@@ -6,6 +6,8 @@ only for the NaFlex variants), so it loads into ``SiglipModel``.
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
 
 import torch
@@ -15,6 +17,28 @@ from tvfdit.encoders.frozen import FrozenModule
 from tvfdit.encoders.hub import resolve_pretrained
 from tvfdit.encoders.preprocess import HALF_MEAN, HALF_STD, normalize_image
 from tvfdit.encoders.tokenizer import ByteTokenizer, HFTokenizer
+
+
+@contextlib.contextmanager
+def quiet_transformers() -> Iterator[None]:
+    """transformers logging at error level inside the block: a saved ``SiglipConfig`` is diffed
+    against (saving) or built over (loading) a default ``SiglipTextConfig``, whose token ids lie
+    outside its own default vocabulary, and transformers warns about that default, not our config."""
+    from transformers.utils import logging as hf_logging
+
+    level = hf_logging.get_verbosity()
+    hf_logging.set_verbosity_error()
+    try:
+        yield
+    finally:
+        hf_logging.set_verbosity(level)
+
+
+def _saved_config(saved: Path):
+    from transformers import SiglipConfig
+
+    with quiet_transformers():
+        return SiglipConfig.from_pretrained(str(saved))
 
 
 def siglip_config(cfg: Siglip2Config):
@@ -47,10 +71,10 @@ def siglip_config(cfg: Siglip2Config):
 
 def load_siglip(cfg: Siglip2Config, weights: str, saved: Path | None = None):
     """``(SiglipModel, tokenizer)``: pretrained, random, or the skeleton of a saved policy checkpoint."""
-    from transformers import SiglipConfig, SiglipModel
+    from transformers import SiglipModel
 
     if saved is not None:  # our checkpoint: architecture + tokenizer saved beside the weights
-        model = SiglipModel(SiglipConfig.from_pretrained(str(saved)))
+        model = SiglipModel(_saved_config(saved))
         tok = (
             HFTokenizer.from_dir(saved, cfg.text_length)
             if (saved / "tokenizer_config.json").exists()
@@ -117,9 +141,9 @@ def build_siglip2(cfg: Siglip2Config, weights: str, saved: Path | None = None, w
     """
     use_text = cfg.use_text and with_text
     if saved is not None and not use_text:  # skeleton of the vision tower alone: no 282M text tower
-        from transformers import SiglipConfig, SiglipVisionModel
+        from transformers import SiglipVisionModel
 
-        hf_config = SiglipConfig.from_pretrained(str(saved))
+        hf_config = _saved_config(saved)
         model = SiglipVisionModel(hf_config.vision_config)
         vision_model = getattr(model, "vision_model", model)  # transformers 4 wraps the transformer
         return Siglip2VisionEncoder(cfg, vision_model, hf_config), None

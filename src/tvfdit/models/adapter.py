@@ -34,9 +34,33 @@ class DecoderBlock(nn.Module):
         return x + self.mlp(self.norm3(x))
 
 
+def patch_position_table(num_patches: int, dim: int) -> torch.Tensor:
+    """(P, D) fixed 2-D sine-cosine embedding of a square patch grid (row-major, as the encoders
+    emit their patches): the first D/2 channels encode the row, the last D/2 the column, each with
+    D/4 geometric frequencies from one cycle over the grid down towards 1/10000 of one (as in MAE)."""
+    side = round(num_patches**0.5)
+    if side * side != num_patches or dim % 4:
+        raise ValueError(
+            f"patch positions need a square grid and width % 4 == 0, got P={num_patches}, D={dim}"
+        )
+    freq = 1.0 / 10000 ** (torch.arange(dim // 4, dtype=torch.float64) / (dim // 4))
+    coords = torch.arange(side, dtype=torch.float64)
+    ang = coords[:, None] * freq[None, :] * (2 * torch.pi / side)  # (side, D/4)
+    enc = torch.cat([ang.sin(), ang.cos()], dim=1)  # (side, D/2)
+    row = enc[:, None, :].expand(side, side, -1)
+    col = enc[None, :, :].expand(side, side, -1)
+    return torch.cat([row, col], dim=-1).reshape(num_patches, dim).float()
+
+
 class Adapter(nn.Module):
     def __init__(
-        self, cfg: AdapterConfig, vision_dim: int, text_dim: int, n_cameras: int, n_frames: int
+        self,
+        cfg: AdapterConfig,
+        vision_dim: int,
+        text_dim: int,
+        n_cameras: int,
+        n_frames: int,
+        num_patches: int = 0,
     ) -> None:
         super().__init__()
         d = cfg.width
@@ -47,6 +71,10 @@ class Adapter(nn.Module):
         self.txt_norm = GatedRMSNorm(d)
         self.camera_emb = nn.Parameter(torch.randn(n_cameras, d) * 0.02)
         self.frame_emb = nn.Parameter(torch.randn(n_frames, d) * 0.02)
+        if cfg.patch_position:  # a buffer, not saved: rebuilt from the config
+            self.register_buffer("patch_pos", patch_position_table(num_patches, d), persistent=False)
+        else:
+            self.patch_pos = None
         self.blocks = nn.ModuleList(DecoderBlock(cfg) for _ in range(cfg.layers))
         self.norm = RMSNorm(d)
 
@@ -55,6 +83,12 @@ class Adapter(nn.Module):
         b, t, c, p, _ = vision.shape
         x = self.img_norm(self.img_proj(vision.to(self.img_proj.weight.dtype)))  # (B, T, C, P, D)
         x = x + self.frame_emb[None, :t, None, None, :] + self.camera_emb[None, None, :c, None, :]
+        if self.patch_pos is not None:
+            if self.patch_pos.shape[0] != p:
+                raise ValueError(
+                    f"the adapter's patch positions are for {self.patch_pos.shape[0]} patches, got {p}"
+                )
+            x = x + self.patch_pos.to(x.dtype)
         return x.reshape(b, t * c * p, -1)
 
     def forward(self, vision: torch.Tensor, text: torch.Tensor) -> torch.Tensor:

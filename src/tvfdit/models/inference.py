@@ -6,7 +6,10 @@
 - ``precompute_kv``: the cross-attention keys/values over the condition, and the AdaLN modulations of
   all denoising times, are computed once per chunk (the plain path recomputes them every step);
 - ``dtype``: the weights are cast to bf16/fp16 (``auto``: bf16 on CUDA and on CPUs with bf16 matrix
-  units, fp32 otherwise); the flow integration and the normalisation stay in fp32;
+  units, fp32 otherwise); the flow integration and the normalisation stay in fp32. On the CPU the
+  SigLIP2 towers' tanh-approximate GELU becomes the exact (erf) GELU in bf16/fp16: the two differ by
+  at most 4.7e-4, a rounding step of bf16 at most, and PyTorch's CPU kernel for the tanh form is
+  about 4x slower in bf16 (2.8 vs 0.64 ms on a 588x3072 tensor, 2 threads);
 - ``compile``: ``torch.compile`` of the vision towers, the adapter and the action expert. On the CPU
   with inductor's freezing (the frozen weights become constants: pre-packed for the matrix units and
   folded), which takes the first chunk some tens of seconds;
@@ -71,6 +74,26 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+class _ExactGELU(torch.nn.Module):
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.nn.functional.gelu(x)
+
+
+def _exact_gelu(module: torch.nn.Module) -> int:
+    """Replace every transformers tanh-approximate GELU under ``module`` by the exact one (see the
+    module docstring, ``dtype``); returns how many were replaced."""
+    try:
+        from transformers.activations import GELUTanh
+    except ImportError:  # no transformers towers
+        return 0
+    n = 0
+    for m in module.modules():
+        if isinstance(getattr(m, "activation_fn", None), GELUTanh):
+            m.activation_fn = _ExactGELU()
+            n += 1
+    return n
+
+
 class InferenceEngine:
     """Runs a policy for deployment. Casts the policy's weights to the inference dtype in place.
 
@@ -84,6 +107,8 @@ class InferenceEngine:
         self.reuses_frames = options.reuse_frames
         self.dtype = resolve_dtype(options.dtype, policy.device)
         policy.cast_weights(self.dtype)
+        if self.dtype != torch.float32 and policy.device.type == "cpu":
+            _exact_gelu(policy.encoders)
         policy.cache_prompts = options.cache_prompts
         self._frames: dict[tuple[str, Hashable], torch.Tensor] = {}
         self.frames_encoded = 0  # images that went through the encoders (for tests and benchmarks)

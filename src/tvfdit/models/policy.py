@@ -46,7 +46,9 @@ class TVFDiTPolicy(nn.Module):
             self.cond_proj = nn.Sequential(nn.Linear(self.encoders.smolvlm2.out_dim, d), GatedRMSNorm(d))
         else:
             enc = self.encoders
-            self.adapter = Adapter(cfg.adapter, enc.vision_dim, enc.text_dim, len(cfg.cameras), cfg.n_frames)
+            self.adapter = Adapter(
+                cfg.adapter, enc.vision_dim, enc.text_dim, len(cfg.cameras), cfg.n_frames, enc.num_patches
+            )
             self.cond_proj = None
         self.state_proj = nn.Linear(cfg.state_dim, d) if cfg.state_dim else None
         self.expert = ActionExpert(cfg.expert, cfg.action_dim, cfg.chunk_size)
