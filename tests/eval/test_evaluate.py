@@ -56,6 +56,28 @@ def test_two_episode_eval_writes_the_report(infer, tmp_path):
     assert "Wilson" in (tmp_path / "report.md").read_text()
 
 
+def test_rollout_counts_clamped_and_rate_limited_ticks_apart(infer):
+    """Grippers asked to open to 1.5: clipped to 1.0 on every tick, and slowed to 0.1 per tick only
+    while they travel from the home opening (0.1) to 1.0."""
+    from tvfdit.eval.rollout import rollout
+    from tvfdit.runtime.robot import aloha_description
+    from tvfdit.sim import make_sim
+
+    home = np.asarray(aloha_description().home, dtype=np.float32)
+    target = home.copy()
+    target[[6, 13]] = 1.5
+    rcfg = RolloutConfig(prompt="transfer the cube", query_every=4, max_steps=20)
+    chunk = lambda _: np.tile(target, (infer.spec.chunk_size, 1))  # noqa: E731
+    with make_sim(
+        "transfer_cube", seed=0, image_size=infer.spec.image_size, cameras=infer.spec.cameras
+    ) as sim:
+        r = rollout(sim, chunk, infer.spec, rcfg, seed=0)
+    assert r.clamped == 20 and r.limited == 20
+    assert 8 <= r.rate_limited <= 10  # (1.0 - 0.1) / 0.1 per tick
+    assert r.summary()["clamped_ticks"] == 20 and r.summary()["rate_limited_ticks"] == r.rate_limited
+    np.testing.assert_allclose(r.actions[-1, [6, 13]], 1.0)
+
+
 def test_disturbance_moves_the_object(infer, tmp_path):
     from tvfdit.eval.rollout import rollout
     from tvfdit.sim import make_sim

@@ -66,7 +66,9 @@ class EpisodeResult:
     max_reward: int
     steps: int
     holds: int
-    limited: int  # ticks whose command the safety limits changed
+    limited: int  # ticks whose command the safety limits changed (clamped, rate-limited or both)
+    clamped: int  # ticks with a joint clipped to its limit (e.g. a gripper predicted below 0: harmless)
+    rate_limited: int  # ticks with a joint slowed to its largest change per tick
     qpos: np.ndarray  # (T, 14)
     actions: np.ndarray  # (T, 14)
     ee: dict[str, np.ndarray]  # arm -> (T, 3)
@@ -80,6 +82,8 @@ class EpisodeResult:
             "steps": self.steps,
             "holds": self.holds,
             "safety_limited_ticks": self.limited,
+            "clamped_ticks": self.clamped,
+            "rate_limited_ticks": self.rate_limited,
         }
 
 
@@ -100,7 +104,7 @@ def rollout(
     steps = config.max_steps or sim.config.episode_len
     qpos, actions, frames = [], [], []
     ee: dict[str, list[np.ndarray]] = {}
-    holds = clamped = 0
+    holds = limited = clamped = rate_limited = 0
     last = None
     low = np.asarray(sim.description.joint_low, dtype=np.float32)
     high = np.asarray(sim.description.joint_high, dtype=np.float32)
@@ -132,7 +136,9 @@ def rollout(
             action = got.action
         action, n_clamped = clamp_to_limits(np.asarray(action, dtype=np.float32), low, high)
         action, n_limited = limit_rate(action, last if last is not None else obs["qpos"], max_delta)
-        clamped += int(n_clamped + n_limited > 0)
+        limited += int(n_clamped + n_limited > 0)
+        clamped += int(n_clamped > 0)
+        rate_limited += int(n_limited > 0)
         sim.act(action)
         last = np.asarray(action, dtype=np.float32)
         qpos.append(obs["qpos"])
@@ -147,7 +153,9 @@ def rollout(
         max_reward=int(sim.max_reward),
         steps=len(actions),
         holds=holds,
-        limited=clamped,
+        limited=limited,
+        clamped=clamped,
+        rate_limited=rate_limited,
         qpos=np.stack(qpos),
         actions=np.stack(actions),
         ee={arm: np.stack(v) for arm, v in ee.items()},
