@@ -57,6 +57,15 @@ def test_resume_refuses_other_settings(tmp_path) -> None:
         record_dataset(b, resume=True, progress=False)
 
 
+def test_resume_refuses_episodes_of_an_older_expert(tmp_path) -> None:
+    config = RecordConfig(task="transfer_cube", episodes=1, out=tmp_path / "ds", image_size=SIZE)
+    config.staging.mkdir(parents=True)
+    old = {k: v for k, v in config.manifest().items() if k != "expert_version"}  # staged before it existed
+    (config.staging / "manifest.json").write_text(json.dumps(old))
+    with pytest.raises(ValueError, match=r"expert_version.*\(1, 2\)"):
+        record_dataset(config, resume=True, progress=False)
+
+
 def test_dataset_reads_back(resumed) -> None:
     from tvfdit.data import LeRobotV3Dataset, SampleConfig, TrainingSamples
 

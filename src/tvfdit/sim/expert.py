@@ -328,6 +328,9 @@ class ExpertEpisode:
 # grippers get their commanded opening). Measured over seeds 0..99 of insertion: 0.3 -> 85%,
 # 0.5 .. 1.0 -> 100% (0 -> 0%).
 LAG_GAIN = 0.8
+# Bumped whenever the demonstration of a seed changes; a recording resumes only with the version that
+# staged its episodes. 2: the forearm-roll spring (:data:`tvfdit.sim.scenes.FOREARM_SPRING`).
+EXPERT_VERSION = 2
 _ARM = np.r_[0:6, 7:13]  # the 12 arm joints of the 14-D vector
 
 

@@ -30,6 +30,7 @@ import numpy as np
 
 from tvfdit.sim import prompts, scenes
 from tvfdit.sim.aloha import CAMERAS
+from tvfdit.sim.expert import EXPERT_VERSION, ScriptedExpert
 
 # sim camera -> dataset key (the data layer's ALOHA default, tvfdit.data.windows.ALOHA_CAMERAS)
 CAMERA_KEYS = {
@@ -43,6 +44,8 @@ JOINT_NAMES = tuple(
     for j in ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper")
 )
 FPS = 50
+# manifest keys added after the first recordings, with the value those recordings had
+_STAGED_BEFORE = {"approach_noise": 0.0, "expert_version": 1}
 
 
 @dataclass(frozen=True)
@@ -91,6 +94,7 @@ class RecordConfig:
             "image_size": self.image_size,
             "cameras": list(self.cameras),
             "approach_noise": self.approach_noise,
+            "expert_version": EXPERT_VERSION,
         }
 
 
@@ -144,7 +148,8 @@ def _open_staging(config: RecordConfig, resume: bool, overwrite: bool) -> dict[i
     path = staging / "manifest.json"
     if path.exists():
         old = json.loads(path.read_text())
-        old.setdefault("approach_noise", 0.0)  # staged before the option existed
+        for key, value in _STAGED_BEFORE.items():  # a manifest staged before the key existed
+            old.setdefault(key, value)
         if old != manifest:
             diff = {k: (old.get(k), v) for k, v in manifest.items() if old.get(k) != v}
             raise ValueError(
@@ -179,7 +184,6 @@ class _SeedRecorder:
 
     def __init__(self, config: RecordConfig) -> None:
         from tvfdit.sim.aloha import AlohaSim, SimConfig
-        from tvfdit.sim.expert import ScriptedExpert
 
         size = (config.image_size, config.image_size)
         self.config = config
