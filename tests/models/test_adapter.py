@@ -48,6 +48,8 @@ def test_patch_position_table_by_hand():
     assert len({tuple(r.tolist()) for r in t}) == 9  # every patch its own code
     with pytest.raises(ValueError, match="square grid"):
         patch_position_table(10, 8)
+    with pytest.raises(ValueError, match="square grid"):
+        patch_position_table(0, 8)  # an adapter built without its patch count
 
 
 @pytest.mark.parametrize("patch_position", [False, True])

@@ -39,7 +39,7 @@ def patch_position_table(num_patches: int, dim: int) -> torch.Tensor:
     emit their patches): the first D/2 channels encode the row, the last D/2 the column, each with
     D/4 geometric frequencies from one cycle over the grid down towards 1/10000 of one (as in MAE)."""
     side = round(num_patches**0.5)
-    if side * side != num_patches or dim % 4:
+    if num_patches < 1 or side * side != num_patches or dim % 4:
         raise ValueError(
             f"patch positions need a square grid and width % 4 == 0, got P={num_patches}, D={dim}"
         )

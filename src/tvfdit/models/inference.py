@@ -74,24 +74,16 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-class _ExactGELU(torch.nn.Module):
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.nn.functional.gelu(x)
-
-
-def _exact_gelu(module: torch.nn.Module) -> int:
+def _exact_gelu(module: torch.nn.Module) -> None:
     """Replace every transformers tanh-approximate GELU under ``module`` by the exact one (see the
-    module docstring, ``dtype``); returns how many were replaced."""
+    module docstring, ``dtype``)."""
     try:
         from transformers.activations import GELUTanh
     except ImportError:  # no transformers towers
-        return 0
-    n = 0
+        return
     for m in module.modules():
         if isinstance(getattr(m, "activation_fn", None), GELUTanh):
-            m.activation_fn = _ExactGELU()
-            n += 1
-    return n
+            m.activation_fn = torch.nn.GELU()
 
 
 class InferenceEngine:
