@@ -172,6 +172,42 @@ def test_save_load_gives_identical_actions(tiny_policy, tiny_cfg, tmp_path):
     assert loaded.config == tiny_cfg and loaded.stats == tiny_policy.stats
 
 
+def test_weights_in_one_training_buffer_save_and_load(tiny_cfg, tmp_path):
+    from tvfdit.train.flat import FlatParameters
+
+    torch.manual_seed(0)
+    policy = TVFDiTPolicy(tiny_cfg)
+    policy.set_normalization(unit_stats(tiny_cfg.action_dim))
+    flat = FlatParameters([p for p in policy.parameters() if p.requires_grad])  # as the trainer does
+    with torch.no_grad():
+        flat.data.add_(0.01 * torch.randn_like(flat.data))
+    loaded = TVFDiTPolicy.from_pretrained(policy.save_pretrained(tmp_path / "ckpt"))
+    want = dict(policy.state_dict())
+    got = loaded.state_dict()
+    assert want.keys() == got.keys() and all(torch.equal(want[k], got[k]) for k in want)
+
+
+def test_tied_weights_are_stored_once_and_restored(tmp_path):
+    from safetensors.torch import load_file, load_model, save_file
+
+    from tvfdit.models.policy import _untied
+
+    def tied() -> torch.nn.Module:
+        m = torch.nn.Sequential(torch.nn.Embedding(5, 3), torch.nn.Linear(3, 5, bias=False))
+        m[1].weight = m[0].weight
+        return m
+
+    src = tied()
+    tensors, names = _untied(src.state_dict())
+    assert sorted(tensors) == ["0.weight"] and names == {"1.weight": "0.weight"}
+    save_file(tensors, str(tmp_path / "m.safetensors"), metadata=names)
+    dst = tied()
+    missing, unexpected = load_model(dst, str(tmp_path / "m.safetensors"), strict=False)
+    assert not missing and not unexpected
+    assert torch.equal(dst[1].weight, src[0].weight) and dst[1].weight is dst[0].weight
+    assert list(load_file(str(tmp_path / "m.safetensors"))) == ["0.weight"]
+
+
 def test_save_replaces_previous_checkpoint_atomically(tiny_policy, tmp_path, monkeypatch):
     path = tiny_policy.save_pretrained(tmp_path / "ckpt")
     good = (path / "model.safetensors").read_bytes()
@@ -181,7 +217,7 @@ def test_save_replaces_previous_checkpoint_atomically(tiny_policy, tmp_path, mon
 
     import safetensors.torch
 
-    monkeypatch.setattr(safetensors.torch, "save_model", crash)
+    monkeypatch.setattr(safetensors.torch, "save_file", crash)
     with pytest.raises(OSError, match="disk full"):
         tiny_policy.save_pretrained(path)
     assert (path / "model.safetensors").read_bytes() == good

@@ -51,7 +51,7 @@ def test_optimizer_state_round_trip_is_exact(tmp_path):
         model(torch.randn(5, 4)).pow(2).sum().backward()
         opt.step()
         opt.zero_grad()
-    tensors, meta = ckpt.optimizer_to_files(opt)
+    tensors, meta = ckpt.optimizer_to_files(opt.state_dict())
     ckpt.save_tensors(tmp_path / "o.safetensors", tensors)
     ckpt.write_json(tmp_path / "o.json", meta)
     clone = nn.Linear(4, 3)
@@ -59,9 +59,10 @@ def test_optimizer_state_round_trip_is_exact(tmp_path):
     opt2 = torch.optim.AdamW(clone.parameters(), lr=5.0)
     import json
 
-    ckpt.optimizer_from_files(
-        opt2, ckpt.load_tensors(tmp_path / "o.safetensors"), json.loads((tmp_path / "o.json").read_text())
+    sd = ckpt.optimizer_from_files(
+        ckpt.load_tensors(tmp_path / "o.safetensors"), json.loads((tmp_path / "o.json").read_text())
     )
+    opt2.load_state_dict(sd)
     assert opt2.param_groups[0]["betas"] == (0.8, 0.95) and opt2.param_groups[0]["lr"] == 1e-3
     x = torch.randn(5, 4)
     for m, o in ((model, opt), (clone, opt2)):

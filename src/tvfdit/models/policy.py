@@ -274,7 +274,7 @@ class TVFDiTPolicy(nn.Module):
         ``deploy_prompts``: a deployment checkpoint for a fixed prompt set. The prompts' text features are
         stored (``prompts.safetensors``) and the text tower is left out (for ``paper``: 282M parameters less).
         """
-        from safetensors.torch import save_file, save_model
+        from safetensors.torch import save_file
 
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -291,7 +291,8 @@ class TVFDiTPolicy(nn.Module):
             norm = {"action": self.stats, **({"state": self.state_stats} if self.state_stats else {})}
             (tmp / "normalization.json").write_text(json.dumps(norm, indent=2))
             if meta["text_tower"]:
-                save_model(self, str(tmp / "model.safetensors"))
+                tensors, tied = _untied(self.state_dict())
+                save_file(tensors, str(tmp / "model.safetensors"), metadata=tied or None)
             else:
                 self._save_deployment(tmp, deploy_prompts or sorted(self.prompt_table), save_file)
             self.encoders.save_extras(tmp / "encoders")
@@ -317,12 +318,9 @@ class TVFDiTPolicy(nn.Module):
             if text is not None
             else set()
         )
-        state = {
-            k: v.detach().contiguous()
-            for k, v in self.state_dict(keep_vars=True).items()
-            if id(v) not in dropped
-        }
-        save_file(state, str(tmp / "model.safetensors"))
+        state = {k: v.detach() for k, v in self.state_dict(keep_vars=True).items() if id(v) not in dropped}
+        tensors, tied = _untied(state)
+        save_file(tensors, str(tmp / "model.safetensors"), metadata=tied or None)
 
     @classmethod
     def from_pretrained(
@@ -391,6 +389,25 @@ def _load_prompt_table(file: Path) -> dict[str, torch.Tensor]:
 
 def _gen_device(generator: torch.Generator | None) -> torch.device:
     return generator.device if generator is not None else torch.device("cpu")
+
+
+def _untied(state: Mapping[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    """``state`` ready for safetensors, and the names left out: a tensor tied under several names is stored
+    once, under the first name in sorted order (as ``safetensors.torch.save_model`` does, so ``load_model``
+    restores the tie). Unlike ``save_model`` this accepts tensors that are disjoint views of one buffer (the
+    trainer keeps all trainable weights in one, :class:`~tvfdit.train.flat.FlatParameters`)."""
+    tensors: dict[str, torch.Tensor] = {}
+    tied: dict[str, str] = {}
+    first: dict[tuple, str] = {}
+    for name in sorted(state):
+        t = state[name]
+        key = (t.device, t.data_ptr(), t.dtype, tuple(t.shape), t.stride())
+        if t.numel() and key in first:
+            tied[name] = first[key]
+            continue
+        first.setdefault(key, name)
+        tensors[name] = t.contiguous()
+    return tensors, tied
 
 
 def _replace_dir(src: Path, dst: Path) -> None:

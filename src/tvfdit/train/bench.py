@@ -60,27 +60,37 @@ def synthetic_dataset(
     return root
 
 
-def measure(trainer: Any, warmup: int, steps: int) -> float:
-    """Seconds per micro-batch: the median over ``steps`` timed ones after ``warmup`` untimed ones.
+def measure(trainers: dict[str, Any], warmup: int, steps: int, rounds: int = 4) -> dict[str, float]:
+    """Seconds per micro-batch of each trainer: the median over ``steps`` timed ones after ``warmup``
+    untimed ones.
 
-    Each timed step is the trainer's own: fetch the next batch from its loader, move it to the
-    device, forward, backward and optimizer update (``grad_accum=1``). Logging, validation and
-    checkpoints are not part of it, and the median keeps a step that another process on the machine
-    delayed from skewing the rate.
+    The timed steps run in ``rounds`` alternating blocks (online, cached, online, ...), so a spell in
+    which another process slows the machine falls on both modes rather than biasing their ratio; the
+    median keeps single delayed steps from skewing the rate. Each timed step is the trainer's own: fetch
+    the next batch from its loader, move it to the device, forward, backward and optimizer update
+    (``grad_accum=1``). Logging, validation and checkpoints are not part of it.
     """
     import statistics
 
     from tvfdit.train.trainer import to_device
 
-    batches = iter(trainer._loader())
-    times = []
-    for i in range(warmup + steps):
+    def one(trainer: Any, batches: Any) -> float:
         t0 = time.perf_counter()
         loss = trainer._micro_step(to_device(next(batches), trainer.device))
         float(loss)  # the step is done (the CPU is synchronous; on CUDA this waits for it)
-        if i >= warmup:
-            times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        return time.perf_counter() - t0
+
+    loaders = {mode: iter(t._loader()) for mode, t in trainers.items()}
+    for mode, t in trainers.items():
+        for _ in range(warmup):
+            one(t, loaders[mode])
+    times: dict[str, list[float]] = {mode: [] for mode in trainers}
+    rounds = max(1, min(rounds, steps))
+    for r in range(rounds):
+        block = steps // rounds + (r < steps % rounds)
+        for mode, t in trainers.items():
+            times[mode] += [one(t, loaders[mode]) for _ in range(block)]
+    return {mode: statistics.median(ts) for mode, ts in times.items()}
 
 
 def bench(preset: str, dataset: str | None = None, batch: int | None = None, warmup: int | None = None,
@@ -124,11 +134,15 @@ def bench(preset: str, dataset: str | None = None, batch: int | None = None, war
                                "compile": compile,
                                "timed_steps": steps, "cache_build_s": cache_s,
                                "cache_frames_per_s": ds.num_frames * len(cfg.cameras) / cache_s}  # fmt: skip
-        for mode, cache in (("cached", Path(tmp) / "cache"), ("online", None)):
-            trainer = Trainer(recipe, cfg, ds, Path(tmp) / f"run-{mode}", cache=cache, accelerator=acc,
-                              progress=False, log=quiet)  # fmt: skip
-            out[f"{mode}_samples_per_s"] = batch / measure(trainer, warmup, steps)
-            del trainer
+
+        def trainer(mode: str, cache: Path | None) -> Trainer:
+            run_dir = Path(tmp) / f"run-{mode}"
+            return Trainer(recipe, cfg, ds, run_dir, cache=cache, accelerator=acc, progress=False, log=quiet)
+
+        trainers = {"online": trainer("online", None), "cached": trainer("cached", Path(tmp) / "cache")}
+        for mode, seconds in measure(trainers, warmup, steps).items():
+            out[f"{mode}_samples_per_s"] = batch / seconds
+        del trainers
         ds.close()
     out["speedup"] = out["cached_samples_per_s"] / out["online_samples_per_s"]
     return out
@@ -149,7 +163,8 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(r))
         return 0
     print(f"tvfdit bench train: preset {r['preset']}, {r['device']}, micro-batch {r['batch_size']}, "
-          f"{r['timed_steps']} timed steps (median){', compiled' if r['compile'] else ''}")  # fmt: skip
+          f"{r['timed_steps']} timed steps per mode (median, in alternating blocks)"
+          f"{', compiled' if r['compile'] else ''}")  # fmt: skip
     print(f"{'mode':<10}{'samples/s':>12}")
     print(f"{'online':<10}{r['online_samples_per_s']:>12.2f}")
     print(f"{'cached':<10}{r['cached_samples_per_s']:>12.2f}")

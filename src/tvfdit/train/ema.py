@@ -1,6 +1,8 @@
 """Exponential moving average of the trainable parameters (the weights that are evaluated and deployed).
 
-``shadow <- decay * shadow + (1 - decay) * param`` after every optimizer update, in float32.
+``shadow <- decay * shadow + (1 - decay) * param`` after every optimizer update, in float32. The shadow
+weights live in one contiguous buffer; when the model's parameters do too (:class:`FlatParameters`),
+an update is a single ``lerp_`` over it.
 """
 
 from __future__ import annotations
@@ -11,25 +13,33 @@ from contextlib import contextmanager
 import torch
 from torch import nn
 
+from tvfdit.train.flat import FlatParameters
+
 
 class EMA:
     """EMA of ``model``'s parameters that require grad (the frozen encoders never change)."""
 
-    def __init__(self, model: nn.Module, decay: float) -> None:
+    def __init__(self, model: nn.Module, decay: float, flat: FlatParameters | None = None) -> None:
         if not 0.0 <= decay < 1.0:
             raise ValueError(f"EMA decay={decay} must be in [0, 1)")
         self.decay = decay
         self.num_updates = 0
-        self.shadow: dict[str, torch.Tensor] = {
-            name: p.detach().float().clone() for name, p in model.named_parameters() if p.requires_grad
-        }
+        named = [(name, p) for name, p in model.named_parameters() if p.requires_grad]
+        if flat is not None and [id(p) for _, p in named] != [id(p) for p in flat.params]:
+            raise ValueError("EMA: the flat parameters are not the model's trainable parameters in order")
+        self._source = flat.data if flat is not None and flat.data.dtype == torch.float32 else None
+        self._buffer = torch.cat([p.detach().float().reshape(-1) for _, p in named])
+        views = self._buffer.split([p.numel() for _, p in named])
+        self.shadow: dict[str, torch.Tensor] = {name: v.view_as(p) for (name, p), v in zip(named, views)}
 
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
-        params = dict(model.named_parameters())
-        shadows = list(self.shadow.values())
-        current = [params[name].detach().float() for name in self.shadow]
-        torch._foreach_lerp_(shadows, current, 1.0 - self.decay)  # s + (1 - d) (p - s), one fused call
+        if self._source is not None:  # s + (1 - d) (p - s) over the whole buffer, one kernel
+            self._buffer.lerp_(self._source, 1.0 - self.decay)
+        else:
+            params = dict(model.named_parameters())
+            current = [params[name].detach().float() for name in self.shadow]
+            torch._foreach_lerp_(list(self.shadow.values()), current, 1.0 - self.decay)
         self.num_updates += 1
 
     @torch.no_grad()

@@ -27,6 +27,7 @@ from tvfdit.train import checkpoint as ckpt
 from tvfdit.train.batches import ResumableBatchSampler, build_split, to_device, val_subset
 from tvfdit.train.config import TrainConfig, lr_at
 from tvfdit.train.ema import EMA
+from tvfdit.train.flat import FlatParameters
 
 
 class PolicyLoss(nn.Module):
@@ -104,18 +105,23 @@ class Trainer:
                 state_stats = policy_stats(dataset_stats(dataset, sc.state_key, episodes), sc.state_key)
             self.policy.set_normalization(policy_stats(stats), state_stats)
         self.policy.to(self.device).train()
+        # one buffer for all trainable weights: the update, clipping and EMA are one kernel each
+        self.flat = FlatParameters([p for p in self.policy.parameters() if p.requires_grad])
         self.optimizer = torch.optim.AdamW(
-            [p for p in self.policy.parameters() if p.requires_grad],
-            lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay,
-            fused=self.device.type in ("cpu", "cuda"),  # one kernel for all parameters (CPU default: a loop)
+            [self.flat.param], lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay,
+            fused=self.device.type in ("cpu", "cuda"),
         )  # fmt: skip
-        self.ema = EMA(self.policy, cfg.ema_decay)
+        self.ema = EMA(self.policy, cfg.ema_decay, self.flat)
         self.noise = torch.Generator().manual_seed(cfg.seed * 1_000_003 + self.acc.process_index)
         self.step, self.update = 0, 0
         self.history: list[dict[str, Any]] = []
         if start is not None:
             self._load(start)
-        self.model, self.optimizer = self.acc.prepare(PolicyLoss(self.policy), self.optimizer)
+        # the policy is on the device already, in the flat buffer: a second .to() (which copies even
+        # between "cpu" and "cpu:0") would move the weights out of it
+        self.model, self.optimizer = self.acc.prepare(
+            PolicyLoss(self.policy), self.optimizer, device_placement=[False, True]
+        )
         self._forward = torch.compile(self.model) if cfg.compile else self.model
 
     # ------------------------------------------------------------------------------------------ setup
@@ -191,10 +197,12 @@ class Trainer:
         lr = lr_at(self.update, self.cfg)
         for group in self.optimizer.param_groups:
             group["lr"] = lr
-        self.grad_norm = float(self.acc.clip_grad_norm_(self.policy.parameters(), self.cfg.grad_clip))
+        self.flat.sync_grads()
+        grad_norm = self.flat.clip_grad_norm_(self.cfg.grad_clip)  # DDP has averaged the gradients
         self.optimizer.step()
-        self.optimizer.zero_grad(set_to_none=True)
+        self.flat.zero_grad()
         self.ema.update(self.policy)
+        self.grad_norm = float(grad_norm)
         self.update += 1
 
     def _after_step(self) -> None:
@@ -315,7 +323,7 @@ class Trainer:
             self.policy.save_pretrained(tmp / "policy")
         ckpt.save_tensors(tmp / "trainable.safetensors", ckpt.trainable_state(self.policy))
         ckpt.save_tensors(tmp / "ema.safetensors", self.ema.state_dict())
-        tensors, meta = ckpt.optimizer_to_files(self.optimizer)
+        tensors, meta = ckpt.optimizer_to_files(self.flat.per_param_state(self.optimizer.state_dict()))
         ckpt.save_tensors(tmp / "optimizer.safetensors", tensors)
         ckpt.write_json(tmp / "optimizer.json", meta)
 
@@ -347,7 +355,8 @@ class Trainer:
         self.step, self.update = int(state["step"]), int(state["update"])
         self.ema.load_state_dict(ckpt.load_tensors(path / "ema.safetensors"))
         meta = json.loads((path / "optimizer.json").read_text())
-        ckpt.optimizer_from_files(self.optimizer, ckpt.load_tensors(path / "optimizer.safetensors"), meta)
+        sd = ckpt.optimizer_from_files(ckpt.load_tensors(path / "optimizer.safetensors"), meta)
+        self.optimizer.load_state_dict(self.flat.flat_state(sd))
         rank = self.acc.process_index
         rng_meta = json.loads((path / f"rng_rank{rank}.json").read_text())
         ckpt.set_rng_state(self.noise, ckpt.load_tensors(path / f"rng_rank{rank}.safetensors"), rng_meta)

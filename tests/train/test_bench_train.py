@@ -1,0 +1,31 @@
+import torch
+
+from tvfdit.train.bench import measure
+
+
+class _FakeTrainer:
+    """Records the order of its steps; each 'step' returns a loss like the real trainer."""
+
+    device = torch.device("cpu")
+
+    def __init__(self, name: str, log: list[str]) -> None:
+        self.name, self.log = name, log
+
+    def _loader(self):
+        while True:
+            yield {"x": torch.zeros(1)}
+
+    def _micro_step(self, batch):
+        self.log.append(self.name)
+        return torch.zeros(())
+
+
+def test_modes_are_timed_in_alternating_blocks_after_their_warm_up():
+    log: list[str] = []
+    trainers = {"online": _FakeTrainer("online", log), "cached": _FakeTrainer("cached", log)}
+    out = measure(trainers, warmup=2, steps=5, rounds=2)
+    assert set(out) == {"online", "cached"} and all(v > 0 for v in out.values())
+    warm, timed = log[:4], log[4:]
+    assert warm == ["online", "online", "cached", "cached"]
+    # 5 timed steps per mode in 2 rounds: 3 + 2
+    assert timed == ["online"] * 3 + ["cached"] * 3 + ["online"] * 2 + ["cached"] * 2
