@@ -39,14 +39,14 @@ class FlatParameters:
         total = sum(self.numels)
         data = torch.empty(total, dtype=params[0].dtype, device=params[0].device)
         grad = torch.zeros_like(data)
-        for p, d in zip(params, data.split(self.numels)):
-            d.copy_(p.detach().reshape(-1))
         self.param = nn.Parameter(data)  # shares the buffer's storage
         self.param.grad = grad
+        self._ptrs = []  # where each parameter's weights and gradient must stay
         for p, d, g in zip(params, self.split(data), self.split(grad)):
+            d.copy_(p.detach())
             p.data = d
             p.grad = g
-        self._ptrs = [(p.data_ptr(), g.data_ptr()) for p, g in zip(params, self.split(grad))]
+            self._ptrs.append((d.data_ptr(), g.data_ptr()))
 
     @property
     def data(self) -> torch.Tensor:
@@ -143,5 +143,5 @@ def _copy(value: Any) -> Any:
 
 def _same(a: Any, b: Any) -> bool:
     if isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor):
-        return a.shape == b.shape and bool(torch.equal(a, b))
+        return bool(torch.equal(a, b))  # False for different shapes too
     return a == b
