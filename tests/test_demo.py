@@ -27,6 +27,12 @@ def test_demo_end_to_end_tiny_budget(tmp_path, capsys):
     policy_meta = json.loads((out / "train" / "policy" / "config.json").read_text())["policy"]
     assert policy_meta["state_dim"] == 14
     assert "state" in json.loads((out / "train" / "policy" / "normalization.json").read_text())
+    # the top camera's narrower view is recorded, travels with the checkpoint and is evaluated with
+    info = json.loads((out / "dataset" / "meta" / "info.json").read_text())
+    assert info["tvfdit"]["record_config"]["fovy"] == [["top", 45.0]]
+    ckpt_meta = json.loads((out / "train" / "policy" / "config.json").read_text())
+    assert ckpt_meta["recorded_with"]["fovy"] == [["top", 45.0]]
+    assert json.loads((out / "eval" / "report.json").read_text())["camera_fovy"] == {"top": 45.0}
     assert (out / "eval" / "report.json").is_file() and (out / "eval" / "joint_trajectories.png").is_file()
     assert (out / "eval" / report["evaluation"]["videos"][0]).stat().st_size > 0
     md = (out / "report.md").read_text()

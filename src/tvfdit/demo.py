@@ -40,9 +40,14 @@ class DemoConfig:
     compile: bool = True  # torch.compile the training step (about 1.5x faster on the CPU)
     record_workers: int = 0  # processes recording demonstrations at once; 0 = one per CPU core, up to 4
     approach_noise: float = 0.05  # metres: the expert's first waypoint above the cube is off by up to this
+    # the top camera's field of view: at 112 px, the scene's 78 degrees show the 4 cm cube as 3x3 pixels
+    fovy: tuple[tuple[str, float], ...] = (("top", 45.0),)
 
     def __post_init__(self) -> None:
+        from tvfdit.sim.aloha import normalize_fovy
+
         object.__setattr__(self, "out", Path(self.out))
+        object.__setattr__(self, "fovy", normalize_fovy(self.fovy))
         if self.record_workers < 0:
             raise ValueError(
                 f"DemoConfig.record_workers={self.record_workers} must be >= 0 (0: one per core)"
@@ -72,7 +77,7 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
     from tvfdit.data.feature_cache import build_cache, default_cache_root
     from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
     from tvfdit.data.windows import SampleConfig, TrainingSamples
-    from tvfdit.eval.evaluate import EvalConfig, evaluate
+    from tvfdit.eval.evaluate import EvalConfig, evaluate, recorded_fovy
     from tvfdit.eval.rollout import RolloutConfig
     from tvfdit.runtime.policy_io import load_inference
     from tvfdit.sim import RecordConfig, prompt_variants, record_dataset
@@ -91,7 +96,7 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
         image_size = policy_cfg.image_size[0]
         rec_cfg = RecordConfig(
             task=cfg.task, episodes=cfg.episodes, out=data_dir, seed=cfg.seed, image_size=image_size,
-            approach_noise=cfg.approach_noise,
+            approach_noise=cfg.approach_noise, fovy=cfg.fovy,
         )  # fmt: skip
         if (data_dir / "meta" / "info.json").exists():
             log(f"dataset {data_dir} exists: reusing it")
@@ -150,7 +155,10 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
     with _stage("evaluate", timings, log):
         infer = load_inference(train_dir / "policy", seed=cfg.seed)
         rcfg = RolloutConfig(prompt=prompt, query_every=cfg.query_every, max_steps=cfg.eval_max_steps)
-        ecfg = EvalConfig(task=cfg.task, episodes=cfg.eval_episodes, seed=cfg.eval_seed, videos=cfg.videos)
+        ecfg = EvalConfig(
+            task=cfg.task, episodes=cfg.eval_episodes, seed=cfg.eval_seed, videos=cfg.videos,
+            fovy=recorded_fovy(train_dir / "policy"),
+        )  # fmt: skip
         meta = {"checkpoint": str(train_dir / "policy"), "preset": cfg.preset, "encoder_weights": cfg.weights}
         evaluation = evaluate(infer, infer.spec, rcfg, ecfg, eval_dir, meta=meta, progress=progress)
 
@@ -191,6 +199,7 @@ def _report(cfg, timings, wall, expert, episodes, history, evaluation, prompt) -
             "episodes": episodes,
             "expert_success_rate": expert,
             "approach_noise": cfg.approach_noise,
+            "camera_fovy": dict(cfg.fovy),
         },
         "training": {
             "steps": cfg.steps,

@@ -170,6 +170,20 @@ def test_save_load_gives_identical_actions(tiny_policy, tiny_cfg, tmp_path):
     after = loaded.sample_actions(obs, generator=torch.Generator().manual_seed(3))
     assert torch.equal(before, after)
     assert loaded.config == tiny_cfg and loaded.stats == tiny_policy.stats
+    assert loaded.recorded_with == {}  # nothing recorded: nothing written
+
+
+def test_recording_settings_travel_with_the_checkpoint(tiny_policy, tmp_path):
+    from tvfdit.eval.evaluate import recorded_fovy
+
+    assert recorded_fovy(tiny_policy.save_pretrained(tmp_path / "plain")) == ()
+    tiny_policy.recorded_with = {"task": "transfer_cube", "fovy": [["top", 45.0]]}
+    try:
+        path = tiny_policy.save_pretrained(tmp_path / "ckpt")
+    finally:
+        tiny_policy.recorded_with = {}
+    assert TVFDiTPolicy.from_pretrained(path).recorded_with == {"task": "transfer_cube", "fovy": [["top", 45.0]]}
+    assert recorded_fovy(path) == (("top", 45.0),)
 
 
 def test_weights_in_one_training_buffer_save_and_load(tiny_cfg, tmp_path):

@@ -99,3 +99,29 @@ def test_bad_config_names_the_value() -> None:
         SimConfig(task="stack")
     with pytest.raises(ValueError, match="not in the scene"):
         AlohaSim(SimConfig(cameras=("nope",), image_size=(16, 16)))
+
+
+def test_fovy_parses_and_refuses_bad_values() -> None:
+    from tvfdit.sim.aloha import normalize_fovy, parse_fovy
+
+    assert parse_fovy("top=45, angle=60.5") == (("angle", 60.5), ("top", 45.0))
+    assert parse_fovy("") == () and normalize_fovy({"top": 30}) == (("top", 30.0),)
+    for bad in ("top", "top=wide", "=45", "top=45,top=50"):
+        with pytest.raises(ValueError, match=r"CAMERA=DEGREES|twice"):
+            parse_fovy(bad)
+    with pytest.raises(ValueError, match=r"in \(0, 180\)"):
+        normalize_fovy([("top", 180)])
+
+
+def test_fovy_narrows_the_camera() -> None:
+    red = lambda im: int(((im[..., 0] > 150) & (im[..., 1] < 80)).sum())  # noqa: E731  the cube's pixels
+    with make_sim("transfer_cube", seed=0, image_size=96, cameras=("top",)) as sim:
+        wide = sim.render()["top"]
+    with make_sim("transfer_cube", seed=0, image_size=96, cameras=("top",), fovy={"top": 39}) as sim:
+        model = sim.physics.model
+        assert model.cam_fovy[model.name2id("top", "camera")] == pytest.approx(39.0)
+        narrow = sim.render()["top"]
+    # tan(19.5 deg) / tan(39 deg) = 0.44: the cube spans 2.3x the pixels each way, ~5x the area
+    assert red(wide) >= 2 and 3 * red(wide) <= red(narrow) <= 8 * red(wide)
+    with pytest.raises(ValueError, match="not in the scene"):
+        AlohaSim(SimConfig(cameras=("top",), image_size=(16, 16), fovy={"nope": 40}))

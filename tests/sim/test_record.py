@@ -55,6 +55,9 @@ def test_resume_refuses_other_settings(tmp_path) -> None:
     b = RecordConfig(task="transfer_cube", episodes=1, out=out, image_size=2 * SIZE)
     with pytest.raises(ValueError, match="image_size"):
         record_dataset(b, resume=True, progress=False)
+    c = RecordConfig(task="transfer_cube", episodes=1, out=out, image_size=SIZE, fovy={"top": 45})
+    with pytest.raises(ValueError, match=r"'fovy': \(\[\], \[\['top', 45.0\]\]\)"):
+        record_dataset(c, resume=True, progress=False)
 
 
 def test_resume_refuses_episodes_of_an_older_expert(tmp_path) -> None:

@@ -42,6 +42,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--approach-noise", type=float, default=d.approach_noise,
                    help="metres: the expert's first waypoint above the cube is off by up to this, then "
                         "it corrects (demonstrations of recovery)")  # fmt: skip
+    p.add_argument("--fovy", default=",".join(f"{c}={v:g}" for c, v in d.fovy), metavar="CAMERA=DEGREES[,...]",
+                   help="cameras' fields of view in the recording and the evaluation (default %(default)s; "
+                        "'' for the scene's own)")  # fmt: skip
     p.add_argument("--record-workers", type=int, default=d.record_workers,
                    help="processes recording at once (0: one per CPU core, up to 4)")  # fmt: skip
     p.add_argument("--no-progress", action="store_true")
@@ -49,15 +52,21 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from tvfdit.config import ConfigError
     from tvfdit.demo import DemoConfig, run_demo
+    from tvfdit.sim.aloha import parse_fovy
 
     weights = args.weights or ("random" if args.preset == "tiny" else "pretrained")
+    try:
+        fovy = parse_fovy(args.fovy)
+    except ValueError as err:
+        raise ConfigError(str(err)) from err
     cfg = DemoConfig(
         out=args.out, task=args.task, preset=args.preset, weights=weights, episodes=args.episodes, steps=args.steps,
         batch_size=args.batch_size, lr=args.lr, prompt_variant=args.prompt_variant, eval_episodes=args.eval_episodes,
         eval_max_steps=args.eval_max_steps, query_every=args.query_every, videos=args.videos, seed=args.seed,
         state_dim=args.state_dim, compile=not args.no_compile, record_workers=args.record_workers,
-        approach_noise=args.approach_noise,
+        approach_noise=args.approach_noise, fovy=fovy,
     )  # fmt: skip
     report = run_demo(cfg, progress=not args.no_progress)
     e = report["evaluation"]

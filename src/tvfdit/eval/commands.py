@@ -26,6 +26,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--disturb-offset", type=float, nargs=3, default=(0.05, 0.05, 0.0), metavar=("DX", "DY", "DZ")
     )
     p.add_argument("--videos", type=int, default=2, help="how many episodes to write as MP4")
+    p.add_argument("--fovy", default=None, metavar="CAMERA=DEGREES[,...]",
+                   help="cameras' fields of view (default: those the checkpoint's training data was "
+                        "recorded with, else the scene's)")  # fmt: skip
     p.add_argument("--device", default=None)
     p.add_argument("--dtype", default="auto", choices=("auto", "fp32", "bf16", "fp16"))
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
@@ -42,11 +45,13 @@ def checkpoint_meta(path: Path) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tvfdit.eval.evaluate import EvalConfig, evaluate
+    from tvfdit.config import ConfigError
+    from tvfdit.eval.evaluate import EvalConfig, evaluate, recorded_fovy
     from tvfdit.eval.rollout import Disturbance, RolloutConfig
     from tvfdit.runtime.ensemble import EnsembleConfig
     from tvfdit.runtime.policy_io import load_inference
     from tvfdit.sim import prompt_variants
+    from tvfdit.sim.aloha import parse_fovy
 
     infer = load_inference(args.checkpoint, device=args.device, seed=0, dtype=args.dtype)
     disturbance = (
@@ -60,7 +65,11 @@ def run(args: argparse.Namespace) -> int:
         disturbance=disturbance,
     )
     out = args.out or Path("runs") / "eval" / args.task
-    ecfg = EvalConfig(task=args.task, episodes=args.episodes, seed=args.seed, videos=args.videos)
+    try:
+        fovy = parse_fovy(args.fovy) if args.fovy is not None else recorded_fovy(args.checkpoint)
+    except ValueError as err:
+        raise ConfigError(str(err)) from err
+    ecfg = EvalConfig(task=args.task, episodes=args.episodes, seed=args.seed, videos=args.videos, fovy=fovy)
     report = evaluate(infer, infer.spec, rcfg, ecfg, out, meta=checkpoint_meta(args.checkpoint))
     if args.json:
         print(json.dumps(report))

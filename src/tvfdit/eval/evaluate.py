@@ -23,12 +23,25 @@ class EvalConfig:
     episodes: int = 20
     seed: int = 100_000  # episode i uses seed + i; far from the recording seeds (0, 1, ...)
     videos: int = 2  # the first ``videos`` episodes are written as MP4
+    fovy: tuple[tuple[str, float], ...] = ()  # (camera, degrees): as the training data was recorded
 
     def __post_init__(self) -> None:
+        from tvfdit.sim.aloha import normalize_fovy
+
+        object.__setattr__(self, "fovy", normalize_fovy(self.fovy))
         if self.episodes < 1:
             raise ValueError(f"EvalConfig.episodes={self.episodes} must be >= 1")
         if self.videos < 0:
             raise ValueError(f"EvalConfig.videos={self.videos} must be >= 0")
+
+
+def recorded_fovy(checkpoint: str | Path) -> tuple[tuple[str, float], ...]:
+    """The cameras' fields of view that a checkpoint's training data was recorded with (``()``: the
+    scene's own, also for a checkpoint trained on data that ``tvfdit sim record`` did not write)."""
+    from tvfdit.sim.aloha import normalize_fovy
+
+    meta = json.loads((Path(checkpoint) / "config.json").read_text())
+    return normalize_fovy((meta.get("recorded_with") or {}).get("fovy") or ())
 
 
 def write_video(frames: list[np.ndarray], path: Path, fps: int = 50) -> Path:
@@ -61,7 +74,9 @@ def evaluate(
     results: list[EpisodeResult] = []
     videos: list[str] = []
     start = time.perf_counter()
-    with make_sim(config.task, seed=config.seed, image_size=spec.image_size, cameras=spec.cameras) as sim:
+    with make_sim(
+        config.task, seed=config.seed, image_size=spec.image_size, cameras=spec.cameras, fovy=config.fovy
+    ) as sim:
         bar = tqdm(range(config.episodes), desc=f"eval {config.task}", unit="ep", disable=not progress)
         for i in bar:
             r = rollout(sim, infer, spec, rollout_config, seed=config.seed + i, video=i < config.videos)
@@ -93,6 +108,7 @@ def evaluate(
         "success_rate_wilson95": [lo, hi],
         "reward_stages": {str(k): v for k, v in stage_distribution([r.max_reward for r in results]).items()},
         "prompt": rollout_config.prompt,
+        "camera_fovy": dict(config.fovy),
         "rollout": {
             "query_every": rollout_config.query_every,
             "latency_ticks": rollout_config.latency_ticks,

@@ -59,6 +59,9 @@ class TVFDiTPolicy(nn.Module):
             self.register_buffer("state_high", torch.full((cfg.state_dim,), float("nan")))
         self.stats: dict[str, list[float]] = {}
         self.state_stats: dict[str, list[float]] = {}
+        # how the training data was recorded (a simulated dataset's ``tvfdit.record_config``: task, image
+        # size, cameras and their fields of view), kept so an evaluation can rebuild the same cameras
+        self.recorded_with: dict[str, Any] = {}
         # prompt -> text features (L, Dt): precomputed ones of a deployment checkpoint (no text tower) ...
         self.prompt_table: dict[str, torch.Tensor] = {}
         # ... and, when ``cache_prompts``, those computed so far (the text tower is frozen: they never change)
@@ -286,6 +289,7 @@ class TVFDiTPolicy(nn.Module):
                 "encoder_weights": self.config.encoder.weights,
                 "policy": self.config.to_dict(),
                 "text_tower": deploy_prompts is None and self.encoders.text_tower is not None,
+                **({"recorded_with": self.recorded_with} if self.recorded_with else {}),
             }
             (tmp / "config.json").write_text(json.dumps(meta, indent=2))
             norm = {"action": self.stats, **({"state": self.state_stats} if self.state_stats else {})}
@@ -354,6 +358,7 @@ class TVFDiTPolicy(nn.Module):
             )
         if not text_tower:
             policy.prompt_table = _load_prompt_table(path / "prompts.safetensors")
+        policy.recorded_with = dict(meta.get("recorded_with") or {})
         norm_file = path / "normalization.json"
         if norm_file.is_file():
             norm = json.loads(norm_file.read_text())

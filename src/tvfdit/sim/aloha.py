@@ -15,6 +15,7 @@ wrong for this scene, so nothing is clipped to it; MuJoCo clamps each target to 
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -34,11 +35,15 @@ class SimConfig:
 
     ``cameras`` may name any camera of the scene (``top``, ``left_wrist``, ``right_wrist``,
     ``angle``, ``front_close``, ``left_pillar``, ``right_pillar``); ``()`` renders nothing.
+    ``fovy``: ``(camera, degrees)`` pairs (or a dict) that replace the scene's vertical field of view
+    of those cameras; a camera keeps its field of view in every image it renders, so a dataset and
+    the evaluation of a policy trained on it must use the same (``tvfdit sim record`` stores it).
     """
 
     task: str = "transfer_cube"
     cameras: tuple[str, ...] = CAMERAS
     image_size: tuple[int, int] = (224, 224)
+    fovy: tuple[tuple[str, float], ...] = ()
 
     def __post_init__(self) -> None:
         scenes.task_spec(self.task)  # raises on an unknown task
@@ -48,11 +53,47 @@ class SimConfig:
             raise ValueError(f"SimConfig.image_size={self.image_size} must be (H, W) with H, W >= 1")
         if len(set(self.cameras)) != len(self.cameras):
             raise ValueError(f"SimConfig.cameras={self.cameras} names a camera twice")
+        object.__setattr__(self, "fovy", normalize_fovy(self.fovy))
 
     @property
     def episode_len(self) -> int:
         """Control steps of one scripted demonstration of the task (400 = 8 s)."""
         return scenes.task_spec(self.task).episode_len
+
+
+def normalize_fovy(
+    fovy: Mapping[str, float] | Iterable[Sequence[Any]] | None,
+) -> tuple[tuple[str, float], ...]:
+    """``{camera: degrees}`` or ``[(camera, degrees), ...]`` -> sorted ``((camera, degrees), ...)``,
+    each field of view in (0, 180) degrees."""
+    items = list(fovy.items()) if isinstance(fovy, Mapping) else [tuple(p) for p in fovy or ()]
+    out: dict[str, float] = {}
+    for pair in items:
+        if len(pair) != 2:
+            raise ValueError(f"fovy entry {pair!r}: give (camera, degrees)")
+        cam, deg = str(pair[0]), float(pair[1])
+        if cam in out:
+            raise ValueError(f"fovy names camera {cam!r} twice")
+        if not 0.0 < deg < 180.0:
+            raise ValueError(f"fovy of camera {cam!r} is {deg} degrees; it must be in (0, 180)")
+        out[cam] = deg
+    return tuple(sorted(out.items()))
+
+
+def parse_fovy(text: str | None) -> tuple[tuple[str, float], ...]:
+    """``"top=45,angle=60"`` (the command-line form) -> ``(("angle", 60.0), ("top", 45.0))``."""
+    if not text:
+        return ()
+    pairs = []
+    for part in text.split(","):
+        cam, sep, deg = part.partition("=")
+        try:
+            pairs.append((cam.strip(), float(deg)))
+        except ValueError:
+            sep = ""
+        if not sep or not cam.strip():
+            raise ValueError(f"--fovy {text!r}: write CAMERA=DEGREES[,CAMERA=DEGREES...], e.g. top=45")
+    return normalize_fovy(pairs)
 
 
 class AlohaSim:
@@ -72,6 +113,7 @@ class AlohaSim:
         )
         self.env = scenes.make_environment(self.config.task, mocap=False)
         self.physics = self.env.physics
+        scenes.set_camera_fovy(self.physics, dict(self.config.fovy))
         self._renderer = (
             CameraRenderer(self.physics, self.config.cameras, self.config.image_size)
             if self.config.cameras
@@ -173,7 +215,9 @@ def make_sim(
     seed: int | None = 0,
     image_size: int | tuple[int, int] = 224,
     cameras: tuple[str, ...] = CAMERAS,
+    fovy: Mapping[str, float] | Iterable[Sequence[Any]] | None = None,
 ) -> AlohaSim:
-    """An :class:`AlohaSim` for ``task`` reset to ``seed``; ``image_size`` is square if an int."""
+    """An :class:`AlohaSim` for ``task`` reset to ``seed``; ``image_size`` is square if an int;
+    ``fovy`` as in :class:`SimConfig`."""
     size = (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
-    return AlohaSim(SimConfig(task=task, cameras=cameras, image_size=size), seed=seed)
+    return AlohaSim(SimConfig(task=task, cameras=cameras, image_size=size, fovy=fovy or ()), seed=seed)

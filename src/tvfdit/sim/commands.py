@@ -31,6 +31,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     rec.add_argument("--approach-noise", type=float, default=0.0,
                      help="metres: the expert first goes to a point up to this far off above the object, "
                           "then corrects (demonstrations that show recovery); default 0")  # fmt: skip
+    rec.add_argument("--fovy", default=None, metavar="CAMERA=DEGREES[,...]",
+                     help="vertical field of view of cameras, replacing the scene's (e.g. top=45); "
+                          "stored in the dataset, and evaluation of a policy trained on it uses the same")  # fmt: skip
     rec.add_argument("--workers", type=int, default=1,
                      help="seeds recorded at once, one process each (up to the CPU cores)")  # fmt: skip
     rec.set_defaults(func=record_command)
@@ -38,10 +41,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def record_command(args: argparse.Namespace) -> int:
     from tvfdit.config import ConfigError
+    from tvfdit.sim.aloha import parse_fovy
     from tvfdit.sim.record import RecordConfig, record_dataset
 
     try:
         config = RecordConfig(
+            fovy=parse_fovy(args.fovy),
             task=args.task,
             episodes=args.episodes,
             out=args.out,

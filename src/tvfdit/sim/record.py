@@ -45,7 +45,7 @@ JOINT_NAMES = tuple(
 )
 FPS = 50
 # manifest keys added after the first recordings, with the value those recordings had
-_STAGED_BEFORE = {"approach_noise": 0.0, "expert_version": 1}
+_STAGED_BEFORE = {"approach_noise": 0.0, "expert_version": 1, "fovy": []}
 
 
 @dataclass(frozen=True)
@@ -61,9 +61,13 @@ class RecordConfig:
     cameras: tuple[str, ...] = CAMERAS
     max_attempts: int | None = None
     approach_noise: float = 0.0  # metres: the expert's first waypoint above an object is off by up to this
+    fovy: tuple[tuple[str, float], ...] = ()  # (camera, degrees): fields of view other than the scene's
 
     def __post_init__(self) -> None:
+        from tvfdit.sim.aloha import normalize_fovy
+
         scenes.task_spec(self.task)
+        object.__setattr__(self, "fovy", normalize_fovy(self.fovy))
         object.__setattr__(self, "out", Path(self.out))
         object.__setattr__(self, "cameras", tuple(self.cameras))
         if self.episodes < 1:
@@ -94,6 +98,7 @@ class RecordConfig:
             "image_size": self.image_size,
             "cameras": list(self.cameras),
             "approach_noise": self.approach_noise,
+            "fovy": [list(p) for p in self.fovy],
             "expert_version": EXPERT_VERSION,
         }
 
@@ -187,7 +192,9 @@ class _SeedRecorder:
 
         size = (config.image_size, config.image_size)
         self.config = config
-        self.sim = AlohaSim(SimConfig(task=config.task, cameras=config.cameras, image_size=size))
+        self.sim = AlohaSim(
+            SimConfig(task=config.task, cameras=config.cameras, image_size=size, fovy=config.fovy)
+        )
         self.blind = AlohaSim(SimConfig(task=config.task, cameras=()))
         self.expert = ScriptedExpert(config.task, config.approach_noise)
 

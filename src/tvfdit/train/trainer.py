@@ -131,7 +131,12 @@ class Trainer:
 
     def _build_policy(self, config: PolicyConfig, start: Path | None) -> TVFDiTPolicy:
         if start is None:
-            return seeded_policy(config, self.cfg.seed)
+            policy = seeded_policy(config, self.cfg.seed)
+            # a simulated dataset's recording settings travel with the checkpoint (its evaluation
+            # renders the same cameras)
+            info = getattr(self.dataset, "info", {})
+            policy.recorded_with = dict(info.get("tvfdit", {}).get("record_config") or {})
+            return policy
         policy = TVFDiTPolicy.from_pretrained(start / "policy")
         ckpt.load_trainable_state(policy, ckpt.load_tensors(start / "trainable.safetensors"))
         return policy
