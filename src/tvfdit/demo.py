@@ -28,7 +28,7 @@ class DemoConfig:
     episodes: int = 75  # recorded demonstrations
     steps: int = 1500  # training micro-batches
     batch_size: int = 32
-    lr: float = 1e-3
+    lr: float = 3e-4
     prompt_variant: str = "detailed"  # the paper's prompt (c)
     eval_episodes: int = 20
     eval_seed: int = 100_000
@@ -36,7 +36,9 @@ class DemoConfig:
     query_every: int = 4
     videos: int = 2
     seed: int = 0
-    state_dim: int = 14  # a state token over the measured joints (0 = the paper's inputs: images, prompt)
+    state_dim: int = 0  # the paper's inputs (images, prompt); 14: a state token over the measured joints
+    # fixed 2-D sine-cosine patch positions in the adapter (random encoders do not carry them)
+    patch_position: bool = True
     compile: bool = True  # torch.compile the training step (about 1.5x faster on the CPU)
     record_workers: int = 0  # processes recording demonstrations at once; 0 = one per CPU core, up to 4
     approach_noise: float = 0.05  # metres: the expert's first waypoint above the cube is off by up to this
@@ -88,6 +90,8 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
     policy_cfg = get_preset(cfg.preset, weights=cfg.weights).replace(state_dim=cfg.state_dim)
+    if cfg.patch_position:
+        policy_cfg = policy_cfg.replace(adapter=dataclasses.replace(policy_cfg.adapter, patch_position=True))
     prompt = prompt_variants(cfg.task)[cfg.prompt_variant]
     data_dir, train_dir, eval_dir = out / "dataset", out / "train", out / "eval"
     start = time.perf_counter()
@@ -206,6 +210,7 @@ def _report(cfg, timings, wall, expert, episodes, history, evaluation, prompt) -
             "batch_size": cfg.batch_size,
             "lr": cfg.lr,
             "state_dim": cfg.state_dim,
+            "patch_position": cfg.patch_position,
             "compile": cfg.compile,
             "train_loss": _losses(history, "train"),
             "val_loss": _losses(history, "val"),

@@ -38,6 +38,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--state-dim", type=int, default=d.state_dim,
                    help="state token over the measured joints (14 for ALOHA; 0 = images and prompt only)")  # fmt: skip
+    p.add_argument("--patch-position", action=argparse.BooleanOptionalAction, default=d.patch_position,
+                   help="fixed 2-D patch positions on the adapter's image tokens (default on)")  # fmt: skip
     p.add_argument("--no-compile", action="store_true", help="train without torch.compile")
     p.add_argument("--approach-noise", type=float, default=d.approach_noise,
                    help="metres: the expert's first waypoint above the cube is off by up to this, then "
@@ -66,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
         batch_size=args.batch_size, lr=args.lr, prompt_variant=args.prompt_variant, eval_episodes=args.eval_episodes,
         eval_max_steps=args.eval_max_steps, query_every=args.query_every, videos=args.videos, seed=args.seed,
         state_dim=args.state_dim, compile=not args.no_compile, record_workers=args.record_workers,
-        approach_noise=args.approach_noise, fovy=fovy,
+        approach_noise=args.approach_noise, fovy=fovy, patch_position=args.patch_position,
     )  # fmt: skip
     report = run_demo(cfg, progress=not args.no_progress)
     e = report["evaluation"]
