@@ -42,7 +42,7 @@ class DemoConfig:
     compile: bool = True  # torch.compile the training step (about 1.5x faster on the CPU)
     record_workers: int = 0  # processes recording demonstrations at once; 0 = one per CPU core, up to 4
     approach_noise: float = 0.05  # metres: the expert's first waypoint above the cube is off by up to this
-    # the top camera's field of view: at 112 px, the scene's 78 degrees show the 4 cm cube as 3x3 pixels
+    # the top camera's field of view: at 112 px, the scene's 78 degrees show the 4 cm cube as ~4x4 pixels
     fovy: tuple[tuple[str, float], ...] = (("top", 45.0),)
 
     def __post_init__(self) -> None:
