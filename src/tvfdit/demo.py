@@ -83,6 +83,7 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
     from tvfdit.eval.rollout import RolloutConfig
     from tvfdit.runtime.policy_io import load_inference
     from tvfdit.sim import RecordConfig, prompt_variants, record_dataset
+    from tvfdit.sim.aloha import normalize_fovy
     from tvfdit.train.config import get_train_preset
     from tvfdit.train.trainer import Trainer, seeded_policy
 
@@ -106,6 +107,10 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
             log(f"dataset {data_dir} exists: reusing it")
             info = json.loads((data_dir / "meta" / "info.json").read_text())
             expert = info.get("tvfdit", {}).get("expert_success_rate")
+            recorded = normalize_fovy(info.get("tvfdit", {}).get("record_config", {}).get("fovy") or ())
+            if recorded != cfg.fovy:
+                log(f"note: {data_dir} was recorded with fovy {dict(recorded)}, not {dict(cfg.fovy)}; "
+                    "training and evaluation use the recording's")  # fmt: skip
         else:
             workers = cfg.record_workers or min(os.cpu_count() or 1, 4)
             rec = record_dataset(rec_cfg, resume=True, progress=progress, workers=workers)
