@@ -23,7 +23,7 @@ import numpy as np
 
 from tvfdit.runtime.robot import RobotDescription, aloha_description
 from tvfdit.sim import scenes
-from tvfdit.sim.render import CameraRenderer
+from tvfdit.sim.render import CameraRenderer, set_camera_fovy
 
 CAMERAS = ("top", "left_wrist", "right_wrist")
 ACTION_DIM = 14
@@ -113,7 +113,7 @@ class AlohaSim:
         )
         self.env = scenes.make_environment(self.config.task, mocap=False)
         self.physics = self.env.physics
-        scenes.set_camera_fovy(self.physics, dict(self.config.fovy))
+        set_camera_fovy(self.physics, dict(self.config.fovy))
         self._renderer = (
             CameraRenderer(self.physics, self.config.cameras, self.config.image_size)
             if self.config.cameras

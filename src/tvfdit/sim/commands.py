@@ -46,7 +46,6 @@ def record_command(args: argparse.Namespace) -> int:
 
     try:
         config = RecordConfig(
-            fovy=parse_fovy(args.fovy),
             task=args.task,
             episodes=args.episodes,
             out=args.out,
@@ -54,6 +53,7 @@ def record_command(args: argparse.Namespace) -> int:
             image_size=args.image_size,
             max_attempts=args.max_attempts,
             approach_noise=args.approach_noise,
+            fovy=parse_fovy(args.fovy),
         )
     except ValueError as err:
         raise ConfigError(str(err)) from err

@@ -13,12 +13,27 @@ import mujoco
 import numpy as np
 
 
+def camera_names(model: Any) -> list[str]:
+    """The cameras of a ``mujoco.MjModel``, in id order."""
+    return [model.camera(i).name for i in range(model.ncam)]
+
+
+def set_camera_fovy(physics: Any, fovy: dict[str, float]) -> None:
+    """Replace the vertical field of view (degrees) of the named cameras of ``physics``."""
+    model = physics.model.ptr
+    known = camera_names(model)
+    for cam, deg in fovy.items():
+        if cam not in known:
+            raise ValueError(f"fovy names camera {cam!r}, which is not in the scene; it has {known}")
+        model.cam_fovy[known.index(cam)] = deg
+
+
 class CameraRenderer:
     """``render(physics) -> {camera: uint8 (H, W, 3)}`` for a fixed set of named cameras."""
 
     def __init__(self, physics: Any, cameras: tuple[str, ...], image_size: tuple[int, int]) -> None:
         model = physics.model.ptr
-        known = [model.camera(i).name for i in range(model.ncam)]
+        known = camera_names(model)
         missing = [c for c in cameras if c not in known]
         if missing:
             raise ValueError(f"cameras {missing} are not in the scene; it has {known}")

@@ -90,16 +90,6 @@ def load_physics(xml_name: str) -> dm_mujoco.Physics:
     return physics
 
 
-def set_camera_fovy(physics: Any, fovy: dict[str, float]) -> None:
-    """Replace the vertical field of view (degrees) of the named cameras of ``physics``."""
-    model = physics.model.ptr
-    known = [model.camera(i).name for i in range(model.ncam)]
-    for cam, deg in fovy.items():
-        if cam not in known:
-            raise ValueError(f"fovy names camera {cam!r}, which is not in the scene; it has {known}")
-        model.cam_fovy[known.index(cam)] = deg
-
-
 def set_object_poses(physics: Any, poses: dict[str, np.ndarray]) -> None:
     """Write each object's 7-D pose into the free joint's ``qpos`` (and zero its velocity)."""
     for joint, pose in poses.items():
