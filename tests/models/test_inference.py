@@ -106,6 +106,20 @@ def test_deployment_checkpoint_without_text_tower(tiny_cfg, tiny_policy, tmp_pat
         deployed.sample_actions(obs)
 
 
+def test_compiled_cpu_engine_compiles_with_inductor_freezing(tiny_policy):
+    """Inductor reads ``freezing`` from its config when a graph compiles (at the first calls), not from
+    ``torch.compile(options=...)``: the engine turns it on around its own calls only."""
+    import torch._inductor.config as inductor_config
+
+    engine = InferenceEngine(tiny_policy, InferenceOptions(dtype="fp32", compile=True))
+    assert not inductor_config.freezing
+    with engine._compile_context():
+        assert inductor_config.freezing
+    assert not inductor_config.freezing
+    with InferenceEngine(tiny_policy, InferenceOptions(dtype="fp32"))._compile_context():
+        assert not inductor_config.freezing  # eager: nothing to freeze
+
+
 @pytest.mark.slow
 def test_compiled_path_equals_plain_path(tiny_cfg):
     """torch.compile of towers, adapter and expert (inductor freezing on the CPU) changes no action."""

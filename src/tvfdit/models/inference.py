@@ -21,6 +21,7 @@ Attention always runs on fused scaled-dot-product attention.
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Hashable, Mapping, Sequence
 from dataclasses import dataclass
@@ -106,14 +107,18 @@ class InferenceEngine:
         self.frames_encoded = 0  # images that went through the encoders (for tests and benchmarks)
         self.last_timings: dict[str, float] = {}
         self._velocity = policy.expert
+        self._freeze = False  # inductor freezing while compiled modules run (and so compile)
         if options.compile or options.cuda_graphs:
             self._compile(options)
 
     def _compile(self, options: InferenceOptions) -> None:
         policy = self.policy
         kw: dict[str, Any] = {"dynamic": False}
-        if self.device.type == "cpu":
-            kw["options"] = {"freezing": True}  # weights are constants here: pre-pack and fold them
+        # CPU: the weights are constants here, so inductor's freezing pre-packs them for the matrix
+        # units and folds them. It has to be on in inductor's config when a graph compiles, i.e. at
+        # the first calls: ``torch.compile(options={"freezing": True})`` is not enough (the linears
+        # then stay ``addmm`` on unpacked weights).
+        self._freeze = self.device.type == "cpu"
         if options.compile:  # in place: the modules keep their names and state-dict keys
             for module in (policy.encoders.dinov3, policy.encoders.siglip2_vision, policy.adapter):
                 if module is not None:
@@ -187,6 +192,22 @@ class InferenceEngine:
         frame_ids: FrameIds | None = None,
     ) -> torch.Tensor:
         """Action chunk (B, H, A) float32 in robot units, as ``TVFDiTPolicy.sample_actions``."""
+        with self._compile_context():
+            return self._sample_actions(observation, generator, frame_ids)
+
+    def _compile_context(self) -> contextlib.AbstractContextManager:
+        if not self._freeze:
+            return contextlib.nullcontext()
+        import torch._inductor.config as inductor_config
+
+        return inductor_config.patch(freezing=True)
+
+    def _sample_actions(
+        self,
+        observation: Mapping[str, Any],
+        generator: torch.Generator | None,
+        frame_ids: FrameIds | None,
+    ) -> torch.Tensor:
         policy, cfg = self.policy, self.policy.config
         low, high = policy._bounds()
         start = time.perf_counter()

@@ -97,8 +97,16 @@ def check_prompts(prompt: Any, batch: int) -> list[str]:
 def check_finite(name: str, x: torch.Tensor) -> None:
     if not torch.is_floating_point(x):
         raise ObservationError(f"{name} must be a floating-point tensor, got {x.dtype}")
-    if not torch.isfinite(x).all():
-        bad = torch.nonzero(~torch.isfinite(x))[0].tolist()
+    # One reduction instead of an elementwise test: a sum is finite iff every term is, unless finite
+    # terms overflow it. fp16/bf16 terms summed in fp32 cannot (|sum| <= 3.4e38 for any size that fits
+    # in memory); an fp32 sum can, so a non-finite sum is confirmed elementwise before it is an error.
+    # (The elementwise test took a tenth of a cached training step of the ``tiny`` preset.)
+    low_precision = x.dtype in (torch.float16, torch.bfloat16)
+    if torch.isfinite(x.sum(dtype=torch.float32 if low_precision else x.dtype)):
+        return
+    finite = torch.isfinite(x)
+    if not finite.all():
+        bad = torch.nonzero(~finite)[0].tolist()
         raise ObservationError(f"{name} contains NaN or inf (first at index {bad}); check the data source")
 
 
