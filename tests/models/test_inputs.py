@@ -12,7 +12,9 @@ def test_check_finite_names_the_first_bad_element(dtype, bad):
     x = torch.randn(2, 3, 3, 49, 40).to(dtype)
     x[1, 2, 0, 5, 7] = bad
     x[1, 2, 1, 0, 0] = bad
-    with pytest.raises(ObservationError, match=r"feats contains NaN or inf \(first at index \[1, 2, 0, 5, 7\]\)"):
+    with pytest.raises(
+        ObservationError, match=r"feats contains NaN or inf \(first at index \[1, 2, 0, 5, 7\]\)"
+    ):
         check_finite("feats", x)
 
 
