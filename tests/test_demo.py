@@ -32,6 +32,7 @@ def test_demo_end_to_end_tiny_budget(tmp_path, capsys):
     assert info["tvfdit"]["record_config"]["fovy"] == [["top", 45.0]]
     ckpt_meta = json.loads((out / "train" / "policy" / "config.json").read_text())
     assert ckpt_meta["recorded_with"]["fovy"] == [["top", 45.0]]
+    assert ckpt_meta["trained_prompts"] == [report["prompt"]]  # the detailed prompt: eval's default
     assert json.loads((out / "eval" / "report.json").read_text())["camera_fovy"] == {"top": 45.0}
     assert (out / "eval" / "report.json").is_file() and (out / "eval" / "joint_trajectories.png").is_file()
     assert (out / "eval" / report["evaluation"]["videos"][0]).stat().st_size > 0

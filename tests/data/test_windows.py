@@ -87,6 +87,16 @@ def test_prompt_override(make_v3):
         TrainingSamples(ds, SampleConfig(prompt={"pour": "pour the liquid."}))
 
 
+def test_prompts_used_are_those_of_the_selected_episodes(make_v3):
+    root, _ = make_v3(tasks=("pour", "stir", "pour"))
+    ds = LeRobotV3Dataset(root)
+    assert TrainingSamples(ds).prompts_used == ["pour", "stir"]
+    assert TrainingSamples(ds, episodes=[0, 2]).prompts_used == ["pour"]
+    assert TrainingSamples(ds, SampleConfig(prompt="do it")).prompts_used == ["do it"]
+    mapping = {"pour": "pour the liquid.", "stir": "stir it."}
+    assert TrainingSamples(ds, SampleConfig(prompt=mapping), episodes=[1]).prompts_used == ["stir it."]
+
+
 def test_split_is_deterministic_and_disjoint():
     train, val = split_episodes(range(20), val_fraction=0.2, seed=3)
     assert len(val) == 4 and not set(train) & set(val) and sorted(train + val) == list(range(20))

@@ -186,6 +186,24 @@ def test_recording_settings_travel_with_the_checkpoint(tiny_policy, tmp_path):
     assert recorded_fovy(path) == (("top", 45.0),)
 
 
+def test_training_prompts_travel_with_the_checkpoint_and_are_evals_default(tiny_policy, tmp_path):
+    from tvfdit.eval.evaluate import default_prompt
+    from tvfdit.sim import prompt_variants
+
+    concise = prompt_variants("transfer_cube")["concise"]
+    plain = tiny_policy.save_pretrained(tmp_path / "plain")
+    assert TVFDiTPolicy.from_pretrained(plain).trained_prompts == []
+    assert default_prompt(plain, "transfer_cube") == concise  # nothing known: the task's concise prompt
+    for prompts, want in ((["hand the red cube over"], "hand the red cube over"), (["a", "b"], concise)):
+        tiny_policy.trained_prompts = prompts
+        try:
+            path = tiny_policy.save_pretrained(tmp_path / "ckpt")
+        finally:
+            tiny_policy.trained_prompts = []
+        assert TVFDiTPolicy.from_pretrained(path).trained_prompts == prompts
+        assert default_prompt(path, "transfer_cube") == want  # several prompts: none is the default
+
+
 def test_weights_in_one_training_buffer_save_and_load(tiny_cfg, tmp_path):
     from tvfdit.train.flat import FlatParameters
 

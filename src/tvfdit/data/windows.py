@@ -175,6 +175,14 @@ class TrainingSamples(torch.utils.data.Dataset):
             [np.repeat(self.episodes, lengths), np.concatenate([np.arange(n) for n in lengths])], axis=1
         ).astype(np.int64)
 
+    @property
+    def prompts_used(self) -> list[str]:
+        """The distinct prompts of the selected episodes' frames, sorted."""
+        used = {
+            int(i) for ep in self.episodes for i in np.unique(self.dataset.episode_column("task_index", ep))
+        }
+        return sorted({self._prompts[i] for i in used})
+
     def _resolve_prompts(self) -> list[str]:
         """One prompt per dataset task index."""
         p = self.config.prompt

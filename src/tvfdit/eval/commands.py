@@ -14,7 +14,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--seed", type=int, default=100_000, help="episode i starts from seed + i")
     p.add_argument("--out", type=Path, default=None, help="report folder (default: runs/eval/<task>)")
-    p.add_argument("--prompt", default=None, help="task prompt (default: the task's concise prompt)")
+    p.add_argument(
+        "--prompt",
+        default=None,
+        help="task prompt (default: the checkpoint's training prompt if it was trained on one, "
+        "else the task's concise prompt)",
+    )
     p.add_argument("--query-every", type=int, default=1, help="ticks between inference requests")
     p.add_argument("--latency-ticks", type=int, default=0, help="simulated model latency in ticks")
     p.add_argument("--ensemble", choices=("temporal", "newest"), default="temporal")
@@ -46,11 +51,10 @@ def checkpoint_meta(path: Path) -> dict:
 
 def run(args: argparse.Namespace) -> int:
     from tvfdit.config import ConfigError
-    from tvfdit.eval.evaluate import EvalConfig, evaluate, recorded_fovy
+    from tvfdit.eval.evaluate import EvalConfig, default_prompt, evaluate, recorded_fovy
     from tvfdit.eval.rollout import Disturbance, RolloutConfig
     from tvfdit.runtime.ensemble import EnsembleConfig
     from tvfdit.runtime.policy_io import load_inference
-    from tvfdit.sim import prompt_variants
     from tvfdit.sim.aloha import parse_fovy
 
     infer = load_inference(args.checkpoint, device=args.device, seed=0, dtype=args.dtype)
@@ -58,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
         Disturbance(args.disturb_step, tuple(args.disturb_offset)) if args.disturb_step is not None else None
     )
     rcfg = RolloutConfig(
-        prompt=args.prompt if args.prompt is not None else prompt_variants(args.task)["concise"],
+        prompt=args.prompt if args.prompt is not None else default_prompt(args.checkpoint, args.task),
         query_every=args.query_every,
         latency_ticks=args.latency_ticks,
         ensemble=EnsembleConfig(mode=args.ensemble, m=args.m),

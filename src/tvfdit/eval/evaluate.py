@@ -44,6 +44,16 @@ def recorded_fovy(checkpoint: str | Path) -> tuple[tuple[str, float], ...]:
     return normalize_fovy((meta.get("recorded_with") or {}).get("fovy") or ())
 
 
+def default_prompt(checkpoint: str | Path, task: str) -> str:
+    """The prompt to evaluate a checkpoint with when none is given: the one it was trained on if it
+    was trained on one (``trained_prompts`` in its ``config.json``), else the task's concise prompt."""
+    from tvfdit.sim import prompt_variants
+
+    meta = json.loads((Path(checkpoint) / "config.json").read_text())
+    trained = meta.get("trained_prompts") or []
+    return trained[0] if len(trained) == 1 else prompt_variants(task)["concise"]
+
+
 def write_video(frames: list[np.ndarray], path: Path, fps: int = 50) -> Path:
     from tvfdit.data.video import VideoEncoding, VideoWriter
 

@@ -62,6 +62,8 @@ class TVFDiTPolicy(nn.Module):
         # how the training data was recorded (a simulated dataset's ``tvfdit.record_config``: task, image
         # size, cameras and their fields of view), kept so an evaluation can rebuild the same cameras
         self.recorded_with: dict[str, Any] = {}
+        # the prompts the policy was trained on (set by the trainer; ``tvfdit eval``'s default prompt)
+        self.trained_prompts: list[str] = []
         # prompt -> text features (L, Dt): precomputed ones of a deployment checkpoint (no text tower) ...
         self.prompt_table: dict[str, torch.Tensor] = {}
         # ... and, when ``cache_prompts``, those computed so far (the text tower is frozen: they never change)
@@ -290,6 +292,7 @@ class TVFDiTPolicy(nn.Module):
                 "policy": self.config.to_dict(),
                 "text_tower": deploy_prompts is None and self.encoders.text_tower is not None,
                 **({"recorded_with": self.recorded_with} if self.recorded_with else {}),
+                **({"trained_prompts": self.trained_prompts} if self.trained_prompts else {}),
             }
             (tmp / "config.json").write_text(json.dumps(meta, indent=2))
             norm = {"action": self.stats, **({"state": self.state_stats} if self.state_stats else {})}
@@ -359,6 +362,7 @@ class TVFDiTPolicy(nn.Module):
         if not text_tower:
             policy.prompt_table = _load_prompt_table(path / "prompts.safetensors")
         policy.recorded_with = dict(meta.get("recorded_with") or {})
+        policy.trained_prompts = list(meta.get("trained_prompts") or [])
         norm_file = path / "normalization.json"
         if norm_file.is_file():
             norm = json.loads(norm_file.read_text())

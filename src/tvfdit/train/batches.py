@@ -68,6 +68,7 @@ class DataSplit:
     val_episodes: list[int]
     sample_config: SampleConfig
     cache: FeatureCache | None
+    prompts: list[str]  # the distinct prompts of the training samples
 
     @property
     def mode(self) -> str:
@@ -92,10 +93,11 @@ def build_split(
     feature_cache = _open_cache(
         dataset, policy, cache, TrainingSamples(dataset, scfg, load_images=False), log
     )
+    prompts = train.prompts_used
     if feature_cache is None:
-        return DataSplit(train, val, train_eps, val_eps, scfg, None)
+        return DataSplit(train, val, train_eps, val_eps, scfg, None, prompts)
     wrap = lambda s: CachedSamples(s, feature_cache) if s is not None else None  # noqa: E731
-    return DataSplit(wrap(train), wrap(val), train_eps, val_eps, scfg, feature_cache)
+    return DataSplit(wrap(train), wrap(val), train_eps, val_eps, scfg, feature_cache, prompts)
 
 
 def _open_cache(dataset: Any, policy: Any, cache: str | Path | None, samples: TrainingSamples, log: Any):

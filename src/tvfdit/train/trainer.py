@@ -97,6 +97,7 @@ class Trainer:
             self.log(f"--resume: no checkpoint under {self.checkpoint_root}, starting a new run")
         self.policy = self._build_policy(policy_config, start)
         self.data = build_split(dataset, self.policy, cfg.val_fraction, cfg.seed, prompt, cache, self.log)
+        self.policy.trained_prompts = self.data.prompts
         if start is None:
             sc, episodes = self.data.sample_config, self.data.train_episodes
             stats = dataset_stats(dataset, sc.action_key, episodes)  # exact statistics of the training split
