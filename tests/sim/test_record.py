@@ -60,6 +60,22 @@ def test_resume_refuses_other_settings(tmp_path) -> None:
         record_dataset(c, resume=True, progress=False)
 
 
+def test_a_recording_that_fails_before_its_first_seed_leaves_no_staging(tmp_path) -> None:
+    config = RecordConfig(
+        task="transfer_cube", episodes=1, out=tmp_path / "ds", image_size=SIZE, fovy={"nadir": 40}
+    )
+    with pytest.raises(ValueError, match="'nadir', which is not in the scene"):
+        record_dataset(config, progress=False)
+    assert not config.staging.exists() and not config.out.exists()
+    # a staging folder that holds episodes is kept, whatever fails later
+    config.staging.mkdir(parents=True)
+    (config.staging / "manifest.json").write_text(json.dumps(config.manifest()))
+    (config.staging / "seed_00000000.failed").write_bytes(b"")
+    with pytest.raises(ValueError, match="'nadir'"):
+        record_dataset(config, resume=True, progress=False)
+    assert (config.staging / "seed_00000000.failed").exists()
+
+
 def test_resume_refuses_episodes_of_an_older_expert(tmp_path) -> None:
     config = RecordConfig(task="transfer_cube", episodes=1, out=tmp_path / "ds", image_size=SIZE)
     config.staging.mkdir(parents=True)

@@ -245,11 +245,31 @@ def record_dataset(
     renderer); the dataset is the same as with one: the first ``episodes`` successful seeds in order.
     ``on_episode(seed, kept)`` is called after each seed is staged (a hook for progress or tests).
     """
-    from tqdm import tqdm
-
     if workers < 1:
         raise ValueError(f"workers={workers} must be >= 1")
+    fresh = not config.staging.exists() or (overwrite and not resume)
     done = _open_staging(config, resume, overwrite)
+    try:
+        return _record(config, done, keep_staging, progress, on_episode, workers)
+    except BaseException:
+        # a recording that fails before its first seed (a camera the scene lacks, an interrupt while
+        # the sims load) leaves no staging folder behind that a later call would have to --overwrite
+        staged = config.staging.is_dir() and any(p.name.startswith("seed_") for p in config.staging.iterdir())
+        if fresh and not staged:
+            shutil.rmtree(config.staging, ignore_errors=True)
+        raise
+
+
+def _record(
+    config: RecordConfig,
+    done: dict[int, bool],
+    keep_staging: bool,
+    progress: bool,
+    on_episode: Callable[[int, bool], None] | None,
+    workers: int,
+) -> RecordResult:
+    from tqdm import tqdm
+
     result = RecordResult(out=config.out)
     seeds = range(config.seed, config.seed + config.attempts)
     kept = [s for s in seeds if done.get(s)]
