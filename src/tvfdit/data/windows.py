@@ -178,10 +178,13 @@ class TrainingSamples(torch.utils.data.Dataset):
     @property
     def prompts_used(self) -> list[str]:
         """The distinct prompts of the selected episodes' frames, sorted."""
-        used = {
+        return sorted({self._prompts[i] for i in self._task_indices()})
+
+    def _task_indices(self) -> set[int]:
+        """The dataset task indices of the selected episodes' frames."""
+        return {
             int(i) for ep in self.episodes for i in np.unique(self.dataset.episode_column("task_index", ep))
         }
-        return sorted({self._prompts[i] for i in used})
 
     def _resolve_prompts(self) -> list[str]:
         """One prompt per dataset task index."""
@@ -191,11 +194,7 @@ class TrainingSamples(torch.utils.data.Dataset):
         if isinstance(p, str):
             return [p] * len(self.dataset.tasks)
         mapping = dict(p)
-        used = {
-            self.dataset.tasks[i]
-            for ep in self.episodes
-            for i in self.dataset.episode_column("task_index", ep)
-        }
+        used = {self.dataset.tasks[i] for i in self._task_indices()}
         missing = sorted(used - set(mapping))
         if missing:
             raise KeyError(

@@ -41,7 +41,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def checkpoint_meta(path: Path) -> dict:
-    meta = json.loads((path / "config.json").read_text())
+    from tvfdit.eval.evaluate import checkpoint_config
+
+    meta = checkpoint_config(path)
     return {
         "checkpoint": str(path),
         "preset": meta["policy"].get("name"),

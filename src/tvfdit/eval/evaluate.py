@@ -35,12 +35,17 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.videos={self.videos} must be >= 0")
 
 
+def checkpoint_config(checkpoint: str | Path) -> dict[str, Any]:
+    """A policy checkpoint's ``config.json`` (``TVFDiTPolicy.save_pretrained``)."""
+    return json.loads((Path(checkpoint) / "config.json").read_text())
+
+
 def recorded_fovy(checkpoint: str | Path) -> tuple[tuple[str, float], ...]:
     """The cameras' fields of view that a checkpoint's training data was recorded with (``()``: the
     scene's own, also for a checkpoint trained on data that ``tvfdit sim record`` did not write)."""
     from tvfdit.sim.aloha import normalize_fovy
 
-    meta = json.loads((Path(checkpoint) / "config.json").read_text())
+    meta = checkpoint_config(checkpoint)
     return normalize_fovy((meta.get("recorded_with") or {}).get("fovy") or ())
 
 
@@ -49,8 +54,7 @@ def default_prompt(checkpoint: str | Path, task: str) -> str:
     was trained on one (``trained_prompts`` in its ``config.json``), else the task's concise prompt."""
     from tvfdit.sim import prompt_variants
 
-    meta = json.loads((Path(checkpoint) / "config.json").read_text())
-    trained = meta.get("trained_prompts") or []
+    trained = checkpoint_config(checkpoint).get("trained_prompts") or []
     return trained[0] if len(trained) == 1 else prompt_variants(task)["concise"]
 
 
