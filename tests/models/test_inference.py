@@ -70,6 +70,34 @@ def test_fp32_path_keeps_the_tanh_gelu(tiny_cfg):
     assert any(isinstance(getattr(m, "activation_fn", None), GELUTanh) for m in policy.encoders.modules())
 
 
+def test_column_major_weights_keep_values_and_shapes(tiny_policy):
+    policy = tiny_policy
+    before = {k: v.clone() for k, v in policy.state_dict().items()}
+    engine = InferenceEngine(policy, InferenceOptions(dtype="fp32"))
+    linears = [m for part in engine._dense_parts() for m in part.modules() if isinstance(m, torch.nn.Linear)]
+    assert engine.column_major_weights == len(linears) > 10
+    assert all(m.weight.t().is_contiguous() and not m.weight.is_contiguous() for m in linears)
+    after = policy.state_dict()
+    assert after.keys() == before.keys()
+    assert all(after[k].shape == v.shape and torch.equal(after[k], v) for k, v in before.items())
+    text = [m for m in policy.encoders.siglip2_text.modules() if isinstance(m, torch.nn.Linear)]
+    assert text and all(m.weight.is_contiguous() for m in text)  # prompts are encoded once: left as is
+    fc1, key = policy.expert.blocks[0].mlp.fc1, "expert.blocks.0.mlp.fc1"
+    x = torch.randn(32, fc1.in_features)
+    assert torch.allclose(fc1(x), x @ before[f"{key}.weight"].t() + before[f"{key}.bias"], atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "options", [InferenceOptions(dtype="fp32", column_major=False), InferenceOptions(dtype="bf16")]
+)
+def test_column_major_only_for_cpu_fp32(tiny_cfg, options):
+    torch.manual_seed(0)
+    policy = TVFDiTPolicy(tiny_cfg)
+    engine = InferenceEngine(policy, options)
+    assert engine.column_major_weights == 0
+    assert policy.expert.blocks[0].mlp.fc1.weight.is_contiguous()
+
+
 def test_frame_ids_need_batch_one(tiny_cfg, tiny_policy):
     engine = InferenceEngine(tiny_policy, InferenceOptions(dtype="fp32"))
     with pytest.raises(ObservationError, match="frame_ids"):

@@ -10,6 +10,11 @@
   SigLIP2 towers' tanh-approximate GELU becomes the exact (erf) GELU in bf16/fp16: the two differ by
   at most 4.7e-4, a rounding step of bf16 at most, and PyTorch's CPU kernel for the tanh form is
   about 4x slower in bf16 (2.8 vs 0.64 ms on a 588x3072 tensor, 2 threads);
+- ``column_major``: on the CPU in fp32, every linear weight of the vision towers, the adapter and the
+  expert is stored column-major (the same (out, in) tensor, its transpose contiguous), so MKL's sgemm
+  multiplies without transposing it: at the expert's 32 rows this is 2-3x faster (32x2048x512: 2.76
+  vs 0.97 ms, 2 threads, AVX-512 without bf16 units), at the encoders' 588 rows about 10%; the bf16
+  path (oneDNN) does not depend on the layout. Values, shapes and state-dict keys are unchanged;
 - ``compile``: ``torch.compile`` of the vision towers, the adapter and the action expert. On the CPU
   with inductor's freezing (the frozen weights become constants: pre-packed for the matrix units and
   folded), which takes the first chunk some tens of seconds;
@@ -44,6 +49,7 @@ class InferenceOptions:
     cache_prompts: bool = True
     precompute_kv: bool = True
     dtype: Literal["auto", "fp32", "bf16", "fp16"] = "auto"
+    column_major: bool = True
     compile: bool = False
     cuda_graphs: bool = False
 
@@ -52,7 +58,9 @@ class InferenceOptions:
             raise ValueError(f"InferenceOptions.dtype={self.dtype!r}: use 'auto', 'fp32', 'bf16' or 'fp16'")
 
 
-PLAIN = InferenceOptions(reuse_frames=False, cache_prompts=False, precompute_kv=False, dtype="fp32")
+PLAIN = InferenceOptions(
+    reuse_frames=False, cache_prompts=False, precompute_kv=False, dtype="fp32", column_major=False
+)
 
 
 def cpu_has_bf16_matmul() -> bool:
@@ -68,6 +76,18 @@ def resolve_dtype(name: str, device: torch.device) -> torch.dtype:
     if device.type == "cuda" or (device.type == "cpu" and cpu_has_bf16_matmul()):
         return torch.bfloat16
     return torch.float32
+
+
+def column_major_linears(module: torch.nn.Module) -> int:
+    """Store the weight of every ``nn.Linear`` under ``module`` column-major: the same (out, in) values
+    and shape, laid out as the contiguous (in, out) matrix transposed. ``F.linear`` then hands MKL an
+    untransposed operand. Returns how many weights changed layout."""
+    n = 0
+    for m in module.modules():
+        if isinstance(m, torch.nn.Linear) and m.weight.is_contiguous() and m.weight.shape[0] > 1:
+            m.weight.data = m.weight.data.t().contiguous().t()
+            n += 1
+    return n
 
 
 def _sync(device: torch.device) -> None:
@@ -102,6 +122,10 @@ class InferenceEngine:
         policy.cast_weights(self.dtype)
         if self.dtype != torch.float32 and policy.device.type == "cpu":
             _exact_gelu(policy.encoders)
+        self.column_major_weights = 0  # linear weights stored column-major (CPU fp32 only)
+        if options.column_major and self.dtype == torch.float32 and policy.device.type == "cpu":
+            for part in self._dense_parts():
+                self.column_major_weights += column_major_linears(part)
         policy.cache_prompts = options.cache_prompts
         self._frames: dict[tuple[str, Hashable], torch.Tensor] = {}
         self.frames_encoded = 0  # images that went through the encoders (for tests and benchmarks)
@@ -126,6 +150,12 @@ class InferenceEngine:
         if options.cuda_graphs:
             kw = {"dynamic": False, "mode": "reduce-overhead"}
         self._velocity = torch.compile(policy.expert, **kw)
+
+    def _dense_parts(self) -> list[torch.nn.Module]:
+        """The modules a chunk runs through (the text tower is not: prompts are encoded once)."""
+        p = self.policy
+        parts = (p.encoders.dinov3, p.encoders.siglip2_vision, p.adapter, p.cond_proj, p.state_proj, p.expert)
+        return [m for m in parts if m is not None]
 
     @property
     def device(self) -> torch.device:
