@@ -125,3 +125,42 @@ def test_fovy_narrows_the_camera() -> None:
     assert red(wide) >= 2 and 3 * red(wide) <= red(narrow) <= 8 * red(wide)
     with pytest.raises(ValueError, match="not in the scene"):
         AlohaSim(SimConfig(cameras=("top",), image_size=(16, 16), fovy={"nope": 40}))
+
+
+def test_threaded_rendering_gives_the_serial_images() -> None:
+    import threading
+
+    home = None
+    images = {}
+    for threads in (0, 3):
+        with AlohaSim(SimConfig(image_size=(48, 64), render_threads=threads), seed=3) as sim:
+            assert sim._renderer.threads == threads
+            home = np.asarray(sim.description.home, dtype=np.float32) if home is None else home
+            frames = [sim.render()]
+            for _ in range(3):
+                sim.act(home)
+                frames.append(sim.observe()["images"])
+            images[threads] = frames
+            workers = [w._thread for w in sim._renderer._workers]
+            assert len(workers) == threads and all(t in threading.enumerate() for t in workers)
+        assert not any(t.is_alive() for t in workers)  # closed and joined
+    for serial, threaded in zip(images[0], images[3]):
+        assert serial.keys() == threaded.keys()
+        for cam in serial:
+            assert threaded[cam].shape == (48, 64, 3) and threaded[cam].dtype == np.uint8
+            np.testing.assert_array_equal(serial[cam], threaded[cam])
+    assert not np.array_equal(images[0][0]["top"], images[0][0]["left_wrist"])
+
+
+def test_render_threads_are_checked_and_a_closed_renderer_refuses() -> None:
+    from tvfdit.sim.render import CameraRenderer, default_render_threads
+
+    assert default_render_threads(1) == 0
+    with make_sim("transfer_cube", seed=0, image_size=16, cameras=("top",)) as sim:
+        with pytest.raises(ValueError, match="render threads must be >= 0"):
+            CameraRenderer(sim.physics, ("top",), (16, 16), threads=-1)
+        renderer = CameraRenderer(sim.physics, ("top", "left_wrist"), (16, 16), threads=2)
+        renderer.close()
+        renderer.close()  # twice is fine
+        with pytest.raises(RuntimeError, match="closed"):
+            renderer.render(sim.physics)

@@ -38,12 +38,16 @@ class SimConfig:
     ``fovy``: ``(camera, degrees)`` pairs (or a dict) that replace the scene's vertical field of view
     of those cameras; a camera keeps its field of view in every image it renders, so a dataset and
     the evaluation of a policy trained on it must use the same (``tvfdit sim record`` stores it).
+    ``render_threads``: ``None`` draws each camera on a thread of its own when the machine has more
+    than one core, ``0`` draws them all in the calling thread (the images are the same either way;
+    :mod:`tvfdit.sim.render`).
     """
 
     task: str = "transfer_cube"
     cameras: tuple[str, ...] = CAMERAS
     image_size: tuple[int, int] = (224, 224)
     fovy: tuple[tuple[str, float], ...] = ()
+    render_threads: int | None = None
 
     def __post_init__(self) -> None:
         scenes.task_spec(self.task)  # raises on an unknown task
@@ -115,7 +119,9 @@ class AlohaSim:
         self.physics = self.env.physics
         set_camera_fovy(self.physics, dict(self.config.fovy))
         self._renderer = (
-            CameraRenderer(self.physics, self.config.cameras, self.config.image_size)
+            CameraRenderer(
+                self.physics, self.config.cameras, self.config.image_size, self.config.render_threads
+            )
             if self.config.cameras
             else None
         )

@@ -22,6 +22,12 @@ def register_bench(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=int, default=200, help="control steps timed")
     p.add_argument("--image-size", type=int, default=224, help="square camera images, px")
     p.add_argument(
+        "--render-threads",
+        type=int,
+        default=None,
+        help="drawing threads (default: one per camera on a multi-core machine; 0: the calling thread)",
+    )
+    p.add_argument(
         "--expert-seeds", type=int, default=0, help="also run the experts on seeds 0..N-1 (both tasks)"
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -33,10 +39,11 @@ def _pct(x: list[float]) -> dict[str, float]:
     return {"mean": float(a.mean()), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))}
 
 
-def bench_step(task: str, steps: int, image_size: int) -> dict[str, Any]:
-    from tvfdit.sim.aloha import make_sim
+def bench_step(task: str, steps: int, image_size: int, threads: int | None = None) -> dict[str, Any]:
+    from tvfdit.sim.aloha import AlohaSim, SimConfig
 
-    sim = make_sim(task, seed=0, image_size=image_size)
+    sim = AlohaSim(SimConfig(task, image_size=(image_size, image_size), render_threads=threads), seed=0)
+    used = sim._renderer.threads if sim._renderer is not None else 0
     home = np.asarray(sim.description.home, dtype=np.float32)
     step_ms, render_ms = [], []
     for i in range(steps + 10):
@@ -54,6 +61,7 @@ def bench_step(task: str, steps: int, image_size: int) -> dict[str, Any]:
         "task": task,
         "cameras": list(sim.config.cameras),
         "image_size": image_size,
+        "render_threads": used,
         "steps": steps,
         "step_ms": _pct(step_ms),
         "render_ms": _pct(render_ms),
@@ -86,14 +94,15 @@ def bench_experts(n: int) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
-    step = bench_step(args.task, args.steps, args.image_size)
+    step = bench_step(args.task, args.steps, args.image_size, args.render_threads)
     experts = bench_experts(args.expert_seeds) if args.expert_seeds > 0 else None
     if args.json:
         print(json.dumps({"step": step, "experts": experts}))
         return 0
     fmt = lambda d: f"mean {d['mean']:6.2f}   p50 {d['p50']:6.2f}   p99 {d['p99']:6.2f} ms"  # noqa: E731
     print(
-        f"sim {step['task']}: {len(step['cameras'])} cameras at {step['image_size']} px, {step['steps']} steps"
+        f"sim {step['task']}: {len(step['cameras'])} cameras at {step['image_size']} px, {step['steps']} steps, "
+        f"{step['render_threads'] or 'no'} drawing threads"
     )
     print(f"  step (physics + reward)   {fmt(step['step_ms'])}")
     print(f"  render (all cameras)      {fmt(step['render_ms'])}")
