@@ -45,6 +45,7 @@ def test_optimised_path_equals_plain_path(tiny_cfg, tiny_policy):
     )
 
 
+@pytest.mark.filterwarnings("ignore:dtype=bf16 on a CPU without")  # numerics, not speed
 def test_bf16_path_is_close(tiny_cfg, tiny_policy):
     policy = _perturbed(tiny_policy)
     obs, ids = next(_stream(tiny_cfg, 1))
@@ -59,6 +60,18 @@ def test_bf16_path_is_close(tiny_cfg, tiny_policy):
 
     acts = [getattr(m, "activation_fn", None) for m in policy.encoders.modules()]
     assert sum(a is not None for a in acts) > 0 and not any(isinstance(a, GELUTanh) for a in acts)
+
+
+def test_bf16_on_a_cpu_without_bf16_units_warns(tiny_cfg, monkeypatch):
+    import tvfdit.models.inference as inference
+
+    torch.manual_seed(0)
+    monkeypatch.setattr(inference, "cpu_has_bf16_matmul", lambda: False)
+    with pytest.warns(UserWarning, match="without bf16 matrix units"):
+        InferenceEngine(TVFDiTPolicy(tiny_cfg), InferenceOptions(dtype="bf16"))
+    assert inference.resolve_dtype("auto", torch.device("cpu")) == torch.float32
+    monkeypatch.setattr(inference, "cpu_has_bf16_matmul", lambda: True)
+    assert inference.resolve_dtype("auto", torch.device("cpu")) == torch.bfloat16
 
 
 def test_fp32_path_keeps_the_tanh_gelu(tiny_cfg):
@@ -87,6 +100,7 @@ def test_column_major_weights_keep_values_and_shapes(tiny_policy):
     assert torch.allclose(fc1(x), x @ before[f"{key}.weight"].t() + before[f"{key}.bias"], atol=1e-5)
 
 
+@pytest.mark.filterwarnings("ignore:dtype=bf16 on a CPU without")  # numerics, not speed
 @pytest.mark.parametrize(
     "options", [InferenceOptions(dtype="fp32", column_major=False), InferenceOptions(dtype="bf16")]
 )

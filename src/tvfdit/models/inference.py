@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import contextlib
 import time
+import warnings
 from collections.abc import Hashable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -119,6 +120,12 @@ class InferenceEngine:
         self.config = policy.config  # the policy contract the runtime relies on
         self.reuses_frames = options.reuse_frames
         self.dtype = resolve_dtype(options.dtype, policy.device)
+        if self.dtype == torch.bfloat16 and policy.device.type == "cpu" and not cpu_has_bf16_matmul():
+            warnings.warn(
+                "dtype=bf16 on a CPU without bf16 matrix units (AMX / AVX512-BF16): its matmuls run "
+                "several times slower than fp32 here; use dtype='auto' or 'fp32'",
+                stacklevel=2,
+            )
         policy.cast_weights(self.dtype)
         if self.dtype != torch.float32 and policy.device.type == "cpu":
             _exact_gelu(policy.encoders)
