@@ -95,7 +95,8 @@ class CameraRenderer:
 
     ``threads``: ``None`` chooses :func:`default_render_threads`; ``0`` draws every camera in the
     calling thread with one ``mujoco.Renderer`` (one GL context and scene, reused for every camera);
-    any other value draws each camera on a thread of its own (one GL context per camera).
+    any other value draws each camera on a thread of its own (one GL context per camera), whatever
+    the number.
     """
 
     def __init__(
@@ -113,10 +114,10 @@ class CameraRenderer:
         if h > offh or w > offw:  # the offscreen buffer bounds the image; enlarge it before the context
             model.vis.global_.offheight, model.vis.global_.offwidth = max(h, offh), max(w, offw)
         self.cameras, self.image_size = tuple(cameras), (int(h), int(w))
-        self.threads = default_render_threads(len(self.cameras)) if threads is None else int(threads)
+        threads = default_render_threads(len(self.cameras)) if threads is None else int(threads)
         self._renderer: mujoco.Renderer | None = None
         self._workers: list[_CameraThread] = []
-        if self.threads == 0:
+        if threads == 0:
             self._renderer = mujoco.Renderer(model, height=h, width=w)
         else:
             try:
@@ -125,6 +126,11 @@ class CameraRenderer:
             except Exception:
                 self.close()
                 raise
+
+    @property
+    def threads(self) -> int:
+        """Drawing threads running now (0: the calling thread draws, or the renderer is closed)."""
+        return len(self._workers)
 
     def render(self, physics: Any) -> dict[str, np.ndarray]:
         data = physics.data.ptr
