@@ -81,6 +81,59 @@ def test_tvfdit_run_with_a_checkpoint(tiny, tmp_path, capsys):
     assert out["ticks"] >= 20 and out["sources"].get("chunk", 0) > 0
 
 
+def test_warm_up_leaves_the_chunks_of_a_cold_start(tiny, tmp_path):
+    """After warm_up, the engine's chunks are a cold start's (own noise generator, no frames kept),
+    and it encoded both shapes: all frames, then only the new one per camera."""
+    from tvfdit.runtime.policy_io import load_inference
+
+    tiny.save_pretrained(tmp_path / "ckpt")
+    cold, warm = load_inference(tmp_path / "ckpt", seed=3), load_inference(tmp_path / "ckpt", seed=3)
+    assert warm.warm_up("pick") > 0
+    n_cams = len(warm.spec.cameras)
+    assert warm.policy.frames_encoded == (warm.spec.n_frames + 1) * n_cams
+    for seed in (0, 1):
+        obs = observation(cold.spec, seed)
+        np.testing.assert_array_equal(warm(obs), cold(obs))
+
+
+def test_warm_up_uses_a_deployment_checkpoints_prompt_and_names_an_unknown_one(tiny, tmp_path):
+    from tvfdit.runtime.policy_io import load_inference
+
+    tiny.save_pretrained(tmp_path / "deploy", deploy_prompts=["pick the cube"])
+    infer = load_inference(tmp_path / "deploy")
+    assert infer.default_prompt() == "pick the cube"
+    assert infer.warm_up() > 0  # None: the prompt it was exported with
+    with pytest.raises(ValueError, match="unknown to this deployment checkpoint"):
+        infer.warm_up("stack the cups")
+
+
+def test_tvfdit_run_stops_before_the_loop_on_an_unknown_prompt(tiny, tmp_path, capsys):
+    from tvfdit.cli import main
+
+    tiny.save_pretrained(tmp_path / "deploy", deploy_prompts=["pick the cube"])
+    argv = ["run", "--checkpoint", str(tmp_path / "deploy"), "--prompt", "stack", "--seconds", "1"]
+    assert main(argv) == 1
+    out = capsys.readouterr()
+    assert "unknown to this deployment checkpoint" in out.err and "robot:" not in out.out
+
+
+def test_tvfdit_run_drives_the_mujoco_aloha(tiny, tmp_path, capsys):
+    pytest.importorskip("mujoco")
+    from tvfdit.cli import main
+
+    tiny.save_pretrained(tmp_path / "ckpt")
+    argv = ["run", "--robot", "aloha", "--task", "transfer_cube", "--checkpoint", str(tmp_path / "ckpt"),
+            "--fovy", "top=45", "--seconds", "3", "--json"]  # fmt: skip
+    assert main(argv) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert any(line.startswith("robot: AlohaSim (transfer_cube") and "'top': 45.0" in line for line in lines)
+    out = json.loads(lines[-1])
+    assert out["ticks"] > 0 and out["sources"].get("chunk", 0) > 0
+    assert out["success"] is False and 0 <= out["reward"] <= out["max_reward"] <= 4
+    with pytest.raises(SystemExit, match="runs at --rate 50 only"):
+        main([*argv, "--rate", "10"])
+
+
 def test_engine_behind_the_runtime_encodes_only_new_frames(tiny):
     """The robot's path (InferenceEngine behind PolicyInference) equals the plain policy and re-encodes
     only the frame that entered the history."""

@@ -32,9 +32,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     src.add_argument(
         "--playback", type=Path, metavar="EPISODE", help="play an episode .npz's actions open-loop"
     )
-    run.add_argument("--robot", choices=("sim", "replay"), default="sim", help="sim: stand-in simulator")
+    run.add_argument(
+        "--robot",
+        choices=("sim", "aloha", "replay"),
+        default="sim",
+        help="sim: a kinematic stand-in (no physics, synthetic images); aloha: the MuJoCo ALOHA scene "
+        "of --task (tvfdit[sim]); replay: a recorded episode",
+    )
+    run.add_argument("--task", default="transfer_cube", help="the --robot aloha scene's task")
+    run.add_argument("--fovy", default=None, metavar="CAMERA=DEGREES[,...]",
+                     help="--robot aloha: camera fields of view (default: as the checkpoint's data was recorded)")  # fmt: skip
     run.add_argument("--episode", type=Path, help="recorded episode .npz for --robot replay")
-    run.add_argument("--prompt", default="", help="task instruction sent with every observation")
+    run.add_argument("--prompt", default=None,
+                     help="task instruction sent with every observation (default: with --checkpoint, the "
+                     "first prompt it was trained or exported with; else none)")  # fmt: skip
     run.add_argument("--seconds", type=float, default=10.0, help="how long to run")
     run.add_argument("--rate", type=float, default=None, help="control rate in Hz (default: the robot's, 50)")
     run.add_argument("--ensemble", choices=("temporal", "newest"), default="temporal")
@@ -81,9 +92,24 @@ def _make_robot(args: argparse.Namespace, spec: Any) -> Any:
                 "tvfdit run --robot replay needs --episode FILE.npz (write one with Episode.save)"
             )
         return ReplayRobot(Episode.load(args.episode))
-    print(
-        "robot: KinematicSimRobot, a stand-in (first-order joints, synthetic images) until the MuJoCo sim lands"
-    )
+    if args.robot == "aloha":
+        from tvfdit.sim.aloha import AlohaSim, SimConfig, parse_fovy
+
+        if args.fovy is not None:
+            fovy = parse_fovy(args.fovy)
+        elif args.checkpoint is not None:
+            from tvfdit.eval.evaluate import recorded_fovy
+
+            fovy = recorded_fovy(args.checkpoint)
+        else:
+            fovy = ()
+        if args.rate not in (None, 50.0):
+            raise SystemExit("--robot aloha steps its physics 20 ms per tick: it runs at --rate 50 only")
+        cfg = SimConfig(task=args.task, cameras=spec.cameras, image_size=spec.image_size, fovy=fovy)
+        print(f"robot: AlohaSim ({args.task}, seed {args.seed}, cameras {list(cfg.cameras)} at "
+              f"{cfg.image_size}{', fovy ' + str(dict(fovy)) if fovy else ''})")  # fmt: skip
+        return AlohaSim(cfg, seed=args.seed)
+    print("robot: KinematicSimRobot, a stand-in (first-order joints, synthetic images, no physics)")
     desc = aloha_description(cameras=spec.cameras, image_size=spec.image_size, control_hz=args.rate or 50.0)
     robot = KinematicSimRobot(desc)
     robot.reset(seed=args.seed)
@@ -101,6 +127,14 @@ def run_command(args: argparse.Namespace) -> int:
     if args.checkpoint is not None:
         infer = _load_policy(args.checkpoint, args.device, args.seed, args.dtype)
         spec = infer.spec
+        if args.prompt is None:
+            args.prompt = infer.default_prompt()
+            print(f"prompt: {args.prompt!r}")
+        try:
+            print(f"policy warmed up in {infer.warm_up(args.prompt):.1f} s")
+        except ValueError as exc:  # an ObservationError: e.g. a prompt a deployment checkpoint does not know
+            print(f"error: {exc}", file=sys.stderr)
+            return 1
     elif args.server is not None:
         from tvfdit.client import PolicyClient
 
@@ -120,7 +154,9 @@ def run_command(args: argparse.Namespace) -> int:
             f"the robot delivers cameras {list(d.cameras)} at {tuple(d.image_size)}, the policy needs "
             f"{list(spec.cameras)} at {tuple(spec.image_size)}; record the episode with the policy's cameras"
         )
-    runner = AsyncPolicyRunner(infer, spec, RunnerConfig(EnsembleConfig(args.ensemble, args.m), args.prompt))
+    runner = AsyncPolicyRunner(
+        infer, spec, RunnerConfig(EnsembleConfig(args.ensemble, args.m), args.prompt or "")
+    )
     config = ControlConfig(rate_hz=args.rate, realtime_priority=args.realtime_priority)
     loop = ControlLoop(robot, runner, config=config)
     max_ticks = len(robot.episode) if isinstance(robot, ReplayRobot) else None
@@ -132,7 +168,11 @@ def run_command(args: argparse.Namespace) -> int:
     finally:
         if client is not None:
             client.close()
-    extra = {}
+        if hasattr(robot, "close"):  # the sim's GL contexts
+            robot.close()
+    extra: dict[str, Any] = {}
+    if args.robot == "aloha":  # the task's reward stage (0-4) and whether it was solved
+        extra.update(reward=robot.reward, max_reward=robot.max_reward, success=bool(robot.success))
     if isinstance(robot, ReplayRobot) and robot.commands:
         import numpy as np
 
@@ -145,7 +185,8 @@ def run_command(args: argparse.Namespace) -> int:
     else:
         print(stats.summary())
         for key, value in extra.items():
-            print(f"{key.replace('_', ' ')}: {value:.4f}")
+            shown = f"{value:.4f}" if isinstance(value, float) else str(value)
+            print(f"{key.replace('_', ' ')}: {shown}")
     return 0
 
 
@@ -174,6 +215,7 @@ def serve_command(args: argparse.Namespace) -> int:
             f"warning: serving on {config.host} without a token; anyone who can reach it can drive the policy"
         )
     infer = _load_policy(args.checkpoint, args.device, args.seed, args.dtype)
+    print(f"policy warmed up in {infer.warm_up():.1f} s")
     server = PolicyServer(infer, infer.spec, config, checkpoint=str(args.checkpoint))
     print(f"serving {args.checkpoint} on ws://{config.host}:{config.port} (health: /healthz); Ctrl-C stops")
     server.serve_forever()

@@ -9,6 +9,7 @@ generator=None) -> (B, H, A)`` with ``observation = {"images": {camera: uint8 (B
 from __future__ import annotations
 
 import hashlib
+import time
 from typing import Any
 
 import numpy as np
@@ -69,6 +70,47 @@ class PolicyInference:
                 f"policy.sample_actions returned {tuple(actions.shape)}, expected (B, H, A) = {want}"
             )
         return actions[0].float().cpu().numpy()  # (H, A)
+
+    def default_prompt(self) -> str:
+        """The first prompt the checkpoint was exported (deployment) or trained with, else ``""``."""
+        model = getattr(self.policy, "policy", self.policy)  # an InferenceEngine wraps the policy
+        known = sorted(getattr(model, "prompt_table", None) or ()) or list(
+            getattr(model, "trained_prompts", None) or ()
+        )
+        return known[0] if known else ""
+
+    def warm_up(self, prompt: str | None = None) -> float:
+        """Run the model twice on blank frames before a robot depends on it; returns the seconds taken.
+
+        ``prompt``: the one the robot will send (None: the first the checkpoint was trained or
+        exported with, else ``""``).
+
+        The first call of a process pays for lazy initialisation (thread pools, kernel selection, the
+        prompt's text tokens, ``torch.compile``), which on a slow CPU can outlast the first seconds of a
+        control loop: the robot would hold until it is done. The second call moves the frame history
+        on by one, as every later control step does (the engine then encodes only the new frames,
+        another compiled shape).
+        A separate generator draws the noise, so the chunks after the warm-up are the ones a cold
+        start would give. An error (e.g. a prompt a deployment checkpoint does not know) raises here,
+        before the robot moves.
+        """
+        spec = self.spec
+        prompt = self.default_prompt() if prompt is None else prompt
+        levels = np.arange(spec.n_frames + 1, dtype=np.uint8) * (255 // (spec.n_frames + 1))
+        frames = np.broadcast_to(levels[:, None, None, None], (spec.n_frames + 1, *spec.image_size, 3))
+        images = {c: frames[:-1].copy() for c in spec.cameras}  # T distinct blank frames
+        obs: dict[str, Any] = {"images": images, "prompt": prompt}
+        if spec.state_dim > 0:
+            obs["state"] = np.zeros(spec.state_dim, np.float32)
+        saved, t0 = self.generator, time.perf_counter()
+        try:
+            self.generator = torch.Generator(self.device).manual_seed(0)
+            self(obs)
+            obs["images"] = {c: frames[1:].copy() for c in spec.cameras}  # the history moves on by one
+            self(obs)
+        finally:
+            self.generator = saved
+        return time.perf_counter() - t0
 
 
 def frame_ids(images: dict[str, np.ndarray]) -> dict[str, list[bytes]]:
