@@ -157,3 +157,32 @@ def test_engine_behind_the_runtime_encodes_only_new_frames(tiny):
         }
         np.testing.assert_allclose(fast(obs), plain(obs), rtol=0, atol=1e-4)
     assert engine.frames_encoded == 9 + 3 * 3
+
+
+def test_model_threads_leave_a_core_to_the_loop(monkeypatch):
+    import torch
+
+    from tvfdit.runtime import policy_io
+
+    before = torch.get_num_threads()
+    try:
+        monkeypatch.setattr(policy_io.os, "cpu_count", lambda: 8)
+        assert policy_io.set_model_threads() == 7 and torch.get_num_threads() == 7
+        monkeypatch.setattr(policy_io.os, "cpu_count", lambda: 1)
+        assert policy_io.set_model_threads() == 1
+        assert policy_io.set_model_threads(3) == 3 and torch.get_num_threads() == 3
+        with pytest.raises(ValueError, match="model threads must be >= 1"):
+            policy_io.set_model_threads(0)
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_tvfdit_run_restores_torchs_threads(tiny, tmp_path, capsys):
+    import torch
+
+    from tvfdit.cli import main
+
+    before = torch.get_num_threads()
+    tiny.save_pretrained(tmp_path / "ckpt")
+    assert main(["run", "--checkpoint", str(tmp_path / "ckpt"), "--seconds", "0.2", "--threads", "1"]) == 0
+    assert "model threads: 1\n" in capsys.readouterr().out and torch.get_num_threads() == before

@@ -51,6 +51,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--ensemble", choices=("temporal", "newest"), default="temporal")
     run.add_argument("--m", type=float, default=0.01, help="temporal ensembling exponent, w_i = exp(-m i)")
     run.add_argument("--device", default=None, help="torch device for --checkpoint (default: cpu)")
+    run.add_argument("--threads", type=int, default=None,
+                     help="--checkpoint on the CPU: the model's torch threads (default: one fewer than the "
+                     "cores, leaving one to the loop)")  # fmt: skip
     run.add_argument(
         "--dtype", default="auto", choices=("auto", "fp32", "bf16", "fp16"), help="inference dtype"
     )
@@ -103,9 +106,16 @@ def _make_robot(args: argparse.Namespace, spec: Any) -> Any:
             fovy = recorded_fovy(args.checkpoint)
         else:
             fovy = ()
+        mesh_mm = {}
+        if args.checkpoint is not None:
+            from tvfdit.eval.evaluate import recorded_visual_mesh_mm
+
+            mesh_mm = {"visual_mesh_mm": recorded_visual_mesh_mm(args.checkpoint)}
         if args.rate not in (None, 50.0):
             raise SystemExit("--robot aloha steps its physics 20 ms per tick: it runs at --rate 50 only")
-        cfg = SimConfig(task=args.task, cameras=spec.cameras, image_size=spec.image_size, fovy=fovy)
+        cfg = SimConfig(
+            task=args.task, cameras=spec.cameras, image_size=spec.image_size, fovy=fovy, **mesh_mm
+        )
         print(f"robot: AlohaSim ({args.task}, seed {args.seed}, cameras {list(cfg.cameras)} at "
               f"{cfg.image_size}{', fovy ' + str(dict(fovy)) if fovy else ''})")  # fmt: skip
         return AlohaSim(cfg, seed=args.seed)
@@ -117,6 +127,20 @@ def _make_robot(args: argparse.Namespace, spec: Any) -> Any:
 
 
 def run_command(args: argparse.Namespace) -> int:
+    """``tvfdit run``; torch's thread count, changed for the model, is restored on return."""
+    threads = None
+    if args.checkpoint is not None:
+        import torch
+
+        threads = torch.get_num_threads()
+    try:
+        return _run(args)
+    finally:
+        if threads is not None:
+            torch.set_num_threads(threads)
+
+
+def _run(args: argparse.Namespace) -> int:
     from tvfdit.runtime.async_runner import AsyncPolicyRunner, PolicyError, RunnerConfig
     from tvfdit.runtime.control_loop import ControlConfig, ControlLoop
     from tvfdit.runtime.ensemble import EnsembleConfig
@@ -127,6 +151,13 @@ def run_command(args: argparse.Namespace) -> int:
     if args.checkpoint is not None:
         infer = _load_policy(args.checkpoint, args.device, args.seed, args.dtype)
         spec = infer.spec
+        if infer.device.type == "cpu" or args.threads is not None:
+            from tvfdit.runtime.policy_io import set_model_threads
+
+            n = set_model_threads(args.threads)
+            print(
+                f"model threads: {n}{' (one core left to the control loop)' if args.threads is None else ''}"
+            )
         if args.prompt is None:
             args.prompt = infer.default_prompt()
             print(f"prompt: {args.prompt!r}")

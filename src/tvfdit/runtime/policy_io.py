@@ -9,6 +9,7 @@ generator=None) -> (B, H, A)`` with ``observation = {"images": {camera: uint8 (B
 from __future__ import annotations
 
 import hashlib
+import os
 import time
 from typing import Any
 
@@ -111,6 +112,22 @@ class PolicyInference:
         finally:
             self.generator = saved
         return time.perf_counter() - t0
+
+
+def set_model_threads(threads: int | None = None) -> int:
+    """Set torch's intra-op threads for a model that shares the CPU with a control loop; returns it.
+
+    ``None``: one thread fewer than the CPU has cores (at least one). The loop wakes every 20 ms; with
+    every core in the model's thread pool, each wake-up stalls the pool at its next barrier. On a
+    2-core CPU the ``tiny`` policy's chunk took 630-790 ms inside a running loop with two threads,
+    against 91 ms alone, and 193 ms with one thread: the robot got a fresh chunk 4 times in 3 s
+    instead of 15 (``tvfdit.runtime`` notes in the README).
+    """
+    n = max(1, (os.cpu_count() or 1) - 1) if threads is None else int(threads)
+    if n < 1:
+        raise ValueError(f"model threads must be >= 1, got {threads}")
+    torch.set_num_threads(n)
+    return n
 
 
 def frame_ids(images: dict[str, np.ndarray]) -> dict[str, list[bytes]]:
