@@ -34,6 +34,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--fovy", default=None, metavar="CAMERA=DEGREES[,...]",
                    help="cameras' fields of view (default: those the checkpoint's training data was "
                         "recorded with, else the scene's)")  # fmt: skip
+    p.add_argument(
+        "--visual-mesh-mm",
+        type=float,
+        default=None,
+        metavar="MM",
+        help="grid of the drawn meshes (default: as the checkpoint's training data was recorded)",
+    )
     p.add_argument("--device", default=None)
     p.add_argument("--dtype", default="auto", choices=("auto", "fp32", "bf16", "fp16"))
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
@@ -53,7 +60,13 @@ def checkpoint_meta(path: Path) -> dict:
 
 def run(args: argparse.Namespace) -> int:
     from tvfdit.config import ConfigError
-    from tvfdit.eval.evaluate import EvalConfig, default_prompt, evaluate, recorded_fovy
+    from tvfdit.eval.evaluate import (
+        EvalConfig,
+        default_prompt,
+        evaluate,
+        recorded_fovy,
+        recorded_visual_mesh_mm,
+    )
     from tvfdit.eval.rollout import Disturbance, RolloutConfig
     from tvfdit.runtime.ensemble import EnsembleConfig
     from tvfdit.runtime.policy_io import load_inference
@@ -75,7 +88,16 @@ def run(args: argparse.Namespace) -> int:
         fovy = parse_fovy(args.fovy) if args.fovy is not None else recorded_fovy(args.checkpoint)
     except ValueError as err:
         raise ConfigError(str(err)) from err
-    ecfg = EvalConfig(task=args.task, episodes=args.episodes, seed=args.seed, videos=args.videos, fovy=fovy)
+    mesh_mm = (
+        args.visual_mesh_mm if args.visual_mesh_mm is not None else recorded_visual_mesh_mm(args.checkpoint)
+    )
+    try:
+        ecfg = EvalConfig(
+            task=args.task, episodes=args.episodes, seed=args.seed, videos=args.videos, fovy=fovy,
+            visual_mesh_mm=mesh_mm,
+        )  # fmt: skip
+    except ValueError as err:
+        raise ConfigError(str(err)) from err
     report = evaluate(infer, infer.spec, rcfg, ecfg, out, meta=checkpoint_meta(args.checkpoint))
     if args.json:
         print(json.dumps(report))

@@ -15,6 +15,7 @@ from tvfdit.eval.metrics import stage_distribution, wilson_interval
 from tvfdit.eval.plots import plot_ee_paths, plot_joint_trajectories
 from tvfdit.eval.rollout import EpisodeResult, InferFn, RolloutConfig, rollout
 from tvfdit.runtime.spec import PolicySpec
+from tvfdit.sim.meshes import VISUAL_MESH_MM
 
 
 @dataclass(frozen=True)
@@ -24,11 +25,16 @@ class EvalConfig:
     seed: int = 100_000  # episode i uses seed + i; far from the recording seeds (0, 1, ...)
     videos: int = 2  # the first ``videos`` episodes are written as MP4
     fovy: tuple[tuple[str, float], ...] = ()  # (camera, degrees): as the training data was recorded
+    visual_mesh_mm: float = VISUAL_MESH_MM  # the drawn meshes' grid (tvfdit.sim.meshes): as recorded
 
     def __post_init__(self) -> None:
         from tvfdit.sim.aloha import normalize_fovy
 
         object.__setattr__(self, "fovy", normalize_fovy(self.fovy))
+        if not self.visual_mesh_mm >= 0:
+            raise ValueError(
+                f"EvalConfig.visual_mesh_mm={self.visual_mesh_mm} must be >= 0 (0: the scene's meshes)"
+            )
         if self.episodes < 1:
             raise ValueError(f"EvalConfig.episodes={self.episodes} must be >= 1")
         if self.videos < 0:
@@ -47,6 +53,16 @@ def recorded_fovy(checkpoint: str | Path) -> tuple[tuple[str, float], ...]:
 
     meta = checkpoint_config(checkpoint)
     return normalize_fovy((meta.get("recorded_with") or {}).get("fovy") or ())
+
+
+def recorded_visual_mesh_mm(checkpoint: str | Path) -> float:
+    """The grid of the drawn meshes that a checkpoint's training data was recorded with: the value
+    ``tvfdit sim record`` stored; 0 (the scene's own meshes) for data it recorded before it had the
+    setting; the default :data:`~tvfdit.sim.meshes.VISUAL_MESH_MM` for data it did not record."""
+    recorded = checkpoint_config(checkpoint).get("recorded_with") or {}
+    if not recorded:
+        return VISUAL_MESH_MM
+    return float(recorded.get("visual_mesh_mm", 0.0))
 
 
 def default_prompt(checkpoint: str | Path, task: str) -> str:
@@ -89,7 +105,12 @@ def evaluate(
     videos: list[str] = []
     start = time.perf_counter()
     with make_sim(
-        config.task, seed=config.seed, image_size=spec.image_size, cameras=spec.cameras, fovy=config.fovy
+        config.task,
+        seed=config.seed,
+        image_size=spec.image_size,
+        cameras=spec.cameras,
+        fovy=config.fovy,
+        visual_mesh_mm=config.visual_mesh_mm,
     ) as sim:
         bar = tqdm(range(config.episodes), desc=f"eval {config.task}", unit="ep", disable=not progress)
         for i in bar:
@@ -123,6 +144,7 @@ def evaluate(
         "reward_stages": {str(k): v for k, v in stage_distribution([r.max_reward for r in results]).items()},
         "prompt": rollout_config.prompt,
         "camera_fovy": dict(config.fovy),
+        "visual_mesh_mm": config.visual_mesh_mm,
         "rollout": {
             "query_every": rollout_config.query_every,
             "latency_ticks": rollout_config.latency_ticks,

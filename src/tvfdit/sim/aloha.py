@@ -23,6 +23,7 @@ import numpy as np
 
 from tvfdit.runtime.robot import RobotDescription, aloha_description
 from tvfdit.sim import scenes
+from tvfdit.sim.meshes import VISUAL_MESH_MM
 from tvfdit.sim.render import CameraRenderer, set_camera_fovy
 
 CAMERAS = ("top", "left_wrist", "right_wrist")
@@ -40,7 +41,10 @@ class SimConfig:
     the evaluation of a policy trained on it must use the same (``tvfdit sim record`` stores it).
     ``render_threads``: ``None`` draws each camera on a thread of its own when the machine has more
     than one core, ``0`` draws them all in the calling thread (the images are the same either way;
-    :mod:`tvfdit.sim.render`).
+    :mod:`tvfdit.sim.render`). ``visual_mesh_mm``: the arms are drawn with their meshes' vertices
+    merged on a grid of this many millimetres, 0 draws the scene's own meshes (the physics is the
+    same; the images differ slightly, so record and evaluate with the same value:
+    :mod:`tvfdit.sim.meshes`).
     """
 
     task: str = "transfer_cube"
@@ -48,9 +52,14 @@ class SimConfig:
     image_size: tuple[int, int] = (224, 224)
     fovy: tuple[tuple[str, float], ...] = ()
     render_threads: int | None = None
+    visual_mesh_mm: float = VISUAL_MESH_MM
 
     def __post_init__(self) -> None:
         scenes.task_spec(self.task)  # raises on an unknown task
+        if not self.visual_mesh_mm >= 0:
+            raise ValueError(
+                f"SimConfig.visual_mesh_mm={self.visual_mesh_mm} must be >= 0 (0: the scene's meshes)"
+            )
         object.__setattr__(self, "cameras", tuple(self.cameras))
         object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
         if len(self.image_size) != 2 or min(self.image_size) < 1:
@@ -115,7 +124,9 @@ class AlohaSim:
         self.description: RobotDescription = aloha_description(
             cameras=self.config.cameras, image_size=self.config.image_size, control_hz=1.0 / scenes.CONTROL_DT
         )
-        self.env = scenes.make_environment(self.config.task, mocap=False)
+        self.env = scenes.make_environment(
+            self.config.task, mocap=False, visual_mesh_mm=self.config.visual_mesh_mm
+        )
         self.physics = self.env.physics
         set_camera_fovy(self.physics, dict(self.config.fovy))
         self._renderer = (
@@ -167,6 +178,11 @@ class AlohaSim:
         if self._images is None or self._images[0] != self.tick:
             self._images = (self.tick, self._renderer.render(self.physics))
         return self._images[1]
+
+    @property
+    def render_threads(self) -> int:
+        """Drawing threads in use (0: the calling thread draws, or nothing is rendered)."""
+        return self._renderer.threads if self._renderer is not None else 0
 
     @property
     def qpos(self) -> np.ndarray:
@@ -222,8 +238,12 @@ def make_sim(
     image_size: int | tuple[int, int] = 224,
     cameras: tuple[str, ...] = CAMERAS,
     fovy: Mapping[str, float] | Iterable[Sequence[Any]] | None = None,
+    visual_mesh_mm: float = VISUAL_MESH_MM,
 ) -> AlohaSim:
     """An :class:`AlohaSim` for ``task`` reset to ``seed``; ``image_size`` is square if an int;
-    ``fovy`` as in :class:`SimConfig`."""
+    ``fovy`` and ``visual_mesh_mm`` as in :class:`SimConfig`."""
     size = (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
-    return AlohaSim(SimConfig(task=task, cameras=cameras, image_size=size, fovy=fovy or ()), seed=seed)
+    cfg = SimConfig(
+        task=task, cameras=cameras, image_size=size, fovy=fovy or (), visual_mesh_mm=visual_mesh_mm
+    )
+    return AlohaSim(cfg, seed=seed)

@@ -28,6 +28,13 @@ def register_bench(sub: argparse._SubParsersAction) -> None:
         help="drawing threads (default: one per camera on a multi-core machine; 0: the calling thread)",
     )
     p.add_argument(
+        "--visual-mesh-mm",
+        type=float,
+        default=None,
+        metavar="MM",
+        help="grid of the drawn meshes (default: SimConfig's, 2; 0: the scene's own meshes)",
+    )
+    p.add_argument(
         "--expert-seeds", type=int, default=0, help="also run the experts on seeds 0..N-1 (both tasks)"
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -39,11 +46,17 @@ def _pct(x: list[float]) -> dict[str, float]:
     return {"mean": float(a.mean()), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))}
 
 
-def bench_step(task: str, steps: int, image_size: int, threads: int | None = None) -> dict[str, Any]:
+def bench_step(
+    task: str, steps: int, image_size: int, threads: int | None = None, visual_mesh_mm: float | None = None
+) -> dict[str, Any]:
     from tvfdit.sim.aloha import AlohaSim, SimConfig
+    from tvfdit.sim.meshes import drawn_faces
 
-    sim = AlohaSim(SimConfig(task, image_size=(image_size, image_size), render_threads=threads), seed=0)
-    used = sim._renderer.threads if sim._renderer is not None else 0
+    mesh = {} if visual_mesh_mm is None else {"visual_mesh_mm": visual_mesh_mm}
+    sim = AlohaSim(
+        SimConfig(task, image_size=(image_size, image_size), render_threads=threads, **mesh), seed=0
+    )
+    used = sim.render_threads
     home = np.asarray(sim.description.home, dtype=np.float32)
     step_ms, render_ms = [], []
     for i in range(steps + 10):
@@ -62,6 +75,8 @@ def bench_step(task: str, steps: int, image_size: int, threads: int | None = Non
         "cameras": list(sim.config.cameras),
         "image_size": image_size,
         "render_threads": used,
+        "visual_mesh_mm": sim.config.visual_mesh_mm,
+        "drawn_triangles": drawn_faces(sim.physics.model.ptr),
         "steps": steps,
         "step_ms": _pct(step_ms),
         "render_ms": _pct(render_ms),
@@ -94,7 +109,7 @@ def bench_experts(n: int) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
-    step = bench_step(args.task, args.steps, args.image_size, args.render_threads)
+    step = bench_step(args.task, args.steps, args.image_size, args.render_threads, args.visual_mesh_mm)
     experts = bench_experts(args.expert_seeds) if args.expert_seeds > 0 else None
     if args.json:
         print(json.dumps({"step": step, "experts": experts}))
@@ -102,7 +117,8 @@ def run(args: argparse.Namespace) -> int:
     fmt = lambda d: f"mean {d['mean']:6.2f}   p50 {d['p50']:6.2f}   p99 {d['p99']:6.2f} ms"  # noqa: E731
     print(
         f"sim {step['task']}: {len(step['cameras'])} cameras at {step['image_size']} px, {step['steps']} steps, "
-        f"{step['render_threads'] or 'no'} drawing threads"
+        f"{step['render_threads'] or 'no'} drawing threads, {step['drawn_triangles']} triangles drawn "
+        f"(meshes on a {step['visual_mesh_mm']:g} mm grid)"
     )
     print(f"  step (physics + reward)   {fmt(step['step_ms'])}")
     print(f"  render (all cameras)      {fmt(step['render_ms'])}")

@@ -34,6 +34,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     rec.add_argument("--fovy", default=None, metavar="CAMERA=DEGREES[,...]",
                      help="vertical field of view of cameras, replacing the scene's (e.g. top=45); "
                           "stored in the dataset, and evaluation of a policy trained on it uses the same")  # fmt: skip
+    rec.add_argument("--visual-mesh-mm", type=float, default=None, metavar="MM",
+                     help="draw the arms with their mesh vertices merged on this grid (default 2; 0: the "
+                          "scene's own meshes, ~1.8x slower to render; the physics is the same)")  # fmt: skip
     rec.add_argument("--workers", type=int, default=1,
                      help="seeds recorded at once, one process each (up to the CPU cores)")  # fmt: skip
     rec.set_defaults(func=record_command)
@@ -54,6 +57,7 @@ def record_command(args: argparse.Namespace) -> int:
             max_attempts=args.max_attempts,
             approach_noise=args.approach_noise,
             fovy=parse_fovy(args.fovy),
+            **({} if args.visual_mesh_mm is None else {"visual_mesh_mm": args.visual_mesh_mm}),
         )
     except ValueError as err:
         raise ConfigError(str(err)) from err

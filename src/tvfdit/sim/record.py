@@ -31,6 +31,7 @@ import numpy as np
 from tvfdit.sim import prompts, scenes
 from tvfdit.sim.aloha import CAMERAS
 from tvfdit.sim.expert import EXPERT_VERSION, ScriptedExpert
+from tvfdit.sim.meshes import VISUAL_MESH_MM
 
 # sim camera -> dataset key (the data layer's ALOHA default, tvfdit.data.windows.ALOHA_CAMERAS)
 CAMERA_KEYS = {
@@ -45,7 +46,7 @@ JOINT_NAMES = tuple(
 )
 FPS = 50
 # manifest keys added after the first recordings, with the value those recordings had
-_STAGED_BEFORE = {"approach_noise": 0.0, "expert_version": 1, "fovy": []}
+_STAGED_BEFORE = {"approach_noise": 0.0, "expert_version": 1, "fovy": [], "visual_mesh_mm": 0.0}
 
 
 @dataclass(frozen=True)
@@ -62,6 +63,7 @@ class RecordConfig:
     max_attempts: int | None = None
     approach_noise: float = 0.0  # metres: the expert's first waypoint above an object is off by up to this
     fovy: tuple[tuple[str, float], ...] = ()  # (camera, degrees): fields of view other than the scene's
+    visual_mesh_mm: float = VISUAL_MESH_MM  # the drawn meshes' grid (tvfdit.sim.meshes); 0: the originals
 
     def __post_init__(self) -> None:
         from tvfdit.sim.aloha import normalize_fovy
@@ -78,6 +80,10 @@ class RecordConfig:
             raise ValueError(f"RecordConfig.seed={self.seed} must be in [0, 2**31)")
         if self.approach_noise < 0:
             raise ValueError(f"RecordConfig.approach_noise={self.approach_noise} must be >= 0 (metres)")
+        if not self.visual_mesh_mm >= 0:
+            raise ValueError(
+                f"RecordConfig.visual_mesh_mm={self.visual_mesh_mm} must be >= 0 (0: the scene's meshes)"
+            )
         unknown = [c for c in self.cameras if c not in CAMERA_KEYS]
         if unknown:
             raise ValueError(f"RecordConfig.cameras: {unknown} have no dataset key; use {list(CAMERA_KEYS)}")
@@ -99,6 +105,7 @@ class RecordConfig:
             "cameras": list(self.cameras),
             "approach_noise": self.approach_noise,
             "fovy": [list(p) for p in self.fovy],
+            "visual_mesh_mm": self.visual_mesh_mm,
             "expert_version": EXPERT_VERSION,
         }
 
@@ -193,7 +200,13 @@ class _SeedRecorder:
         size = (config.image_size, config.image_size)
         self.config = config
         self.sim = AlohaSim(
-            SimConfig(task=config.task, cameras=config.cameras, image_size=size, fovy=config.fovy)
+            SimConfig(
+                task=config.task,
+                cameras=config.cameras,
+                image_size=size,
+                fovy=config.fovy,
+                visual_mesh_mm=config.visual_mesh_mm,
+            )
         )
         self.blind = AlohaSim(SimConfig(task=config.task, cameras=()))
         self.expert = ScriptedExpert(config.task, config.approach_noise)

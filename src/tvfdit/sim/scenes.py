@@ -27,12 +27,15 @@ from typing import Any
 import mujoco
 import numpy as np
 from dm_control import mujoco as dm_mujoco
+from dm_control.mujoco import wrapper as dm_wrapper
 from dm_control.rl import control
 from dm_control.suite import base
 from gym_aloha.constants import ASSETS_DIR, START_ARM_POSE
 from gym_aloha.tasks.sim import InsertionTask, TransferCubeTask
 from gym_aloha.tasks.sim_end_effector import InsertionEndEffectorTask, TransferCubeEndEffectorTask
 from gym_aloha.utils import sample_box_pose, sample_insertion_pose
+
+from tvfdit.sim.meshes import VISUAL_MESH_MM, light_visual_model
 
 TASKS = ("transfer_cube", "insertion")
 CONTROL_DT = 0.02  # s per control step (50 Hz); the physics runs 10 sub-steps of 2 ms
@@ -81,10 +84,13 @@ def object_poses(task: str, seed: int) -> dict[str, np.ndarray]:
     return {name: np.asarray(p, dtype=np.float64) for name, p in zip(spec.objects, poses)}
 
 
-def load_physics(xml_name: str) -> dm_mujoco.Physics:
+def load_physics(xml_name: str, visual_mesh_mm: float = VISUAL_MESH_MM) -> dm_mujoco.Physics:
     """A ``dm_control.mujoco.Physics`` of one of gym-aloha's scenes, with shadows and multisampling
-    off (the scene asks for a 4096 shadow map and 4x MSAA; without them rendering is ~6x faster)."""
-    physics = dm_mujoco.Physics.from_xml_path(str(ASSETS_DIR / xml_name))
+    off (the scene asks for a 4096 shadow map and 4x MSAA; without them rendering is ~6x faster) and
+    the arms drawn with light meshes merged on a ``visual_mesh_mm`` grid (0: the scene's own meshes;
+    :mod:`tvfdit.sim.meshes`: the physics is the same either way)."""
+    model = light_visual_model(ASSETS_DIR / xml_name, visual_mesh_mm)
+    physics = dm_mujoco.Physics.from_model(dm_wrapper.MjModel(model))
     physics.model.vis.quality.shadowsize = 0
     physics.model.vis.quality.offsamples = 0
     return physics
@@ -237,11 +243,13 @@ _TASK_CLASSES = {
 }
 
 
-def make_environment(task: str, mocap: bool = False) -> control.Environment:
+def make_environment(
+    task: str, mocap: bool = False, visual_mesh_mm: float = VISUAL_MESH_MM
+) -> control.Environment:
     """``dm_control.rl.control.Environment`` of the joint (or mocap) scene of ``task``; set
-    ``env.task.poses`` before ``env.reset()``."""
+    ``env.task.poses`` before ``env.reset()``. ``visual_mesh_mm`` as in :func:`load_physics`."""
     spec = task_spec(task)
-    physics = load_physics(spec.mocap_xml if mocap else spec.joint_xml)
+    physics = load_physics(spec.mocap_xml if mocap else spec.joint_xml, visual_mesh_mm)
     if mocap:
         stiffen_welds(physics)
         spring_forearm_rolls(physics)
