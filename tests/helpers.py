@@ -25,3 +25,19 @@ def make_observation(
 
 def unit_stats(action_dim: int) -> dict[str, np.ndarray]:
     return {"min": -np.ones(action_dim), "max": np.ones(action_dim)}
+
+
+def shallow(cfg, encoders: bool = True):
+    """``tiny`` with one block in the adapter and two in the expert (one cross-attends) and, with
+    ``encoders``, one per vision/text tower: every kind of module ``tiny`` has, about a third of the
+    graph for ``torch.compile`` to compile."""
+    from dataclasses import replace
+
+    enc = cfg.encoder
+    if encoders:
+        depth1 = tuple((k, 1 if k == "depth" else v) for k, v in enc.dinov3.model_kwargs)
+        enc = replace(enc, dinov3=replace(enc.dinov3, model_kwargs=depth1),
+                      siglip2=replace(enc.siglip2, vision_layers=1, text_layers=1))  # fmt: skip
+    return cfg.replace(
+        encoder=enc, adapter=replace(cfg.adapter, layers=1), expert=replace(cfg.expert, layers=2)
+    )

@@ -165,18 +165,19 @@ def test_compiled_cpu_engine_compiles_with_inductor_freezing(tiny_policy):
 @pytest.mark.slow
 def test_compiled_path_equals_plain_path(tiny_cfg):
     """torch.compile of towers, adapter and expert (inductor freezing on the CPU) changes no action."""
-    from helpers import unit_stats
+    from helpers import shallow, unit_stats
 
+    cfg = shallow(tiny_cfg)
+    assert cfg.expert.cross_blocks == (0,) and dict(cfg.encoder.dinov3.model_kwargs)["depth"] == 1
     torch.manual_seed(0)
-    policy = _perturbed(TVFDiTPolicy(tiny_cfg))
-    policy.set_normalization(unit_stats(tiny_cfg.action_dim))
+    policy = _perturbed(TVFDiTPolicy(cfg))
+    policy.set_normalization(unit_stats(cfg.action_dim))
     plain = InferenceEngine(policy, PLAIN)
     want = [
-        plain.sample_actions(o, torch.Generator().manual_seed(k))
-        for k, (o, _) in enumerate(_stream(tiny_cfg, 2))
+        plain.sample_actions(o, torch.Generator().manual_seed(k)) for k, (o, _) in enumerate(_stream(cfg, 2))
     ]
     fast = InferenceEngine(policy, InferenceOptions(dtype="fp32", compile=True))
-    for k, (obs, ids) in enumerate(_stream(tiny_cfg, 2)):  # 9 new frames, then 3: two compiled shapes
+    for k, (obs, ids) in enumerate(_stream(cfg, 2)):  # 9 new frames, then 3: two compiled shapes
         out = fast.sample_actions(obs, torch.Generator().manual_seed(k), frame_ids=ids)
         assert torch.allclose(out, want[k], atol=1e-4), (k, (out - want[k]).abs().max())
     assert "_orig_mod" not in "".join(policy.state_dict())  # compiled in place: checkpoint keys unchanged

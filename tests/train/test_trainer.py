@@ -12,6 +12,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from helpers import shallow
 from tvfdit import cli
 from tvfdit.config import get_preset
 from tvfdit.data.feature_cache import build_cache
@@ -21,8 +22,8 @@ from tvfdit.models import TVFDiTPolicy
 from tvfdit.train.trainer import Trainer, seeded_policy
 
 
-def _trainer(recipe, root, run_dir, **kw) -> Trainer:
-    return Trainer(recipe, get_preset("tiny"), LeRobotV3Dataset(root), run_dir, progress=False,
+def _trainer(recipe, root, run_dir, cfg=None, **kw) -> Trainer:
+    return Trainer(recipe, cfg or get_preset("tiny"), LeRobotV3Dataset(root), run_dir, progress=False,
                    log=lambda *a: None, **kw)  # fmt: skip
 
 
@@ -139,8 +140,9 @@ def test_two_process_accelerate_run_keeps_replicas_identical(dataset_root, tmp_p
 def test_compiled_training_step_matches_eager(dataset_root, small_recipe, tmp_path):
     recipe = small_recipe.replace(steps=2, val_every=0, checkpoint_every=0)
     cache = _build_cache(dataset_root, tmp_path / "cache", recipe.seed)
-    eager = _trainer(recipe, dataset_root, tmp_path / "a", cache=cache).fit()
-    compiled = _trainer(recipe.replace(compile=True), dataset_root, tmp_path / "b", cache=cache).fit()
+    cfg = shallow(get_preset("tiny"), encoders=False)  # the cache's encoders, a third of the graph to compile
+    eager = _trainer(recipe, dataset_root, tmp_path / "a", cfg, cache=cache).fit()
+    compiled = _trainer(recipe.replace(compile=True), dataset_root, tmp_path / "b", cfg, cache=cache).fit()
     a, b = _losses(eager), _losses(compiled)
     assert a.keys() == b.keys() and len(a) == 2
     for k in a:
