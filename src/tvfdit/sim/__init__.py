@@ -1,6 +1,7 @@
 """Simulation: the bimanual ALOHA MuJoCo scenes of ``gym-aloha``, scripted experts, recording.
 
-Rooms: ``scenes`` (tasks, seed -> object poses, physics), ``render`` (cameras at the size asked),
+Rooms: ``scenes`` (tasks, seed -> object poses, physics), ``meshes`` (light drawn twins of the fine
+meshes, the physics untouched), ``render`` (cameras at the size asked),
 ``aloha`` (the simulated robot: :class:`~tvfdit.sim.aloha.AlohaSim`, the runtime's robot protocol),
 ``expert`` (scripted waypoint experts on the mocap scenes, replayed in the joint scenes),
 ``prompts`` (three prompt variants per task), ``record`` (LeRobotDataset v3 recording with resume).
