@@ -79,7 +79,7 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
     from tvfdit.data.feature_cache import build_cache, default_cache_root
     from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
     from tvfdit.data.windows import SampleConfig, TrainingSamples
-    from tvfdit.eval.evaluate import EvalConfig, evaluate, recorded_fovy, recorded_visual_mesh_mm
+    from tvfdit.eval.evaluate import EvalConfig, evaluate, recorded_scene
     from tvfdit.eval.rollout import RolloutConfig
     from tvfdit.runtime.policy_io import load_inference
     from tvfdit.sim import RecordConfig, prompt_variants, record_dataset
@@ -166,7 +166,7 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
         rcfg = RolloutConfig(prompt=prompt, query_every=cfg.query_every, max_steps=cfg.eval_max_steps)
         ecfg = EvalConfig(
             task=cfg.task, episodes=cfg.eval_episodes, seed=cfg.eval_seed, videos=cfg.videos,
-            fovy=recorded_fovy(train_dir / "policy"), visual_mesh_mm=recorded_visual_mesh_mm(train_dir / "policy"),
+            **recorded_scene(train_dir / "policy"),
         )  # fmt: skip
         meta = {"checkpoint": str(train_dir / "policy"), "preset": cfg.preset, "encoder_weights": cfg.weights}
         evaluation = evaluate(infer, infer.spec, rcfg, ecfg, eval_dir, meta=meta, progress=progress)

@@ -40,7 +40,9 @@ def test_light_meshes_keep_the_physics_and_almost_the_images() -> None:
     try:
         m_light, m_full = light.physics.model.ptr, full.physics.model.ptr
         assert drawn_faces(m_full) == 60580 and drawn_faces(m_light) < 0.4 * drawn_faces(m_full)
-        twins = [m_light.geom(g).name for g in range(m_light.ngeom) if m_light.geom(g).name.endswith("/visual")]
+        twins = [
+            m_light.geom(g).name for g in range(m_light.ngeom) if m_light.geom(g).name.endswith("/visual")
+        ]
         assert "vx300s_left/7_gripper/visual" in twins
         for name in twins:  # drawn but never touching, the original hidden from the cameras
             g, src = m_light.geom(name), m_light.geom(name.removesuffix("/visual"))
@@ -64,7 +66,7 @@ def test_light_meshes_keep_the_physics_and_almost_the_images() -> None:
 
 
 def test_the_grid_is_checked_stored_and_recovered(tmp_path) -> None:
-    from tvfdit.eval.evaluate import EvalConfig, recorded_visual_mesh_mm
+    from tvfdit.eval.evaluate import EvalConfig, recorded_scene
     from tvfdit.sim.record import RecordConfig, record_dataset
 
     for bad in (lambda: SimConfig(visual_mesh_mm=-1), lambda: EvalConfig(visual_mesh_mm=-1),
@@ -85,6 +87,8 @@ def test_the_grid_is_checked_stored_and_recovered(tmp_path) -> None:
         (tmp_path / name / "config.json").write_text(json.dumps(meta))
         return str(tmp_path / name)
 
-    assert recorded_visual_mesh_mm(checkpoint("real", {})) == 2.0  # not sim data: the default
-    assert recorded_visual_mesh_mm(checkpoint("old", {"recorded_with": {"task": "transfer_cube"}})) == 0.0
-    assert recorded_visual_mesh_mm(checkpoint("new", {"recorded_with": {"visual_mesh_mm": 3.0}})) == 3.0
+    assert recorded_scene(checkpoint("real", {})) == {"fovy": (), "visual_mesh_mm": 2.0}  # not sim data
+    old = {"recorded_with": {"task": "transfer_cube"}}  # recorded before the setting existed
+    assert recorded_scene(checkpoint("old", old))["visual_mesh_mm"] == 0.0
+    new = {"recorded_with": {"visual_mesh_mm": 3.0, "fovy": [["top", 45]]}}
+    assert recorded_scene(checkpoint("new", new)) == {"fovy": (("top", 45.0),), "visual_mesh_mm": 3.0}

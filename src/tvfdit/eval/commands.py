@@ -60,13 +60,7 @@ def checkpoint_meta(path: Path) -> dict:
 
 def run(args: argparse.Namespace) -> int:
     from tvfdit.config import ConfigError
-    from tvfdit.eval.evaluate import (
-        EvalConfig,
-        default_prompt,
-        evaluate,
-        recorded_fovy,
-        recorded_visual_mesh_mm,
-    )
+    from tvfdit.eval.evaluate import EvalConfig, default_prompt, evaluate, recorded_scene
     from tvfdit.eval.rollout import Disturbance, RolloutConfig
     from tvfdit.runtime.ensemble import EnsembleConfig
     from tvfdit.runtime.policy_io import load_inference
@@ -85,17 +79,12 @@ def run(args: argparse.Namespace) -> int:
     )
     out = args.out or Path("runs") / "eval" / args.task
     try:
-        fovy = parse_fovy(args.fovy) if args.fovy is not None else recorded_fovy(args.checkpoint)
-    except ValueError as err:
-        raise ConfigError(str(err)) from err
-    mesh_mm = (
-        args.visual_mesh_mm if args.visual_mesh_mm is not None else recorded_visual_mesh_mm(args.checkpoint)
-    )
-    try:
-        ecfg = EvalConfig(
-            task=args.task, episodes=args.episodes, seed=args.seed, videos=args.videos, fovy=fovy,
-            visual_mesh_mm=mesh_mm,
-        )  # fmt: skip
+        scene = recorded_scene(args.checkpoint)  # as the training data was drawn, unless told otherwise
+        if args.fovy is not None:
+            scene["fovy"] = parse_fovy(args.fovy)
+        if args.visual_mesh_mm is not None:
+            scene["visual_mesh_mm"] = args.visual_mesh_mm
+        ecfg = EvalConfig(task=args.task, episodes=args.episodes, seed=args.seed, videos=args.videos, **scene)
     except ValueError as err:
         raise ConfigError(str(err)) from err
     report = evaluate(infer, infer.spec, rcfg, ecfg, out, meta=checkpoint_meta(args.checkpoint))

@@ -15,7 +15,7 @@ from tvfdit.eval.metrics import stage_distribution, wilson_interval
 from tvfdit.eval.plots import plot_ee_paths, plot_joint_trajectories
 from tvfdit.eval.rollout import EpisodeResult, InferFn, RolloutConfig, rollout
 from tvfdit.runtime.spec import PolicySpec
-from tvfdit.sim.meshes import VISUAL_MESH_MM
+from tvfdit.sim.meshes import VISUAL_MESH_MM, check_visual_mesh_mm
 
 
 @dataclass(frozen=True)
@@ -31,10 +31,7 @@ class EvalConfig:
         from tvfdit.sim.aloha import normalize_fovy
 
         object.__setattr__(self, "fovy", normalize_fovy(self.fovy))
-        if not self.visual_mesh_mm >= 0:
-            raise ValueError(
-                f"EvalConfig.visual_mesh_mm={self.visual_mesh_mm} must be >= 0 (0: the scene's meshes)"
-            )
+        check_visual_mesh_mm(self.visual_mesh_mm, "EvalConfig.")
         if self.episodes < 1:
             raise ValueError(f"EvalConfig.episodes={self.episodes} must be >= 1")
         if self.videos < 0:
@@ -46,23 +43,24 @@ def checkpoint_config(checkpoint: str | Path) -> dict[str, Any]:
     return json.loads((Path(checkpoint) / "config.json").read_text())
 
 
-def recorded_fovy(checkpoint: str | Path) -> tuple[tuple[str, float], ...]:
-    """The cameras' fields of view that a checkpoint's training data was recorded with (``()``: the
-    scene's own, also for a checkpoint trained on data that ``tvfdit sim record`` did not write)."""
+def recorded_scene(checkpoint: str | Path) -> dict[str, Any]:
+    """How a checkpoint's training data was drawn, as :class:`EvalConfig` / ``SimConfig`` fields, from
+    one read of its ``config.json``: ``fovy`` (``()``: the scene's own, also for data that ``tvfdit sim
+    record`` did not write) and ``visual_mesh_mm`` (the value ``tvfdit sim record`` stored; 0, the
+    scene's own meshes, for data it recorded before it had the setting; the default
+    :data:`~tvfdit.sim.meshes.VISUAL_MESH_MM` for data it did not record)."""
     from tvfdit.sim.aloha import normalize_fovy
 
-    meta = checkpoint_config(checkpoint)
-    return normalize_fovy((meta.get("recorded_with") or {}).get("fovy") or ())
-
-
-def recorded_visual_mesh_mm(checkpoint: str | Path) -> float:
-    """The grid of the drawn meshes that a checkpoint's training data was recorded with: the value
-    ``tvfdit sim record`` stored; 0 (the scene's own meshes) for data it recorded before it had the
-    setting; the default :data:`~tvfdit.sim.meshes.VISUAL_MESH_MM` for data it did not record."""
     recorded = checkpoint_config(checkpoint).get("recorded_with") or {}
-    if not recorded:
-        return VISUAL_MESH_MM
-    return float(recorded.get("visual_mesh_mm", 0.0))
+    return {
+        "fovy": normalize_fovy(recorded.get("fovy") or ()),
+        "visual_mesh_mm": float(recorded.get("visual_mesh_mm", 0.0)) if recorded else VISUAL_MESH_MM,
+    }
+
+
+def recorded_fovy(checkpoint: str | Path) -> tuple[tuple[str, float], ...]:
+    """The cameras' fields of view that a checkpoint's training data was recorded with (:func:`recorded_scene`)."""
+    return recorded_scene(checkpoint)["fovy"]
 
 
 def default_prompt(checkpoint: str | Path, task: str) -> str:

@@ -98,26 +98,18 @@ def _make_robot(args: argparse.Namespace, spec: Any) -> Any:
     if args.robot == "aloha":
         from tvfdit.sim.aloha import AlohaSim, SimConfig, parse_fovy
 
-        if args.fovy is not None:
-            fovy = parse_fovy(args.fovy)
-        elif args.checkpoint is not None:
-            from tvfdit.eval.evaluate import recorded_fovy
-
-            fovy = recorded_fovy(args.checkpoint)
-        else:
-            fovy = ()
-        mesh_mm = {}
+        scene: dict[str, Any] = {}  # the scene's fields of view and the default meshes
         if args.checkpoint is not None:
-            from tvfdit.eval.evaluate import recorded_visual_mesh_mm
+            from tvfdit.eval.evaluate import recorded_scene
 
-            mesh_mm = {"visual_mesh_mm": recorded_visual_mesh_mm(args.checkpoint)}
+            scene = recorded_scene(args.checkpoint)  # as the checkpoint's training data was drawn
+        if args.fovy is not None:
+            scene["fovy"] = parse_fovy(args.fovy)
         if args.rate not in (None, 50.0):
             raise SystemExit("--robot aloha steps its physics 20 ms per tick: it runs at --rate 50 only")
-        cfg = SimConfig(
-            task=args.task, cameras=spec.cameras, image_size=spec.image_size, fovy=fovy, **mesh_mm
-        )
+        cfg = SimConfig(task=args.task, cameras=spec.cameras, image_size=spec.image_size, **scene)
         print(f"robot: AlohaSim ({args.task}, seed {args.seed}, cameras {list(cfg.cameras)} at "
-              f"{cfg.image_size}{', fovy ' + str(dict(fovy)) if fovy else ''})")  # fmt: skip
+              f"{cfg.image_size}{', fovy ' + str(dict(cfg.fovy)) if cfg.fovy else ''})")  # fmt: skip
         return AlohaSim(cfg, seed=args.seed)
     print("robot: KinematicSimRobot, a stand-in (first-order joints, synthetic images, no physics)")
     desc = aloha_description(cameras=spec.cameras, image_size=spec.image_size, control_hz=args.rate or 50.0)

@@ -23,7 +23,7 @@ import numpy as np
 
 from tvfdit.runtime.robot import RobotDescription, aloha_description
 from tvfdit.sim import scenes
-from tvfdit.sim.meshes import VISUAL_MESH_MM
+from tvfdit.sim.meshes import VISUAL_MESH_MM, check_visual_mesh_mm
 from tvfdit.sim.render import CameraRenderer, set_camera_fovy
 
 CAMERAS = ("top", "left_wrist", "right_wrist")
@@ -56,10 +56,7 @@ class SimConfig:
 
     def __post_init__(self) -> None:
         scenes.task_spec(self.task)  # raises on an unknown task
-        if not self.visual_mesh_mm >= 0:
-            raise ValueError(
-                f"SimConfig.visual_mesh_mm={self.visual_mesh_mm} must be >= 0 (0: the scene's meshes)"
-            )
+        check_visual_mesh_mm(self.visual_mesh_mm, "SimConfig.")
         object.__setattr__(self, "cameras", tuple(self.cameras))
         object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
         if len(self.image_size) != 2 or min(self.image_size) < 1:

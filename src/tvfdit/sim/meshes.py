@@ -30,6 +30,13 @@ HIDDEN_GROUP = 3  # cameras draw geom groups 0-2 by default
 MIN_FACES = 200  # meshes with fewer triangles are drawn as they are
 
 
+def check_visual_mesh_mm(value: float, owner: str = "") -> None:
+    """A ValueError naming ``owner`` (e.g. ``"SimConfig."``) unless ``value`` is a grid in millimetres
+    (>= 0; 0: the scene's own meshes)."""
+    if not value >= 0:  # NaN too
+        raise ValueError(f"{owner}visual_mesh_mm={value} must be >= 0 (0: the scene's own meshes)")
+
+
 def cluster_vertices(verts: np.ndarray, faces: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
     """Merge the vertices of a triangle mesh that share a grid cell of ``cell`` (each becomes their
     mean); drop the triangles that collapse to a line or a point, and any triangle repeated.
@@ -61,8 +68,7 @@ def light_visual_model(xml_path: str | Path, visual_mesh_mm: float = VISUAL_MESH
     ``visual_mesh_mm = 0`` compiles the file as it is."""
     import mujoco
 
-    if visual_mesh_mm < 0:
-        raise ValueError(f"visual_mesh_mm={visual_mesh_mm} must be >= 0 (0: the scene's own meshes)")
+    check_visual_mesh_mm(visual_mesh_mm)
     original = mujoco.MjModel.from_xml_path(str(xml_path))
     if visual_mesh_mm == 0:
         return original

@@ -31,7 +31,7 @@ import numpy as np
 from tvfdit.sim import prompts, scenes
 from tvfdit.sim.aloha import CAMERAS
 from tvfdit.sim.expert import EXPERT_VERSION, ScriptedExpert
-from tvfdit.sim.meshes import VISUAL_MESH_MM
+from tvfdit.sim.meshes import VISUAL_MESH_MM, check_visual_mesh_mm
 
 # sim camera -> dataset key (the data layer's ALOHA default, tvfdit.data.windows.ALOHA_CAMERAS)
 CAMERA_KEYS = {
@@ -80,10 +80,7 @@ class RecordConfig:
             raise ValueError(f"RecordConfig.seed={self.seed} must be in [0, 2**31)")
         if self.approach_noise < 0:
             raise ValueError(f"RecordConfig.approach_noise={self.approach_noise} must be >= 0 (metres)")
-        if not self.visual_mesh_mm >= 0:
-            raise ValueError(
-                f"RecordConfig.visual_mesh_mm={self.visual_mesh_mm} must be >= 0 (0: the scene's meshes)"
-            )
+        check_visual_mesh_mm(self.visual_mesh_mm, "RecordConfig.")
         unknown = [c for c in self.cameras if c not in CAMERA_KEYS]
         if unknown:
             raise ValueError(f"RecordConfig.cameras: {unknown} have no dataset key; use {list(CAMERA_KEYS)}")
