@@ -64,3 +64,40 @@ def test_patch_position_breaks_patch_permutation_invariance(patch_position):
     same = torch.allclose(a(vision, text), a(shuffled, text), atol=1e-5)
     assert same is not patch_position
     assert "patch_pos" not in a.state_dict()  # rebuilt from the config: checkpoints keep their keys
+
+
+@pytest.mark.parametrize("patch_position", [False, True])
+def test_frame_kv_completed_for_their_slots_equal_the_image_tokens_kv(patch_position):
+    """Keys/values assembled from per-frame shares (frames moved to other slots, cameras mixed) equal
+    those of the projected image tokens, and so does the adapter's output."""
+    torch.manual_seed(0)
+    cfg = AdapterConfig(width=64, heads=4, ffn=128, layers=3, patch_position=patch_position)
+    a = Adapter(cfg, vision_dim=40, text_dim=24, n_cameras=3, n_frames=3, num_patches=4)
+    with torch.no_grad():  # non-zero biases and frame embeddings, so a slot's share matters
+        for block in a.blocks:
+            block.cross_attn.k.bias.normal_()
+            block.cross_attn.v.bias.normal_()
+        a.frame_emb.normal_()
+    vision = torch.randn(1, 3, 3, 4, 40)  # (B, T, C, P, Dv)
+    text = torch.randn(1, 7, 24)
+    frames = vision[0].reshape(9, 4, 40)  # frame-major: slot, then camera
+    cams = [i % 3 for i in range(9)]
+    # each frame's share computed in another batch than the one it is used in
+    shares = [[(k[0], v[0]) for k, v in a.frame_kv(frames[i : i + 1], [cams[i]])] for i in range(9)]
+    kv = a.history_kv(shares, [i // 3 for i in range(9)])
+    ref = [block.cross_attn.kv(a.image_tokens(vision)) for block in a.blocks]
+    assert len(kv) == 3
+    for (k, v), (rk, rv) in zip(kv, ref):
+        assert k.shape == rk.shape == (1, 4, 36, 16)
+        torch.testing.assert_close(k, rk, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(v, rv, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(a(None, text, kv=kv), a(vision, text), atol=1e-5, rtol=1e-5)
+    # the slot matters: the same shares placed one slot later give other keys
+    moved = a.history_kv(shares, [min(i // 3 + 1, 2) for i in range(9)])
+    assert not torch.allclose(moved[0][0], kv[0][0])
+
+
+def test_frame_kv_checks_the_patch_grid():
+    a = Adapter(AdapterConfig(width=64, heads=4, ffn=128, layers=1, patch_position=True), 40, 24, 3, 3, 4)
+    with pytest.raises(ValueError, match="patch positions are for 4 patches, got 9"):
+        a.frame_kv(torch.randn(2, 9, 40), [0, 1])

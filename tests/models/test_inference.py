@@ -181,3 +181,21 @@ def test_compiled_path_equals_plain_path(tiny_cfg):
         out = fast.sample_actions(obs, torch.Generator().manual_seed(k), frame_ids=ids)
         assert torch.allclose(out, want[k], atol=1e-4), (k, (out - want[k]).abs().max())
     assert "_orig_mod" not in "".join(policy.state_dict())  # compiled in place: checkpoint keys unchanged
+
+
+def test_a_control_step_projects_only_its_new_frames(tiny_cfg, tiny_policy, monkeypatch):
+    """The adapter's keys/values of frames still in the history are reused, not recomputed."""
+    projected = []
+    real = tiny_policy.adapter.frame_kv
+    monkeypatch.setattr(
+        tiny_policy.adapter, "frame_kv", lambda x, cams: projected.append(list(cams)) or real(x, cams)
+    )
+    engine = InferenceEngine(tiny_policy, InferenceOptions(dtype="fp32"))
+    for k, (obs, ids) in enumerate(_stream(tiny_cfg, 3)):
+        engine.sample_actions(obs, torch.Generator().manual_seed(k), frame_ids=ids)
+    assert projected == [[0, 1, 2] * 3, [0, 1, 2], [0, 1, 2]]
+    assert len(engine._frames) == 9  # frames that left the history are forgotten
+    engine.reset()
+    obs, ids = next(_stream(tiny_cfg, 1))
+    engine.sample_actions(obs, torch.Generator().manual_seed(0), frame_ids=ids)
+    assert projected[-1] == [0, 1, 2] * 3

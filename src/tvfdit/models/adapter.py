@@ -3,11 +3,19 @@
 ``img = GatedRMS(Linear(Dv -> D)(vision))`` + camera and frame embeddings,
 ``txt = GatedRMS(Linear(Dt -> D)(text))``, then pre-norm decoder blocks on the text tokens
 (self-attention, cross-attention with the image tokens as keys/values, FFN). Output: (B, L, D).
+
+Keys and values are linear in the image tokens, and a frame's token differs between history slots
+only by the frame embedding. So inference computes each frame's share once (:meth:`Adapter.frame_kv`)
+and, at every control step, adds the share of the slot the frame now sits in
+(:meth:`Adapter.history_kv`): a step projects only its new frames.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from tvfdit.config import AdapterConfig
@@ -27,10 +35,15 @@ class DecoderBlock(nn.Module):
         self.norm3 = RMSNorm(d)
         self.mlp = Mlp(d, cfg.ffn, cfg.activation, cfg.leaky_slope, cfg.dropout)
 
-    def forward(self, x: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
-        """``x`` (B, L, D) queries, ``context`` (B, N, D) image tokens -> (B, L, D)."""
+    def forward(
+        self,
+        x: torch.Tensor,
+        context: torch.Tensor | None,
+        kv: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> torch.Tensor:
+        """``x`` (B, L, D) queries, ``context`` (B, N, D) image tokens or their ``kv`` -> (B, L, D)."""
         x = x + self.self_attn(self.norm1(x))
-        x = x + self.cross_attn(self.norm2(x), context=context)
+        x = x + self.cross_attn(self.norm2(x), context=context, kv=kv)
         return x + self.mlp(self.norm3(x))
 
 
@@ -78,23 +91,66 @@ class Adapter(nn.Module):
         self.blocks = nn.ModuleList(DecoderBlock(cfg) for _ in range(cfg.layers))
         self.norm = RMSNorm(d)
 
+    def _patch_positions(self, x: torch.Tensor) -> torch.Tensor:
+        """``x`` (..., P, D) plus the fixed patch positions, if the config has them."""
+        if self.patch_pos is None:
+            return x
+        if self.patch_pos.shape[0] != x.shape[-2]:
+            raise ValueError(
+                f"the adapter's patch positions are for {self.patch_pos.shape[0]} patches, got {x.shape[-2]}"
+            )
+        return x + self.patch_pos.to(x.dtype)
+
     def image_tokens(self, vision: torch.Tensor) -> torch.Tensor:
         """(B, T, C, P, Dv) encoder tokens -> (B, T*C*P, D) projected, gated-normalised, embedded."""
         b, t, c, p, _ = vision.shape
         x = self.img_norm(self.img_proj(vision.to(self.img_proj.weight.dtype)))  # (B, T, C, P, D)
         x = x + self.frame_emb[None, :t, None, None, :] + self.camera_emb[None, None, :c, None, :]
-        if self.patch_pos is not None:
-            if self.patch_pos.shape[0] != p:
-                raise ValueError(
-                    f"the adapter's patch positions are for {self.patch_pos.shape[0]} patches, got {p}"
-                )
-            x = x + self.patch_pos.to(x.dtype)
-        return x.reshape(b, t * c * p, -1)
+        return self._patch_positions(x).reshape(b, t * c * p, -1)
 
-    def forward(self, vision: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
-        """``vision`` (B, T, C, P, Dv), ``text`` (B, L, Dt) -> task-conditioned tokens (B, L, D)."""
-        img = self.image_tokens(vision)
+    def frame_kv(
+        self, vision: torch.Tensor, cameras: Sequence[int]
+    ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Each decoder block's cross-attention keys and values of single frames, without the frame
+        (history slot) embedding's share and without the bias: ``vision`` (F, P, Dv) encoder tokens of
+        F frames, ``cameras`` their camera indices -> per block two (F, P, D). :meth:`history_kv`
+        completes them for the slots the frames occupy."""
+        x = self.img_norm(self.img_proj(vision.to(self.img_proj.weight.dtype)))  # (F, P, D)
+        x = self._patch_positions(x + self.camera_emb[list(cameras)][:, None, :])
+        return [(F.linear(x, b.cross_attn.k.weight), F.linear(x, b.cross_attn.v.weight)) for b in self.blocks]
+
+    def history_kv(
+        self, frames: Sequence[Sequence[tuple[torch.Tensor, torch.Tensor]]], slots: Sequence[int]
+    ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """The keys/values :meth:`forward` would compute from the image tokens of one observation.
+
+        ``frames[i]`` is one frame's :meth:`frame_kv` (per block two (P, D)), listed in token order
+        (frame-major: slot, then camera, as ``vision`` (1, T, C, P, Dv)), and ``slots[i]`` its history
+        slot t. Returns per block two (1, heads, T*C*P, D/heads), ready for ``forward(kv=...)``.
+        """
+        emb = self.frame_emb[list(slots)]  # (F, D)
+        out = []
+        for j, block in enumerate(self.blocks):
+            attn = block.cross_attn
+            k = torch.stack([f[j][0] for f in frames])  # (F, P, D), a new tensor: add in place
+            v = torch.stack([f[j][1] for f in frames])
+            k += F.linear(emb, attn.k.weight, attn.k.bias)[:, None]
+            v += F.linear(emb, attn.v.weight, attn.v.bias)[:, None]
+            out.append(
+                (attn._split(k.reshape(1, -1, k.shape[-1])), attn._split(v.reshape(1, -1, v.shape[-1])))
+            )
+        return out
+
+    def forward(
+        self,
+        vision: torch.Tensor | None,
+        text: torch.Tensor,
+        kv: Sequence[tuple[torch.Tensor, torch.Tensor]] | None = None,
+    ) -> torch.Tensor:
+        """``vision`` (B, T, C, P, Dv) or its per-block keys/values ``kv`` (:meth:`history_kv`),
+        ``text`` (B, L, Dt) -> task-conditioned tokens (B, L, D)."""
+        img = self.image_tokens(vision) if kv is None else None
         x = self.txt_norm(self.txt_proj(text.to(self.txt_proj.weight.dtype)))  # (B, L, D)
-        for block in self.blocks:
-            x = block(x, img)
+        for j, block in enumerate(self.blocks):
+            x = block(x, img, None if kv is None else kv[j])
         return self.norm(x)

@@ -1,7 +1,8 @@
 """Inference without wasted work: what runs on the robot, every switch equal in output to the plain path.
 
-- ``reuse_frames``: each camera frame is encoded once and its features reused while it stays in the
-  T-frame history (give ``frame_ids``: a control step then encodes only the new frames);
+- ``reuse_frames``: each camera frame is encoded, and its image tokens projected to the adapter's
+  cross-attention keys/values, once; they are reused while the frame stays in the T-frame history
+  (give ``frame_ids``: a control step then encodes and projects only the new frames);
 - ``cache_prompts``: a prompt's text features are computed once;
 - ``precompute_kv``: the cross-attention keys/values over the condition, and the AdaLN modulations of
   all denoising times, are computed once per chunk (the plain path recomputes them every step);
@@ -134,7 +135,8 @@ class InferenceEngine:
             for part in self._dense_parts():
                 self.column_major_weights += column_major_linears(part)
         policy.cache_prompts = options.cache_prompts
-        self._frames: dict[tuple[str, Hashable], torch.Tensor] = {}
+        # (camera, frame id) -> the frame's adapter keys/values, per block (Adapter.frame_kv)
+        self._frames: dict[tuple[str, Hashable], list[tuple[torch.Tensor, torch.Tensor]]] = {}
         self.frames_encoded = 0  # images that went through the encoders (for tests and benchmarks)
         self.last_timings: dict[str, float] = {}
         self._velocity = policy.expert
@@ -169,14 +171,12 @@ class InferenceEngine:
         return self.policy.device
 
     # -------------------------------------------------------------- condition
-    def _vision(
-        self, images: Mapping[str, torch.Tensor], frame_ids: Sequence[Hashable] | None
-    ) -> torch.Tensor:
-        """(B, T, C, P, Dv) features, encoding only frames not seen before when ``frame_ids`` are given."""
+    def _history(
+        self, images: Mapping[str, torch.Tensor], frame_ids: FrameIds
+    ) -> tuple[list[tuple[tuple[str, Hashable], torch.Tensor]], list[tuple[str, Hashable]]]:
+        """The observation's frames as keys in token order (frame-major: slot, then camera), and the
+        images of those not seen before."""
         cfg = self.policy.config
-        if not self.options.reuse_frames or frame_ids is None:
-            self.frames_encoded += inputs.check_images(images, cfg) * cfg.n_frames * len(cfg.cameras)
-            return self.policy.encode_images(images)
         b = inputs.check_images(images, cfg)
         ids = frame_ids if isinstance(frame_ids, Mapping) else {cam: frame_ids for cam in cfg.cameras}
         if b != 1 or any(len(ids.get(cam, ())) != cfg.n_frames for cam in cfg.cameras):
@@ -184,23 +184,19 @@ class InferenceEngine:
                 f"frame_ids must name the {cfg.n_frames} frames of each camera of a single observation "
                 f"(batch 1), got {frame_ids!r} for a batch of {b}"
             )
-        keys = [(cam, ids[cam][t]) for t in range(cfg.n_frames) for cam in cfg.cameras]  # frame-major (T, C)
+        keys = [(cam, ids[cam][t]) for t in range(cfg.n_frames) for cam in cfg.cameras]
         new = [
             (k, images[k[0]][0, i // len(cfg.cameras)]) for i, k in enumerate(keys) if k not in self._frames
         ]
-        if new:
-            feats = self.policy.encoders.encode_images(torch.stack([img for _, img in new]))  # (N, P, Dv)
-            self.frames_encoded += len(new)
-            for (key, _), f in zip(new, feats):
-                self._frames[key] = f
-        stacked = torch.stack([self._frames[k] for k in keys])  # (T*C, P, Dv), frame-major
-        self._frames = {k: self._frames[k] for k in keys}  # forget frames that left the history
-        return stacked.view(1, cfg.n_frames, len(cfg.cameras), *stacked.shape[1:])
+        return new, keys
 
-    def condition(
-        self, observation: Mapping[str, Any], frame_ids: Sequence[Hashable] | None = None
-    ) -> torch.Tensor:
-        """Condition tokens (B, N, D), timing encoders and adapter separately."""
+    def condition(self, observation: Mapping[str, Any], frame_ids: FrameIds | None = None) -> torch.Tensor:
+        """Condition tokens (B, N, D), timing encoders and adapter separately.
+
+        With ``reuse_frames`` and ``frame_ids``, a frame seen before is neither encoded nor projected
+        again: the engine keeps each frame's adapter keys/values (:meth:`Adapter.frame_kv`) while it
+        stays in the history, and completes them for the slot it has moved to.
+        """
         policy, cfg = self.policy, self.policy.config
         t0 = time.perf_counter()
         if cfg.encoder.is_smolvlm:  # joint VLM: nothing to reuse between frames
@@ -208,11 +204,31 @@ class InferenceEngine:
             _sync(self.device)
             self.last_timings.update(encoders=time.perf_counter() - t0, adapter=0.0)
             return cond
-        vision = self._vision(observation.get("images"), frame_ids)
-        text = policy.encode_prompts(inputs.check_prompts(observation.get("prompt"), vision.shape[0]))
+        images = observation.get("images")
+        reuse = self.options.reuse_frames and frame_ids is not None
+        if reuse:
+            new, keys = self._history(images, frame_ids)
+            feats = policy.encoders.encode_images(torch.stack([img for _, img in new])) if new else None
+            self.frames_encoded += len(new)
+        else:
+            self.frames_encoded += inputs.check_images(images, cfg) * cfg.n_frames * len(cfg.cameras)
+            vision = policy.encode_images(images)
+        b = 1 if reuse else vision.shape[0]
+        text = policy.encode_prompts(inputs.check_prompts(observation.get("prompt"), b))
         _sync(self.device)
         t1 = time.perf_counter()
-        cond = policy.adapter(vision, text)
+        if reuse:
+            if new:
+                cams = [cfg.cameras.index(key[0]) for key, _ in new]
+                parts = policy.adapter.frame_kv(feats, cams)  # per block two (F, P, D)
+                for i, (key, _) in enumerate(new):
+                    self._frames[key] = [(k[i], v[i]) for k, v in parts]
+            self._frames = {k: self._frames[k] for k in keys}  # forget frames that left the history
+            slots = [i // len(cfg.cameras) for i in range(len(keys))]
+            kv = policy.adapter.history_kv([self._frames[k] for k in keys], slots)
+            cond = policy.adapter(None, text, kv=kv)
+        else:
+            cond = policy.adapter(vision, text)
         state = inputs.check_state(observation, cfg, cond.shape[0])
         if state is not None:
             cond = torch.cat([cond, policy.state_token(state, cond.dtype)], dim=1)
