@@ -164,3 +164,21 @@ def test_render_threads_are_checked_and_a_closed_renderer_refuses() -> None:
         renderer.close()  # twice is fine
         with pytest.raises(RuntimeError, match="closed"):
             renderer.render(sim.physics)
+
+
+def test_a_sim_left_open_exits_quietly() -> None:
+    """A sim never closed is freed at interpreter exit without an "Exception ignored" traceback."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "from tvfdit.sim.aloha import AlohaSim, SimConfig\n"
+        "sim = AlohaSim(SimConfig(image_size=(32, 32)), seed=0)\n"
+        "sim.render()\n"
+        "print('rendered')\n"
+    )
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert done.returncode == 0 and "rendered" in done.stdout, done.stderr
+    assert "Exception ignored" not in done.stderr and "Traceback" not in done.stderr, done.stderr

@@ -11,7 +11,6 @@ took 30-32 ms instead of 51-56 ms (`tvfdit bench sim`, 2-core AVX-512 Xeon), pix
 
 from __future__ import annotations
 
-import contextlib
 import os
 import queue
 import threading
@@ -164,5 +163,8 @@ class CameraRenderer:
             self._renderer = None
 
     def __del__(self) -> None:
-        with contextlib.suppress(Exception):  # interpreter shutdown: the GL library may be gone
+        # not contextlib.suppress: at interpreter shutdown the module's globals may already be None
+        try:  # noqa: SIM105
             self.close()
+        except Exception:  # interpreter shutdown: the GL library may be gone
+            pass
