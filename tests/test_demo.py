@@ -14,7 +14,7 @@ def test_demo_end_to_end_tiny_budget(tmp_path, capsys):
     out = tmp_path / "demo"
     args = ["demo", "--out", str(out), "--episodes", "2", "--steps", "4", "--batch-size", "4",
             "--eval-episodes", "1", "--eval-max-steps", "8", "--videos", "1", "--no-progress",
-            "--state-dim", "14", "--no-compile"]  # fmt: skip
+            "--state-dim", "14", "--no-compile", "--chunk-size", "12"]  # fmt: skip
     assert main(args) == 0
     report = json.loads((out / "report.json").read_text())
     assert report["encoder_weights"] == "random" and "random" in report["encoder_weights_note"]
@@ -26,6 +26,7 @@ def test_demo_end_to_end_tiny_budget(tmp_path, capsys):
     assert report["training"]["state_dim"] == 14  # the state token path: stats, training, rollout input
     policy_meta = json.loads((out / "train" / "policy" / "config.json").read_text())["policy"]
     assert policy_meta["state_dim"] == 14
+    assert report["training"]["chunk_size"] == policy_meta["chunk_size"] == 12  # --chunk-size reaches the policy
     assert "state" in json.loads((out / "train" / "policy" / "normalization.json").read_text())
     # the top camera's narrower view is recorded, travels with the checkpoint and is evaluated with
     info = json.loads((out / "dataset" / "meta" / "info.json").read_text())
@@ -42,3 +43,11 @@ def test_demo_end_to_end_tiny_budget(tmp_path, capsys):
     # a second run reuses every finished stage
     assert main(args) == 0
     assert "reusing" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("field", ["chunk_size", "steps", "eval_episodes"])
+def test_demo_config_refuses_non_positive_sizes(field):
+    from tvfdit.demo import DemoConfig
+
+    with pytest.raises(ValueError, match=f"DemoConfig.{field}=0 must be >= 1"):
+        DemoConfig(**{field: 0})

@@ -36,6 +36,7 @@ class DemoConfig:
     query_every: int = 4
     videos: int = 2
     seed: int = 0
+    chunk_size: int | None = None  # actions per chunk (H); None: the preset's (32)
     state_dim: int = 0  # the paper's inputs (images, prompt); 14: a state token over the measured joints
     # fixed 2-D sine-cosine patch positions in the adapter (random encoders do not carry them)
     patch_position: bool = True
@@ -54,6 +55,8 @@ class DemoConfig:
             raise ValueError(
                 f"DemoConfig.record_workers={self.record_workers} must be >= 0 (0: one per core)"
             )
+        if self.chunk_size is not None and self.chunk_size < 1:
+            raise ValueError(f"DemoConfig.chunk_size={self.chunk_size} must be >= 1 (or None: the preset's)")
         for name in ("episodes", "steps", "batch_size", "eval_episodes", "query_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"DemoConfig.{name}={getattr(self, name)} must be >= 1")
@@ -91,6 +94,8 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
     policy_cfg = get_preset(cfg.preset, weights=cfg.weights).replace(state_dim=cfg.state_dim)
+    if cfg.chunk_size is not None:
+        policy_cfg = policy_cfg.replace(chunk_size=cfg.chunk_size)
     if cfg.patch_position:
         policy_cfg = policy_cfg.replace(adapter=dataclasses.replace(policy_cfg.adapter, patch_position=True))
     prompt = prompt_variants(cfg.task)[cfg.prompt_variant]
@@ -172,7 +177,15 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
         evaluation = evaluate(infer, infer.spec, rcfg, ecfg, eval_dir, meta=meta, progress=progress)
 
     report = _report(
-        cfg, timings, time.perf_counter() - start, expert, len(dataset.episodes), history, evaluation, prompt
+        cfg,
+        timings,
+        time.perf_counter() - start,
+        expert,
+        len(dataset.episodes),
+        history,
+        evaluation,
+        prompt,
+        policy_cfg.chunk_size,
     )
     (out / "report.json").write_text(json.dumps(report, indent=2))
     (out / "report.md").write_text(_markdown(report))
@@ -192,7 +205,7 @@ def _losses(history: list[dict], kind: str) -> dict[str, Any] | None:
     }
 
 
-def _report(cfg, timings, wall, expert, episodes, history, evaluation, prompt) -> dict[str, Any]:
+def _report(cfg, timings, wall, expert, episodes, history, evaluation, prompt, chunk_size) -> dict[str, Any]:
     import torch
 
     return {
@@ -214,6 +227,7 @@ def _report(cfg, timings, wall, expert, episodes, history, evaluation, prompt) -
             "steps": cfg.steps,
             "batch_size": cfg.batch_size,
             "lr": cfg.lr,
+            "chunk_size": chunk_size,
             "state_dim": cfg.state_dim,
             "patch_position": cfg.patch_position,
             "compile": cfg.compile,

@@ -36,6 +36,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--videos", type=int, default=d.videos)
     p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--chunk-size", type=int, default=d.chunk_size,
+                   help="actions per predicted chunk (default: the preset's, 32)")  # fmt: skip
     p.add_argument("--state-dim", type=int, default=d.state_dim,
                    help="state token over the measured joints (14 for ALOHA; 0 = images and prompt only)")  # fmt: skip
     p.add_argument("--patch-position", action=argparse.BooleanOptionalAction, default=d.patch_position,
@@ -67,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
         out=args.out, task=args.task, preset=args.preset, weights=weights, episodes=args.episodes, steps=args.steps,
         batch_size=args.batch_size, lr=args.lr, prompt_variant=args.prompt_variant, eval_episodes=args.eval_episodes,
         eval_max_steps=args.eval_max_steps, query_every=args.query_every, videos=args.videos, seed=args.seed,
-        state_dim=args.state_dim, compile=not args.no_compile, record_workers=args.record_workers,
+        chunk_size=args.chunk_size, state_dim=args.state_dim, compile=not args.no_compile, record_workers=args.record_workers,
         approach_noise=args.approach_noise, fovy=fovy, patch_position=args.patch_position,
     )  # fmt: skip
     report = run_demo(cfg, progress=not args.no_progress)
