@@ -55,10 +55,8 @@ class DemoConfig:
             raise ValueError(
                 f"DemoConfig.record_workers={self.record_workers} must be >= 0 (0: one per core)"
             )
-        if self.chunk_size is not None and self.chunk_size < 1:
-            raise ValueError(f"DemoConfig.chunk_size={self.chunk_size} must be >= 1 (or None: the preset's)")
-        for name in ("episodes", "steps", "batch_size", "eval_episodes", "query_every"):
-            if getattr(self, name) < 1:
+        for name in ("episodes", "steps", "batch_size", "eval_episodes", "query_every", "chunk_size"):
+            if getattr(self, name) is not None and getattr(self, name) < 1:  # chunk_size None: the preset's
                 raise ValueError(f"DemoConfig.{name}={getattr(self, name)} must be >= 1")
         if self.prompt_variant not in ("irrelevant", "concise", "detailed"):
             raise ValueError(

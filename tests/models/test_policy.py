@@ -174,16 +174,16 @@ def test_save_load_gives_identical_actions(tiny_policy, tiny_cfg, tmp_path):
 
 
 def test_recording_settings_travel_with_the_checkpoint(tiny_policy, tmp_path):
-    from tvfdit.eval.evaluate import recorded_fovy
+    from tvfdit.eval.evaluate import recorded_scene
 
-    assert recorded_fovy(tiny_policy.save_pretrained(tmp_path / "plain")) == ()
+    assert recorded_scene(tiny_policy.save_pretrained(tmp_path / "plain"))["fovy"] == ()
     tiny_policy.recorded_with = {"task": "transfer_cube", "fovy": [["top", 45.0]]}
     try:
         path = tiny_policy.save_pretrained(tmp_path / "ckpt")
     finally:
         tiny_policy.recorded_with = {}
     assert TVFDiTPolicy.from_pretrained(path).recorded_with == {"task": "transfer_cube", "fovy": [["top", 45.0]]}
-    assert recorded_fovy(path) == (("top", 45.0),)
+    assert recorded_scene(path)["fovy"] == (("top", 45.0),)
 
 
 def test_training_prompts_travel_with_the_checkpoint_and_are_evals_default(tiny_policy, tmp_path):

@@ -58,11 +58,6 @@ def recorded_scene(checkpoint: str | Path) -> dict[str, Any]:
     }
 
 
-def recorded_fovy(checkpoint: str | Path) -> tuple[tuple[str, float], ...]:
-    """The cameras' fields of view that a checkpoint's training data was recorded with (:func:`recorded_scene`)."""
-    return recorded_scene(checkpoint)["fovy"]
-
-
 def default_prompt(checkpoint: str | Path, task: str) -> str:
     """The prompt to evaluate a checkpoint with when none is given: the one it was trained on if it
     was trained on one (``trained_prompts`` in its ``config.json``), else the task's concise prompt."""

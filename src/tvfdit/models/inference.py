@@ -174,8 +174,8 @@ class InferenceEngine:
     def _history(
         self, images: Mapping[str, torch.Tensor], frame_ids: FrameIds
     ) -> tuple[list[tuple[tuple[str, Hashable], torch.Tensor]], list[tuple[str, Hashable]]]:
-        """The observation's frames as keys in token order (frame-major: slot, then camera), and the
-        images of those not seen before."""
+        """``(new, keys)``: the images of the frames not seen before, with their keys, and all the
+        observation's frame keys in token order (frame-major: slot, then camera)."""
         cfg = self.policy.config
         b = inputs.check_images(images, cfg)
         ids = frame_ids if isinstance(frame_ids, Mapping) else {cam: frame_ids for cam in cfg.cameras}
