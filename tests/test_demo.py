@@ -14,7 +14,7 @@ def test_demo_end_to_end_tiny_budget(tmp_path, capsys):
     out = tmp_path / "demo"
     args = ["demo", "--out", str(out), "--episodes", "2", "--steps", "4", "--batch-size", "4",
             "--eval-episodes", "1", "--eval-max-steps", "8", "--videos", "1", "--no-progress",
-            "--state-dim", "14", "--no-compile", "--chunk-size", "12"]  # fmt: skip
+            "--state-dim", "14", "--no-compile", "--chunk-size", "12", "--readout-tokens", "2"]  # fmt: skip
     assert main(args) == 0
     report = json.loads((out / "report.json").read_text())
     assert report["encoder_weights"] == "random" and "random" in report["encoder_weights_note"]
@@ -27,6 +27,8 @@ def test_demo_end_to_end_tiny_budget(tmp_path, capsys):
     policy_meta = json.loads((out / "train" / "policy" / "config.json").read_text())["policy"]
     assert policy_meta["state_dim"] == 14
     assert report["training"]["chunk_size"] == policy_meta["chunk_size"] == 12  # --chunk-size reaches the policy
+    # the read-out tokens reach the adapter: trained, saved, and run by the runtime's engine in eval
+    assert report["training"]["readout_tokens"] == policy_meta["adapter"]["readout_tokens"] == 2
     assert "state" in json.loads((out / "train" / "policy" / "normalization.json").read_text())
     # the top camera's narrower view is recorded, travels with the checkpoint and is evaluated with
     info = json.loads((out / "dataset" / "meta" / "info.json").read_text())
@@ -51,3 +53,10 @@ def test_demo_config_refuses_non_positive_sizes(field):
 
     with pytest.raises(ValueError, match=f"DemoConfig.{field}=0 must be >= 1"):
         DemoConfig(**{field: 0})
+
+
+def test_demo_config_refuses_negative_readout_tokens():
+    from tvfdit.demo import DemoConfig
+
+    with pytest.raises(ValueError, match=r"DemoConfig\.readout_tokens=-1 must be >= 0"):
+        DemoConfig(readout_tokens=-1)

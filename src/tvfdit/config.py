@@ -223,10 +223,19 @@ class AdapterConfig:
     # add a fixed 2-D sine-cosine embedding of each patch's row and column to the image tokens: for
     # encoders whose tokens carry no usable absolute position (random weights; DINOv3's RoPE)
     patch_position: bool = False
+    # per camera, this many extra condition tokens read out of the current frame by a position-specific
+    # linear map: each projected patch token reduced to ``readout_rank`` channels, then one Linear over
+    # all patches. It knows where each patch is, so it can read where an object lies, which the
+    # content-based cross-attention over random-weight features did not learn (README: demo status).
+    # 0: none (the paper's adapter)
+    readout_tokens: int = 0
+    readout_rank: int = 32
 
     def __post_init__(self) -> None:
         _check_heads("AdapterConfig", self.width, self.heads)
         check(self.layers >= 0, f"AdapterConfig.layers={self.layers} must be >= 0")
+        check(self.readout_tokens >= 0, f"AdapterConfig.readout_tokens={self.readout_tokens} must be >= 0")
+        check(self.readout_rank >= 1, f"AdapterConfig.readout_rank={self.readout_rank} must be >= 1")
         check_choice("AdapterConfig.activation", self.activation, _ACTIVATIONS)
         check(0.0 <= self.dropout < 1.0, f"AdapterConfig.dropout={self.dropout} must be in [0, 1)")
 

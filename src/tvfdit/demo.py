@@ -40,6 +40,9 @@ class DemoConfig:
     state_dim: int = 0  # the paper's inputs (images, prompt); 14: a state token over the measured joints
     # fixed 2-D sine-cosine patch positions in the adapter (random encoders do not carry them)
     patch_position: bool = True
+    # per camera, condition tokens read out of the current frame by a position-specific linear map
+    # (AdapterConfig.readout_tokens): where the cube is, which attention over random features misses
+    readout_tokens: int = 0
     compile: bool = True  # torch.compile the training step (about 1.5x faster on the CPU)
     record_workers: int = 0  # processes recording demonstrations at once; 0 = one per CPU core, up to 4
     approach_noise: float = 0.05  # metres: the expert's first waypoint above the cube is off by up to this
@@ -58,6 +61,8 @@ class DemoConfig:
         for name in ("episodes", "steps", "batch_size", "eval_episodes", "query_every", "chunk_size"):
             if getattr(self, name) is not None and getattr(self, name) < 1:  # chunk_size None: the preset's
                 raise ValueError(f"DemoConfig.{name}={getattr(self, name)} must be >= 1")
+        if self.readout_tokens < 0:
+            raise ValueError(f"DemoConfig.readout_tokens={self.readout_tokens} must be >= 0 (0: none)")
         if self.prompt_variant not in ("irrelevant", "concise", "detailed"):
             raise ValueError(
                 f"DemoConfig.prompt_variant={self.prompt_variant!r}: use irrelevant, concise or detailed"
@@ -96,6 +101,10 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
         policy_cfg = policy_cfg.replace(chunk_size=cfg.chunk_size)
     if cfg.patch_position:
         policy_cfg = policy_cfg.replace(adapter=dataclasses.replace(policy_cfg.adapter, patch_position=True))
+    if cfg.readout_tokens:
+        policy_cfg = policy_cfg.replace(
+            adapter=dataclasses.replace(policy_cfg.adapter, readout_tokens=cfg.readout_tokens)
+        )
     prompt = prompt_variants(cfg.task)[cfg.prompt_variant]
     data_dir, train_dir, eval_dir = out / "dataset", out / "train", out / "eval"
     start = time.perf_counter()
@@ -228,6 +237,7 @@ def _report(cfg, timings, wall, expert, episodes, history, evaluation, prompt, c
             "chunk_size": chunk_size,
             "state_dim": cfg.state_dim,
             "patch_position": cfg.patch_position,
+            "readout_tokens": cfg.readout_tokens,
             "compile": cfg.compile,
             "train_loss": _losses(history, "train"),
             "val_loss": _losses(history, "val"),

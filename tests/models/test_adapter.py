@@ -83,7 +83,7 @@ def test_frame_kv_completed_for_their_slots_equal_the_image_tokens_kv(patch_posi
     frames = vision[0].reshape(9, 4, 40)  # frame-major: slot, then camera
     cams = [i % 3 for i in range(9)]
     # each frame's share computed in another batch than the one it is used in
-    shares = [[(k[0], v[0]) for k, v in a.frame_kv(frames[i : i + 1], [cams[i]])] for i in range(9)]
+    shares = [[(k[0], v[0]) for k, v in a.frame_kv(frames[i : i + 1], [cams[i]])[0]] for i in range(9)]
     kv = a.history_kv(shares, [i // 3 for i in range(9)])
     ref = [block.cross_attn.kv(a.image_tokens(vision)) for block in a.blocks]
     assert len(kv) == 3
@@ -101,3 +101,63 @@ def test_frame_kv_checks_the_patch_grid():
     a = Adapter(AdapterConfig(width=64, heads=4, ffn=128, layers=1, patch_position=True), 40, 24, 3, 3, 4)
     with pytest.raises(ValueError, match="patch positions are for 4 patches, got 9"):
         a.frame_kv(torch.randn(2, 9, 40), [0, 1])
+
+
+def _readout_adapter(**kw):
+    torch.manual_seed(0)
+    cfg = AdapterConfig(width=16, heads=2, ffn=32, layers=2, readout_tokens=2, readout_rank=3, **kw)
+    a = Adapter(cfg, vision_dim=8, text_dim=6, n_cameras=3, n_frames=3, num_patches=4)
+    with torch.no_grad():
+        for p in [*a.readout_reduce.parameters(), *a.readout.parameters()]:
+            p.normal_()
+    return a
+
+
+def test_readout_tokens_are_a_position_specific_linear_map_of_the_current_frame():
+    a = _readout_adapter()
+    vision = torch.randn(2, 3, 3, 4, 8)  # (B, T, C, P, Dv)
+    text = torch.randn(2, 5, 6)
+    out = a(vision, text)
+    assert out.shape == (2, 5 + 3 * 2, 16)  # text tokens, then K=2 read-out tokens per camera
+    proj = a.img_norm(a.img_proj(vision[:, -1]))  # (B, C, P, D) the current frames
+    red = torch.einsum("bcpd,rd->bcpr", proj, a.readout_reduce.weight) + a.readout_reduce.bias
+    for c in range(3):
+        w = a.readout[c].weight.view(2, 16, 4, 3)  # (K, D, P, rank): one weight per patch position
+        want = torch.einsum("bpr,kdpr->bkd", red[:, c], w) + a.readout[c].bias.view(2, 16)
+        torch.testing.assert_close(out[:, 5 + 2 * c : 7 + 2 * c], want, atol=1e-5, rtol=1e-5)
+    # older frames reach only the text tokens; moving the patches of a current frame moves its tokens
+    older = vision.clone()
+    older[:, :2] = torch.randn_like(older[:, :2])
+    torch.testing.assert_close(a(older, text)[:, 5:], out[:, 5:])
+    moved = vision.clone()
+    moved[:, -1, 1] = vision[:, -1, 1].flip(1)
+    got = a(moved, text)
+    torch.testing.assert_close(got[:, 5:7], out[:, 5:7])  # camera 0's tokens are camera 0's
+    assert not torch.allclose(got[:, 7:9], out[:, 7:9])
+
+
+def test_readout_tokens_from_frame_kv_equal_forward():
+    a = _readout_adapter(patch_position=True)
+    vision = torch.randn(1, 3, 3, 4, 8)
+    text = torch.randn(1, 5, 6)
+    frames = vision[0].reshape(9, 4, 8)  # frame-major: slot, then camera
+    parts = [a.frame_kv(frames[i : i + 1], [i % 3]) for i in range(9)]
+    kv = a.history_kv([[(k[0], v[0]) for k, v in kv] for kv, _ in parts], [i // 3 for i in range(9)])
+    readout = torch.cat([ro[0] for _, ro in parts[6:]])[None]  # the current frames', camera order
+    assert readout.shape == (1, 3 * 2, 16)
+    torch.testing.assert_close(a(None, text, kv=kv, readout=readout), a(vision, text), atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="pass the current frames' readout with kv"):
+        a(None, text, kv=kv)
+    with pytest.raises(ValueError, match="read-out is for 4 patches per frame, got 9"):
+        a.readout_tokens(torch.randn(1, 9, 16), [0])
+
+
+def test_readout_config_is_checked():
+    from tvfdit.config import ConfigError
+
+    with pytest.raises(ConfigError, match="readout_tokens=-1 must be >= 0"):
+        AdapterConfig(readout_tokens=-1)
+    with pytest.raises(ConfigError, match="readout_rank=0 must be >= 1"):
+        AdapterConfig(readout_tokens=2, readout_rank=0)
+    with pytest.raises(ValueError, match="need the encoder's patch count"):
+        Adapter(AdapterConfig(width=16, heads=2, ffn=32, layers=1, readout_tokens=1), 8, 6, 3, 3)

@@ -13,6 +13,18 @@ def _perturbed(policy):
     return policy
 
 
+def _readout_policy(cfg):
+    from helpers import unit_stats
+
+    torch.manual_seed(0)
+    policy = TVFDiTPolicy(cfg)
+    policy.set_normalization(unit_stats(cfg.action_dim))
+    with torch.no_grad():  # read-out tokens large enough to move the actions
+        for p in policy.adapter.readout.parameters():
+            p.normal_(0.0, 0.05)
+    return policy.eval()
+
+
 def _stream(cfg, n_steps):
     """Observations of consecutive control steps: frame k enters, frame k-3 leaves."""
     frames = make_observation(cfg, batch=1, seed=0)["images"]
@@ -23,7 +35,13 @@ def _stream(cfg, n_steps):
         yield obs, ids
 
 
-def test_optimised_path_equals_plain_path(tiny_cfg, tiny_policy):
+@pytest.mark.parametrize("readout", [False, True])
+def test_optimised_path_equals_plain_path(tiny_cfg, tiny_policy, readout):
+    if readout:  # the adapter's read-out tokens: kept per frame by the engine like its keys/values
+        import dataclasses
+
+        tiny_cfg = tiny_cfg.replace(adapter=dataclasses.replace(tiny_cfg.adapter, readout_tokens=2))
+        tiny_policy = _readout_policy(tiny_cfg)
     policy = _perturbed(tiny_policy)
     plain = InferenceEngine(policy, PLAIN)
     plain_out = [

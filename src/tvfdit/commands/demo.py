@@ -42,6 +42,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="state token over the measured joints (14 for ALOHA; 0 = images and prompt only)")  # fmt: skip
     p.add_argument("--patch-position", action=argparse.BooleanOptionalAction, default=d.patch_position,
                    help="fixed 2-D patch positions on the adapter's image tokens (default on)")  # fmt: skip
+    p.add_argument("--readout-tokens", type=int, default=d.readout_tokens,
+                   help="per camera, adapter tokens read out of the current frame by a position-specific "
+                        "linear map (0: none, the paper's adapter)")  # fmt: skip
     p.add_argument("--no-compile", action="store_true", help="train without torch.compile")
     p.add_argument("--approach-noise", type=float, default=d.approach_noise,
                    help="metres: the expert's first waypoint above the cube is off by up to this, then "
@@ -71,6 +74,7 @@ def run(args: argparse.Namespace) -> int:
         eval_max_steps=args.eval_max_steps, query_every=args.query_every, videos=args.videos, seed=args.seed,
         chunk_size=args.chunk_size, state_dim=args.state_dim, compile=not args.no_compile, record_workers=args.record_workers,
         approach_noise=args.approach_noise, fovy=fovy, patch_position=args.patch_position,
+        readout_tokens=args.readout_tokens,
     )  # fmt: skip
     report = run_demo(cfg, progress=not args.no_progress)
     e = report["evaluation"]

@@ -135,8 +135,11 @@ class InferenceEngine:
             for part in self._dense_parts():
                 self.column_major_weights += column_major_linears(part)
         policy.cache_prompts = options.cache_prompts
-        # (camera, frame id) -> the frame's adapter keys/values, per block (Adapter.frame_kv)
-        self._frames: dict[tuple[str, Hashable], list[tuple[torch.Tensor, torch.Tensor]]] = {}
+        # (camera, frame id) -> the frame's adapter keys/values per block, and its read-out tokens
+        # (Adapter.frame_kv)
+        self._frames: dict[
+            tuple[str, Hashable], tuple[list[tuple[torch.Tensor, torch.Tensor]], torch.Tensor | None]
+        ] = {}
         self.frames_encoded = 0  # images that went through the encoders (for tests and benchmarks)
         self.last_timings: dict[str, float] = {}
         self._velocity = policy.expert
@@ -220,13 +223,16 @@ class InferenceEngine:
         if reuse:
             if new:
                 cams = [cfg.cameras.index(key[0]) for key, _ in new]
-                parts = policy.adapter.frame_kv(feats, cams)  # per block two (F, P, D)
+                parts, readout = policy.adapter.frame_kv(feats, cams)  # per block two (F, P, D)
                 for i, (key, _) in enumerate(new):
-                    self._frames[key] = [(k[i], v[i]) for k, v in parts]
+                    self._frames[key] = ([(k[i], v[i]) for k, v in parts], None if readout is None else readout[i])
             self._frames = {k: self._frames[k] for k in keys}  # forget frames that left the history
             slots = [i // len(cfg.cameras) for i in range(len(keys))]
-            kv = policy.adapter.history_kv([self._frames[k] for k in keys], slots)
-            cond = policy.adapter(None, text, kv=kv)
+            kv = policy.adapter.history_kv([self._frames[k][0] for k in keys], slots)
+            readout = None
+            if policy.adapter.readout is not None:  # the current frames' (the last slot's), camera order
+                readout = torch.cat([self._frames[k][1] for k in keys[-len(cfg.cameras) :]])[None]
+            cond = policy.adapter(None, text, kv=kv, readout=readout)
         else:
             cond = policy.adapter(vision, text)
         state = inputs.check_state(observation, cfg, cond.shape[0])
