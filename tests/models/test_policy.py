@@ -182,7 +182,10 @@ def test_recording_settings_travel_with_the_checkpoint(tiny_policy, tmp_path):
         path = tiny_policy.save_pretrained(tmp_path / "ckpt")
     finally:
         tiny_policy.recorded_with = {}
-    assert TVFDiTPolicy.from_pretrained(path).recorded_with == {"task": "transfer_cube", "fovy": [["top", 45.0]]}
+    assert TVFDiTPolicy.from_pretrained(path).recorded_with == {
+        "task": "transfer_cube",
+        "fovy": [["top", 45.0]],
+    }
     assert recorded_scene(path)["fovy"] == (("top", 45.0),)
 
 

@@ -225,7 +225,10 @@ class InferenceEngine:
                 cams = [cfg.cameras.index(key[0]) for key, _ in new]
                 parts, readout = policy.adapter.frame_kv(feats, cams)  # per block two (F, P, D)
                 for i, (key, _) in enumerate(new):
-                    self._frames[key] = ([(k[i], v[i]) for k, v in parts], None if readout is None else readout[i])
+                    self._frames[key] = (
+                        [(k[i], v[i]) for k, v in parts],
+                        None if readout is None else readout[i],
+                    )
             self._frames = {k: self._frames[k] for k in keys}  # forget frames that left the history
             slots = [i // len(cfg.cameras) for i in range(len(keys))]
             kv = policy.adapter.history_kv([self._frames[k][0] for k in keys], slots)
