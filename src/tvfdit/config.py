@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import json
 import types
 import typing
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -350,6 +352,56 @@ class PolicyConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
         return _from_dict(cls, data)
+
+    def with_overrides(self, items: Sequence[str]) -> PolicyConfig:
+        """A copy with fields set from ``KEY=VALUE`` strings, nested keys dotted
+        (``adapter.readout_tokens=4``, ``chunk_size=100``, ``cameras=["top"]``); a value is read as JSON,
+        else as a string, and must have the type of the field's current value."""
+        data = self.to_dict()
+        for item in items:
+            key, sep, text = item.partition("=")
+            if not sep or not key:
+                raise ConfigError(f"policy override {item!r}: write KEY=VALUE, e.g. adapter.readout_tokens=4")
+            *path, name = key.strip().split(".")
+            node, where = data, "PolicyConfig"
+            for part in [*path, name]:
+                if not isinstance(node, dict) or part not in node:
+                    names = list(node) if isinstance(node, dict) else []
+                    hint = difflib.get_close_matches(part, names, n=1)
+                    extra = f" Did you mean {hint[0]!r}?" if hint else ""
+                    raise ConfigError(f"policy override {item!r}: {where} has no field {part!r}.{extra}")
+                if part != name:
+                    node, where = node[part], f"{where}.{part}"
+            try:
+                value = json.loads(text)
+            except json.JSONDecodeError:
+                value = text
+            node[name] = _checked_override(item, node[name], value)
+        return PolicyConfig.from_dict(data)
+
+
+def _checked_override(item: str, old: Any, value: Any) -> Any:
+    """``value`` if it fits the type of the field's current value ``old`` (ints pass for floats)."""
+    if isinstance(old, dict):
+        raise ConfigError(
+            f"policy override {item!r}: that is a group of fields; set one of them: {item.partition('=')[0]}.{next(iter(old))}=..."
+        )
+    if isinstance(old, bool) or isinstance(value, bool):
+        ok = isinstance(value, bool) and isinstance(old, bool)
+    elif isinstance(old, float):
+        ok = isinstance(value, (int, float))
+    elif isinstance(old, (list, tuple)):
+        ok = isinstance(value, list)
+    elif old is None:
+        ok = True
+    else:
+        ok = isinstance(value, type(old))
+    if not ok:
+        raise ConfigError(
+            f"policy override {item!r}: the field takes type {type(old).__name__} (now {old!r}), "
+            f"got {type(value).__name__}"
+        )
+    return float(value) if isinstance(old, float) else value
 
 
 def _from_dict(cls: type, data: Any) -> Any:

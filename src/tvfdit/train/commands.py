@@ -59,6 +59,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--cpu", action="store_true", help="train on the CPU even if a GPU is there")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="policy_overrides",
+                   help="change a field of the preset's policy config, nested keys dotted (repeatable): "
+                        "--set chunk_size=100 --set adapter.readout_tokens=4")  # fmt: skip
     p.add_argument("--compile", action="store_const", const=True, default=None, dest="compile",
                    help="torch.compile the training step (about 1.5x faster steps; the first ones compile)")  # fmt: skip
     for flag, (field, tp) in _OVERRIDES.items():
@@ -77,6 +80,7 @@ def _configs(args: argparse.Namespace):
     last = latest_checkpoint(Path(args.out) / "checkpoints") if args.resume else None
     if last is not None:  # the run's own settings; only --steps may extend it
         extra = sorted(set(overrides) - {"steps"}) + (["state_dim"] if args.state_dim is not None else [])
+        extra += ["set"] if getattr(args, "policy_overrides", None) else []
         if extra:
             raise ConfigError(
                 f"--resume takes the run's saved settings; drop {extra} (only --steps may change)"
@@ -89,6 +93,7 @@ def _configs(args: argparse.Namespace):
     policy_config = get_preset(args.preset, weights=weights)
     if args.state_dim is not None:
         policy_config = policy_config.replace(state_dim=args.state_dim)
+    policy_config = policy_config.with_overrides(getattr(args, "policy_overrides", None) or [])
     return cfg, policy_config, args.prompt
 
 
