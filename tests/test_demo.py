@@ -60,3 +60,14 @@ def test_demo_config_refuses_negative_readout_tokens():
 
     with pytest.raises(ValueError, match=r"DemoConfig\.readout_tokens=-1 must be >= 0"):
         DemoConfig(readout_tokens=-1)
+
+
+def test_demo_policy_config_resolves_chunk_and_readout_by_the_encoder_weights():
+    from tvfdit.demo import DemoConfig, demo_policy_config
+
+    offline = demo_policy_config(DemoConfig())  # tiny, random encoders: what the offline demo needs
+    assert (offline.chunk_size, offline.adapter.readout_tokens, offline.adapter.patch_position) == (100, 4, True)
+    paper = demo_policy_config(DemoConfig(preset="paper", weights="pretrained"))  # the paper's model
+    assert (paper.chunk_size, paper.adapter.readout_tokens) == (32, 0)
+    mine = demo_policy_config(DemoConfig(chunk_size=32, readout_tokens=0, patch_position=False))
+    assert (mine.chunk_size, mine.adapter.readout_tokens, mine.adapter.patch_position) == (32, 0, False)

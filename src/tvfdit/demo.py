@@ -36,13 +36,16 @@ class DemoConfig:
     query_every: int = 4
     videos: int = 2
     seed: int = 0
-    chunk_size: int | None = None  # actions per chunk (H); None: the preset's (32)
+    # actions per chunk (H); None: 100 with random encoder weights (ACT's for this task: with the
+    # preset's 32 the offline demo's policy never reached the cube), the preset's with pretrained ones
+    chunk_size: int | None = None
     state_dim: int = 0  # the paper's inputs (images, prompt); 14: a state token over the measured joints
     # fixed 2-D sine-cosine patch positions in the adapter (random encoders do not carry them)
     patch_position: bool = True
     # per camera, condition tokens read out of the current frame by a position-specific linear map
-    # (AdapterConfig.readout_tokens): where the cube is, which attention over random features misses
-    readout_tokens: int = 0
+    # (AdapterConfig.readout_tokens): where the cube is, which attention over random features misses.
+    # None: 4 with random encoder weights, 0 (the paper's adapter) with pretrained ones
+    readout_tokens: int | None = None
     compile: bool = True  # torch.compile the training step (about 1.5x faster on the CPU)
     record_workers: int = 0  # processes recording demonstrations at once; 0 = one per CPU core, up to 4
     approach_noise: float = 0.05  # metres: the expert's first waypoint above the cube is off by up to this
@@ -61,7 +64,7 @@ class DemoConfig:
         for name in ("episodes", "steps", "batch_size", "eval_episodes", "query_every", "chunk_size"):
             if getattr(self, name) is not None and getattr(self, name) < 1:  # chunk_size None: the preset's
                 raise ValueError(f"DemoConfig.{name}={getattr(self, name)} must be >= 1")
-        if self.readout_tokens < 0:
+        if self.readout_tokens is not None and self.readout_tokens < 0:
             raise ValueError(f"DemoConfig.readout_tokens={self.readout_tokens} must be >= 0 (0: none)")
         if self.prompt_variant not in ("irrelevant", "concise", "detailed"):
             raise ValueError(
@@ -78,10 +81,27 @@ def _stage(name: str, timings: dict[str, float], log: Any) -> Iterator[None]:
     log(f"== {name}: {timings[name]:.0f} s")
 
 
+def demo_policy_config(cfg: DemoConfig) -> Any:
+    """The policy config the demo trains: the preset with the demo's inputs, chunk and adapter options
+    (``chunk_size`` / ``readout_tokens`` None resolved by the encoder weights)."""
+    from tvfdit.config import get_preset
+
+    random_weights = cfg.weights == "random"
+    policy_cfg = get_preset(cfg.preset, weights=cfg.weights).replace(state_dim=cfg.state_dim)
+    chunk = cfg.chunk_size if cfg.chunk_size is not None else (100 if random_weights else None)
+    if chunk is not None:
+        policy_cfg = policy_cfg.replace(chunk_size=chunk)
+    readout = cfg.readout_tokens if cfg.readout_tokens is not None else (4 if random_weights else 0)
+    adapter = dataclasses.replace(
+        policy_cfg.adapter, patch_position=cfg.patch_position or policy_cfg.adapter.patch_position,
+        readout_tokens=readout,
+    )  # fmt: skip
+    return policy_cfg.replace(adapter=adapter)
+
+
 def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[str, Any]:
     import torch
 
-    from tvfdit.config import get_preset
     from tvfdit.data.feature_cache import build_cache, default_cache_root
     from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
     from tvfdit.data.windows import SampleConfig, TrainingSamples
@@ -96,15 +116,7 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
     out = cfg.out
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
-    policy_cfg = get_preset(cfg.preset, weights=cfg.weights).replace(state_dim=cfg.state_dim)
-    if cfg.chunk_size is not None:
-        policy_cfg = policy_cfg.replace(chunk_size=cfg.chunk_size)
-    if cfg.patch_position:
-        policy_cfg = policy_cfg.replace(adapter=dataclasses.replace(policy_cfg.adapter, patch_position=True))
-    if cfg.readout_tokens:
-        policy_cfg = policy_cfg.replace(
-            adapter=dataclasses.replace(policy_cfg.adapter, readout_tokens=cfg.readout_tokens)
-        )
+    policy_cfg = demo_policy_config(cfg)
     prompt = prompt_variants(cfg.task)[cfg.prompt_variant]
     data_dir, train_dir, eval_dir = out / "dataset", out / "train", out / "eval"
     start = time.perf_counter()
@@ -192,7 +204,7 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
         history,
         evaluation,
         prompt,
-        policy_cfg.chunk_size,
+        policy_cfg,
     )
     (out / "report.json").write_text(json.dumps(report, indent=2))
     (out / "report.md").write_text(_markdown(report))
@@ -212,7 +224,7 @@ def _losses(history: list[dict], kind: str) -> dict[str, Any] | None:
     }
 
 
-def _report(cfg, timings, wall, expert, episodes, history, evaluation, prompt, chunk_size) -> dict[str, Any]:
+def _report(cfg, timings, wall, expert, episodes, history, evaluation, prompt, policy_cfg) -> dict[str, Any]:
     import torch
 
     return {
@@ -234,10 +246,10 @@ def _report(cfg, timings, wall, expert, episodes, history, evaluation, prompt, c
             "steps": cfg.steps,
             "batch_size": cfg.batch_size,
             "lr": cfg.lr,
-            "chunk_size": chunk_size,
+            "chunk_size": policy_cfg.chunk_size,
             "state_dim": cfg.state_dim,
             "patch_position": cfg.patch_position,
-            "readout_tokens": cfg.readout_tokens,
+            "readout_tokens": policy_cfg.adapter.readout_tokens,
             "compile": cfg.compile,
             "train_loss": _losses(history, "train"),
             "val_loss": _losses(history, "val"),

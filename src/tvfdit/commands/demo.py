@@ -37,14 +37,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--videos", type=int, default=d.videos)
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--chunk-size", type=int, default=d.chunk_size,
-                   help="actions per predicted chunk (default: the preset's, 32)")  # fmt: skip
+                   help="actions per predicted chunk (default: 100 with random encoder weights, the "
+                        "preset's with pretrained ones)")  # fmt: skip
     p.add_argument("--state-dim", type=int, default=d.state_dim,
                    help="state token over the measured joints (14 for ALOHA; 0 = images and prompt only)")  # fmt: skip
     p.add_argument("--patch-position", action=argparse.BooleanOptionalAction, default=d.patch_position,
                    help="fixed 2-D patch positions on the adapter's image tokens (default on)")  # fmt: skip
     p.add_argument("--readout-tokens", type=int, default=d.readout_tokens,
                    help="per camera, adapter tokens read out of the current frame by a position-specific "
-                        "linear map (0: none, the paper's adapter)")  # fmt: skip
+                        "linear map (default: 4 with random encoder weights, 0 = the paper's adapter "
+                        "with pretrained ones)")  # fmt: skip
     p.add_argument("--no-compile", action="store_true", help="train without torch.compile")
     p.add_argument("--approach-noise", type=float, default=d.approach_noise,
                    help="metres: the expert's first waypoint above the cube is off by up to this, then "
