@@ -26,7 +26,7 @@ class DemoConfig:
     preset: str = "tiny"
     weights: str = "random"
     episodes: int = 75  # recorded demonstrations
-    steps: int = 1500  # training micro-batches
+    steps: int = 3000  # training micro-batches (1500: val loss 0.0165 and 2 of 20; 3000: 0.0091 and 9 of 20)
     batch_size: int = 32
     lr: float = 3e-4
     prompt_variant: str = "detailed"  # the paper's prompt (c)
