@@ -26,7 +26,9 @@ class DemoConfig:
     preset: str = "tiny"
     weights: str = "random"
     episodes: int = 75  # recorded demonstrations
-    steps: int = 3000  # training micro-batches (1500: val loss 0.0165 and 2 of 20; 3000: 0.0091 and 9 of 20)
+    # training micro-batches (with 100-action chunks and read-out tokens, 1500: val loss 0.0165 and
+    # 2 of 20 successes; 3000: 0.0091 and 9 of 20, on the same demonstrations)
+    steps: int = 3000
     batch_size: int = 32
     lr: float = 3e-4
     prompt_variant: str = "detailed"  # the paper's prompt (c)
@@ -37,7 +39,7 @@ class DemoConfig:
     videos: int = 2
     seed: int = 0
     # actions per chunk (H); None: 100 with random encoder weights (ACT's for this task: with the
-    # preset's 32 the offline demo's policy never reached the cube), the preset's with pretrained ones
+    # preset's 32, 15-18 of 20 eval episodes never touched the cube), the preset's with pretrained ones
     chunk_size: int | None = None
     state_dim: int = 0  # the paper's inputs (images, prompt); 14: a state token over the measured joints
     # fixed 2-D sine-cosine patch positions in the adapter (random encoders do not carry them)
@@ -62,7 +64,7 @@ class DemoConfig:
                 f"DemoConfig.record_workers={self.record_workers} must be >= 0 (0: one per core)"
             )
         for name in ("episodes", "steps", "batch_size", "eval_episodes", "query_every", "chunk_size"):
-            if getattr(self, name) is not None and getattr(self, name) < 1:  # chunk_size None: the preset's
+            if getattr(self, name) is not None and getattr(self, name) < 1:  # chunk_size None: by the weights
                 raise ValueError(f"DemoConfig.{name}={getattr(self, name)} must be >= 1")
         if self.readout_tokens is not None and self.readout_tokens < 0:
             raise ValueError(f"DemoConfig.readout_tokens={self.readout_tokens} must be >= 0 (0: none)")
@@ -248,7 +250,7 @@ def _report(cfg, timings, wall, expert, episodes, history, evaluation, prompt, p
             "lr": cfg.lr,
             "chunk_size": policy_cfg.chunk_size,
             "state_dim": cfg.state_dim,
-            "patch_position": cfg.patch_position,
+            "patch_position": policy_cfg.adapter.patch_position,
             "readout_tokens": policy_cfg.adapter.readout_tokens,
             "compile": cfg.compile,
             "train_loss": _losses(history, "train"),
