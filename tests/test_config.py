@@ -69,6 +69,7 @@ def test_policy_overrides_set_nested_fields_by_type():
         ("chunk_size=abc", r"the field takes type int \(now 32\), got str"),
         ("adapter.patch_position=1", "the field takes type bool"),
         ("chunk_size", "write KEY=VALUE"),
+        ("adapter.adapter=1", "PolicyConfig.adapter has no field 'adapter'"),  # a leaf named like its group
         ("adapter=3", "a group of fields; set one of them: adapter.width="),
         ("adapter.readout_tokens=-2", "readout_tokens=-2 must be >= 0"),  # the config's own checks run
     ],

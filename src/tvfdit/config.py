@@ -34,11 +34,17 @@ def check(cond: bool, msg: str) -> None:
         raise ConfigError(msg)
 
 
+def did_you_mean(word: str, choices: Sequence[str]) -> str:
+    """`` Did you mean 'x'?`` for the nearest of ``choices`` to ``word``, or '' if none is near."""
+    hint = difflib.get_close_matches(word, list(choices), n=1)
+    return f" Did you mean {hint[0]!r}?" if hint else ""
+
+
 def check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
     if value not in choices:
-        hint = difflib.get_close_matches(str(value), choices, n=1)
-        extra = f" Did you mean {hint[0]!r}?" if hint else ""
-        raise ConfigError(f"{name}={value!r} is not one of {list(choices)}.{extra}")
+        raise ConfigError(
+            f"{name}={value!r} is not one of {list(choices)}.{did_you_mean(str(value), choices)}"
+        )
 
 
 def _check_heads(name: str, width: int, heads: int) -> None:
@@ -362,16 +368,15 @@ class PolicyConfig:
             key, sep, text = item.partition("=")
             if not sep or not key:
                 raise ConfigError(f"policy override {item!r}: write KEY=VALUE, e.g. adapter.readout_tokens=4")
-            *path, name = key.strip().split(".")
+            parts = key.strip().split(".")
             node, where = data, "PolicyConfig"
-            for part in [*path, name]:
+            for i, part in enumerate(parts):
                 if not isinstance(node, dict) or part not in node:
-                    names = list(node) if isinstance(node, dict) else []
-                    hint = difflib.get_close_matches(part, names, n=1)
-                    extra = f" Did you mean {hint[0]!r}?" if hint else ""
+                    extra = did_you_mean(part, list(node) if isinstance(node, dict) else [])
                     raise ConfigError(f"policy override {item!r}: {where} has no field {part!r}.{extra}")
-                if part != name:
+                if i < len(parts) - 1:  # descend into a group; the last part is the field to set
                     node, where = node[part], f"{where}.{part}"
+            name = parts[-1]
             try:
                 value = json.loads(text)
             except json.JSONDecodeError:
@@ -413,9 +418,7 @@ def _from_dict(cls: type, data: Any) -> Any:
     kwargs = {}
     for key, value in data.items():
         if key not in names:
-            hint = difflib.get_close_matches(key, names, n=1)
-            extra = f" Did you mean {hint[0]!r}?" if hint else ""
-            raise ConfigError(f"unknown field {key!r} in {cls.__name__}.{extra}")
+            raise ConfigError(f"unknown field {key!r} in {cls.__name__}.{did_you_mean(key, names)}")
         kwargs[key] = _convert(hints[key], value)
     return cls(**kwargs)
 
@@ -503,8 +506,8 @@ PRESETS: dict[str, typing.Callable[[], PolicyConfig]] = {
 def get_preset(name: str, weights: str | None = None) -> PolicyConfig:
     """The preset ``name`` (``paper``, ``tiny``, ``smolvlm2``, ``dinov3-smollm2``)."""
     if name not in PRESETS:
-        hint = difflib.get_close_matches(name, list(PRESETS), n=1)
-        extra = f" Did you mean {hint[0]!r}?" if hint else ""
-        raise ConfigError(f"unknown preset {name!r}; known presets: {list(PRESETS)}.{extra}")
+        raise ConfigError(
+            f"unknown preset {name!r}; known presets: {list(PRESETS)}.{did_you_mean(name, PRESETS)}"
+        )
     cfg = PRESETS[name]()
     return cfg.with_weights(weights) if weights is not None else cfg

@@ -80,7 +80,7 @@ def _configs(args: argparse.Namespace):
     last = latest_checkpoint(Path(args.out) / "checkpoints") if args.resume else None
     if last is not None:  # the run's own settings; only --steps may extend it
         extra = sorted(set(overrides) - {"steps"}) + (["state_dim"] if args.state_dim is not None else [])
-        extra += ["set"] if getattr(args, "policy_overrides", None) else []
+        extra += ["set"] if args.policy_overrides else []
         if extra:
             raise ConfigError(
                 f"--resume takes the run's saved settings; drop {extra} (only --steps may change)"
@@ -93,7 +93,7 @@ def _configs(args: argparse.Namespace):
     policy_config = get_preset(args.preset, weights=weights)
     if args.state_dim is not None:
         policy_config = policy_config.replace(state_dim=args.state_dim)
-    policy_config = policy_config.with_overrides(getattr(args, "policy_overrides", None) or [])
+    policy_config = policy_config.with_overrides(args.policy_overrides)
     return cfg, policy_config, args.prompt
 
 

@@ -7,12 +7,11 @@ every ``grad_accum`` micro-batches, and ``warmup`` counts optimizer updates.
 from __future__ import annotations
 
 import dataclasses
-import difflib
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from tvfdit.config import ConfigError, check, check_choice
+from tvfdit.config import ConfigError, check, check_choice, did_you_mean
 
 Schedule = Literal["constant", "cosine"]
 Precision = Literal["auto", "fp32", "bf16"]
@@ -129,9 +128,9 @@ def get_train_preset(name: str) -> TrainConfig:
 
     if name in PRESETS:
         return dataclasses.replace(_paper(), name=name)
-    hint = difflib.get_close_matches(name, list(TRAIN_PRESETS), n=1)
-    extra = f" Did you mean {hint[0]!r}?" if hint else ""
-    raise ConfigError(f"unknown training recipe {name!r}; known: {list(TRAIN_PRESETS)}.{extra}")
+    raise ConfigError(
+        f"unknown training recipe {name!r}; known: {list(TRAIN_PRESETS)}.{did_you_mean(name, TRAIN_PRESETS)}"
+    )
 
 
 def lr_at(update: int, cfg: TrainConfig) -> float:
