@@ -35,24 +35,44 @@ def register_bench(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def matmul_gflops(device, dtype, n: int = 2048, reps: int = 10, trials: int = 5) -> float:
-    """The best of ``trials`` timings of ``reps`` n x n matmuls: the machine's peak, not its average
-    under whatever else runs (a lower peak would flatter the achieved fraction)."""
+MATMUL_BUDGET_S = 20.0  # seconds one dtype's matmul measurement may take (about)
+
+
+def matmul_gflops(
+    device, dtype, n: int = 2048, reps: int = 10, trials: int = 5, budget_s: float | None = None
+) -> tuple[float, int]:
+    """``(GFLOP/s, size)``: the best of ``trials`` timings of ``reps`` size x size matmuls, the
+    machine's peak rather than its average under whatever else runs (a lower peak would flatter the
+    achieved fraction).
+
+    ``size`` is ``n`` unless a 512 x 512 probe predicts that the measurement would take longer than
+    ``budget_s`` (default :data:`MATMUL_BUDGET_S`); then it halves until it fits, down to 256. A CPU
+    without bf16 matrix units runs bf16 matmuls at about 1 GFLOP/s (an AVX2 EPYC: 1.4), where 63 of
+    them at 2048 would take 13 minutes.
+    """
     import torch
 
-    a = torch.randn(n, n, device=device).to(dtype)
-    b = torch.randn(n, n, device=device).to(dtype)
-    for _ in range(3):
-        a @ b
-    best = 0.0
-    for _ in range(trials):
+    budget = MATMUL_BUDGET_S if budget_s is None else budget_s
+    calls = 3 + reps * trials
+
+    def timed(m: int, count: int) -> float:
+        a = torch.randn(m, m, device=device).to(dtype)
+        b = torch.randn(m, m, device=device).to(dtype)
         _sync(device)
         start = time.perf_counter()
-        for _ in range(reps):
+        for _ in range(count):
             a @ b
         _sync(device)
-        best = max(best, 2 * n**3 * reps / (time.perf_counter() - start) / 1e9)
-    return best
+        return time.perf_counter() - start
+
+    probe = min(n, 512)
+    timed(probe, 1)  # first call: library set-up
+    per_flop = timed(probe, 1) / (2 * probe**3)
+    while n > 256 and calls * 2 * n**3 * per_flop > budget:
+        n //= 2
+    timed(n, 3)
+    best = max(2 * n**3 * reps / timed(n, reps) / 1e9 for _ in range(trials))
+    return best, n
 
 
 def _sync(device) -> None:
@@ -131,10 +151,9 @@ def bench(args: argparse.Namespace) -> dict:
     result["device_name"] = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
     result["threads"] = torch.get_num_threads()
     result["cpu_bf16_matmul"] = cpu_has_bf16_matmul()
-    result["matmul_gflops"] = {
-        "fp32": matmul_gflops(device, torch.float32),
-        "bf16": matmul_gflops(device, torch.bfloat16),
-    }
+    mm = {name: matmul_gflops(device, dt) for name, dt in (("fp32", torch.float32), ("bf16", torch.bfloat16))}
+    result["matmul_gflops"] = {name: rate for name, (rate, _) in mm.items()}
+    result["matmul_size"] = {name: size for name, (_, size) in mm.items()}
     rss0 = _rss_peak_bytes()
     torch.manual_seed(0)
     policy = TVFDiTPolicy(cfg).to(device).eval()
@@ -178,9 +197,10 @@ def _print(r: dict) -> None:
     print(
         f"tvfdit bench inference  preset={r['preset']}  device={r['device']} ({r['device_name']}, {r['threads']} threads)"
     )
-    m = r["matmul_gflops"]
+    m, n = r["matmul_gflops"], r["matmul_size"]
     print(
-        f"matmul 2048x2048: fp32 {m['fp32']:.0f} GFLOP/s, bf16 {m['bf16']:.0f} GFLOP/s (bf16 matrix units: {r['cpu_bf16_matmul']})"
+        f"matmul: fp32 {m['fp32']:.0f} GFLOP/s ({n['fp32']}x{n['fp32']}), bf16 {m['bf16']:.0f} GFLOP/s "
+        f"({n['bf16']}x{n['bf16']}; bf16 matrix units: {r['cpu_bf16_matmul']})"
     )
     print(f"parameters {r['parameters'] / 1e6:.1f}M; deployment (no text tower) {r['deployment_parameters'] / 1e6:.1f}M "
           f"= {r['deployment_weight_bytes_bf16'] / gib:.2f} GiB in bf16")  # fmt: skip
