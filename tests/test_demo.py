@@ -19,6 +19,8 @@ def test_demo_end_to_end_tiny_budget(tmp_path, capsys):
     report = json.loads((out / "report.json").read_text())
     assert report["encoder_weights"] == "random" and "random" in report["encoder_weights_note"]
     assert report["dataset"]["episodes"] == 2
+    tried = report["dataset"]["expert_seeds_tried"]  # seeds whose expert failed are tried and dropped
+    assert tried >= 2 and report["dataset"]["expert_success_rate"] == pytest.approx(2 / tried)
     assert report["training"]["steps"] == 4 and report["training"]["val_loss"] is not None
     assert report["evaluation"]["episodes"] == 1
     assert set(report["stage_seconds"]) == {"record demonstrations", "feature cache", "train", "evaluate"}
@@ -41,10 +43,14 @@ def test_demo_end_to_end_tiny_budget(tmp_path, capsys):
     assert (out / "eval" / report["evaluation"]["videos"][0]).stat().st_size > 0
     md = (out / "report.md").read_text()
     assert "random-initialised" in md and "Wilson" in md
+    assert f"the scripted expert succeeded on 2 of {tried} seeds" in md
+    assert f"- machine: {report['machine']['cpu']}" in md and report["machine"]["cpu"]
     assert str(out / "report.md") in capsys.readouterr().out
     # a second run reuses every finished stage
     assert main(args) == 0
     assert "reusing" in capsys.readouterr().out
+    # the reused dataset's expert figures come from its info.json, the same as the recording's
+    assert json.loads((out / "report.json").read_text())["dataset"] == report["dataset"]
 
 
 @pytest.mark.parametrize("field", ["chunk_size", "steps", "eval_episodes"])

@@ -132,15 +132,16 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
         if (data_dir / "meta" / "info.json").exists():
             log(f"dataset {data_dir} exists: reusing it")
             info = json.loads((data_dir / "meta" / "info.json").read_text())
-            expert = info.get("tvfdit", {}).get("expert_success_rate")
-            recorded = normalize_fovy(info.get("tvfdit", {}).get("record_config", {}).get("fovy") or ())
+            ours = info.get("tvfdit", {})  # what `tvfdit sim record` wrote: seeds kept and failed
+            expert = (len(ours.get("episode_seeds", [])), len(ours.get("expert_failed_seeds", [])))
+            recorded = normalize_fovy(ours.get("record_config", {}).get("fovy") or ())
             if recorded != cfg.fovy:
                 log(f"note: {data_dir} was recorded with fovy {dict(recorded)}, not {dict(cfg.fovy)}; "
                     "training and evaluation use the recording's")  # fmt: skip
         else:
             workers = cfg.record_workers or min(os.cpu_count() or 1, 4)
             rec = record_dataset(rec_cfg, resume=True, progress=progress, workers=workers)
-            expert = rec.expert_success_rate
+            expert = (len(rec.kept_seeds), len(rec.failed_seeds))
     dataset = LeRobotV3Dataset(data_dir)
 
     with _stage("feature cache", timings, log):
@@ -214,6 +215,15 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
     return report
 
 
+def _cpu_name() -> str:
+    """The CPU's model name (``/proc/cpuinfo`` on Linux, else what :mod:`platform` knows)."""
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    return platform.processor() or platform.machine()
+
+
 def _losses(history: list[dict], kind: str) -> dict[str, Any] | None:
     recs = [r for r in history if r.get("kind") == kind]
     if not recs:
@@ -240,7 +250,8 @@ def _report(cfg, timings, wall, expert, episodes, history, evaluation, prompt, p
         "prompt_variant": cfg.prompt_variant,
         "dataset": {
             "episodes": episodes,
-            "expert_success_rate": expert,
+            "expert_success_rate": expert[0] / sum(expert) if sum(expert) else None,
+            "expert_seeds_tried": sum(expert),
             "approach_noise": cfg.approach_noise,
             "camera_fovy": dict(cfg.fovy),
         },
@@ -272,11 +283,19 @@ def _report(cfg, timings, wall, expert, episodes, history, evaluation, prompt, p
         "wall_seconds": wall,
         "machine": {
             "platform": platform.platform(),
+            "cpu": _cpu_name(),
             "cpu_threads": torch.get_num_threads(),
             "cuda": torch.cuda.is_available(),
         },
         "paths": {"dataset": "dataset", "policy": "train/policy", "eval_report": "eval/report.md"},
     }
+
+
+def _expert_line(d: dict[str, Any]) -> str:
+    rate, tried = d["expert_success_rate"], d["expert_seeds_tried"]
+    if rate is None:
+        return "the scripted expert's success is not recorded in the dataset"
+    return f"the scripted expert succeeded on {round(rate * tried)} of {tried} seeds, {100 * rate:.1f}%"
 
 
 def _markdown(r: dict[str, Any]) -> str:
@@ -289,7 +308,7 @@ def _markdown(r: dict[str, Any]) -> str:
         "",
         f"- policy: `{r['preset']}` preset, encoders: **{r['encoder_weights_note']}**",
         f"- prompt ({r['prompt_variant']}): `{r['prompt']}`",
-        f"- demonstrations: {r['dataset']['episodes']} (scripted expert success {r['dataset']['expert_success_rate']})",
+        f"- demonstrations: {r['dataset']['episodes']} ({_expert_line(r['dataset'])})",
     ]
     if t["train_loss"]:
         a = t["train_loss"]
@@ -306,6 +325,8 @@ def _markdown(r: dict[str, Any]) -> str:
         f"- reward stages: {e['reward_stages']}",
         f"- wall time {r['wall_seconds'] / 60:.1f} min: "
         + ", ".join(f"{k} {v:.0f} s" for k, v in r["stage_seconds"].items()),
+        f"- machine: {r['machine']['cpu']}, {r['machine']['cpu_threads']} torch threads"
+        + (", CUDA" if r["machine"]["cuda"] else ""),
     ]
     lines += media_markdown(e["videos"], "eval")
     return "\n".join(lines) + "\n"
