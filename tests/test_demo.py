@@ -28,7 +28,8 @@ def test_demo_end_to_end_tiny_budget(tmp_path, capsys):
     assert report["training"]["state_dim"] == 14  # the state token path: stats, training, rollout input
     policy_meta = json.loads((out / "train" / "policy" / "config.json").read_text())["policy"]
     assert policy_meta["state_dim"] == 14
-    assert report["training"]["chunk_size"] == policy_meta["chunk_size"] == 12  # --chunk-size reaches the policy
+    # --chunk-size reaches the policy
+    assert report["training"]["chunk_size"] == policy_meta["chunk_size"] == 12
     # the read-out tokens reach the adapter: trained, saved, and run by the runtime's engine in eval
     assert report["training"]["readout_tokens"] == policy_meta["adapter"]["readout_tokens"] == 2
     assert "state" in json.loads((out / "train" / "policy" / "normalization.json").read_text())
@@ -72,7 +73,8 @@ def test_demo_policy_config_resolves_chunk_and_readout_by_the_encoder_weights():
     from tvfdit.demo import DemoConfig, demo_policy_config
 
     offline = demo_policy_config(DemoConfig())  # tiny, random encoders: what the offline demo needs
-    assert (offline.chunk_size, offline.adapter.readout_tokens, offline.adapter.patch_position) == (100, 4, True)
+    resolved = (offline.chunk_size, offline.adapter.readout_tokens, offline.adapter.patch_position)
+    assert resolved == (100, 4, True)
     paper = demo_policy_config(DemoConfig(preset="paper", weights="pretrained"))  # the paper's model
     assert (paper.chunk_size, paper.adapter.readout_tokens) == (32, 0)
     mine = demo_policy_config(DemoConfig(chunk_size=32, readout_tokens=0, patch_position=False))
