@@ -112,6 +112,7 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
     from tvfdit.runtime.policy_io import load_inference
     from tvfdit.sim import RecordConfig, prompt_variants, record_dataset
     from tvfdit.sim.aloha import normalize_fovy
+    from tvfdit.sim.record import RecordResult
     from tvfdit.train.config import get_train_preset
     from tvfdit.train.trainer import Trainer, seeded_policy
 
@@ -133,15 +134,16 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
             log(f"dataset {data_dir} exists: reusing it")
             info = json.loads((data_dir / "meta" / "info.json").read_text())
             ours = info.get("tvfdit", {})  # what `tvfdit sim record` wrote: seeds kept and failed
-            expert = (len(ours.get("episode_seeds", [])), len(ours.get("expert_failed_seeds", [])))
+            expert = RecordResult(
+                data_dir, ours.get("episode_seeds", []), ours.get("expert_failed_seeds", [])
+            )
             recorded = normalize_fovy(ours.get("record_config", {}).get("fovy") or ())
             if recorded != cfg.fovy:
                 log(f"note: {data_dir} was recorded with fovy {dict(recorded)}, not {dict(cfg.fovy)}; "
                     "training and evaluation use the recording's")  # fmt: skip
         else:
             workers = cfg.record_workers or min(os.cpu_count() or 1, 4)
-            rec = record_dataset(rec_cfg, resume=True, progress=progress, workers=workers)
-            expert = (len(rec.kept_seeds), len(rec.failed_seeds))
+            expert = record_dataset(rec_cfg, resume=True, progress=progress, workers=workers)
     dataset = LeRobotV3Dataset(data_dir)
 
     with _stage("feature cache", timings, log):
@@ -239,6 +241,7 @@ def _losses(history: list[dict], kind: str) -> dict[str, Any] | None:
 def _report(cfg, timings, wall, expert, episodes, history, evaluation, prompt, policy_cfg) -> dict[str, Any]:
     import torch
 
+    tried = len(expert.kept_seeds) + len(expert.failed_seeds)
     return {
         "task": cfg.task,
         "preset": cfg.preset,
@@ -250,8 +253,8 @@ def _report(cfg, timings, wall, expert, episodes, history, evaluation, prompt, p
         "prompt_variant": cfg.prompt_variant,
         "dataset": {
             "episodes": episodes,
-            "expert_success_rate": expert[0] / sum(expert) if sum(expert) else None,
-            "expert_seeds_tried": sum(expert),
+            "expert_success_rate": expert.expert_success_rate if tried else None,  # None, not NaN, in JSON
+            "expert_seeds_tried": tried,
             "approach_noise": cfg.approach_noise,
             "camera_fovy": dict(cfg.fovy),
         },
