@@ -55,9 +55,10 @@ def matmul_gflops(
     budget = MATMUL_BUDGET_S if budget_s is None else budget_s
     calls = 3 + reps * trials
 
-    def timed(m: int, count: int) -> float:
-        a = torch.randn(m, m, device=device).to(dtype)
-        b = torch.randn(m, m, device=device).to(dtype)
+    def operands(m: int) -> tuple[torch.Tensor, torch.Tensor]:
+        return torch.randn(m, m, device=device).to(dtype), torch.randn(m, m, device=device).to(dtype)
+
+    def timed(a: torch.Tensor, b: torch.Tensor, count: int) -> float:
         _sync(device)
         start = time.perf_counter()
         for _ in range(count):
@@ -66,12 +67,15 @@ def matmul_gflops(
         return time.perf_counter() - start
 
     probe = min(n, 512)
-    timed(probe, 1)  # first call: library set-up
-    per_flop = timed(probe, 1) / (2 * probe**3)
+    a, b = operands(probe)
+    timed(a, b, 1)  # first call: library set-up
+    per_flop = timed(a, b, 1) / (2 * probe**3)
     while n > 256 and calls * 2 * n**3 * per_flop > budget:
         n //= 2
-    timed(n, 3)
-    best = max(2 * n**3 * reps / timed(n, reps) / 1e9 for _ in range(trials))
+    if n != probe:
+        a, b = operands(n)
+    timed(a, b, 3)
+    best = max(2 * n**3 * reps / timed(a, b, reps) / 1e9 for _ in range(trials))
     return best, n
 
 
