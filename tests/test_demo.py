@@ -14,7 +14,8 @@ def test_demo_end_to_end_tiny_budget(tmp_path, capsys):
     out = tmp_path / "demo"
     args = ["demo", "--out", str(out), "--episodes", "2", "--steps", "4", "--batch-size", "4",
             "--eval-episodes", "1", "--eval-max-steps", "8", "--videos", "1", "--no-progress",
-            "--state-dim", "14", "--no-compile", "--chunk-size", "12", "--readout-tokens", "2"]  # fmt: skip
+            "--state-dim", "14", "--no-compile", "--chunk-size", "12", "--readout-tokens", "2",
+            "--action-patch", "2"]  # fmt: skip
     assert main(args) == 0
     report = json.loads((out / "report.json").read_text())
     assert report["encoder_weights"] == "random" and "random" in report["encoder_weights_note"]
@@ -32,6 +33,8 @@ def test_demo_end_to_end_tiny_budget(tmp_path, capsys):
     assert report["training"]["chunk_size"] == policy_meta["chunk_size"] == 12
     # the read-out tokens reach the adapter: trained, saved, and run by the runtime's engine in eval
     assert report["training"]["readout_tokens"] == policy_meta["adapter"]["readout_tokens"] == 2
+    # --action-patch reaches the expert: 6 tokens of 2 actions each, trained, saved and evaluated
+    assert report["training"]["action_patch"] == policy_meta["expert"]["action_patch"] == 2
     assert "state" in json.loads((out / "train" / "policy" / "normalization.json").read_text())
     # the top camera's narrower view is recorded, travels with the checkpoint and is evaluated with
     info = json.loads((out / "dataset" / "meta" / "info.json").read_text())
@@ -54,7 +57,7 @@ def test_demo_end_to_end_tiny_budget(tmp_path, capsys):
     assert json.loads((out / "report.json").read_text())["dataset"] == report["dataset"]
 
 
-@pytest.mark.parametrize("field", ["chunk_size", "steps", "eval_episodes"])
+@pytest.mark.parametrize("field", ["chunk_size", "steps", "eval_episodes", "action_patch"])
 def test_demo_config_refuses_non_positive_sizes(field):
     from tvfdit.demo import DemoConfig
 

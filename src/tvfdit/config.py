@@ -257,6 +257,9 @@ class ActionExpertConfig:
     ffn: int = 2048
     layers: int = 8
     cross_every: int = 2
+    # consecutive actions per expert token: the DiT runs over chunk_size / action_patch tokens, each
+    # reading and writing action_patch x action_dim values (1: the paper, a token per action)
+    action_patch: int = 1
     time_embed_dim: int = 256
     activation: Activation = "leaky_gelu"
     leaky_slope: float = 0.01
@@ -266,6 +269,7 @@ class ActionExpertConfig:
         _check_heads("ActionExpertConfig", self.width, self.heads)
         check(self.layers >= 1, f"ActionExpertConfig.layers={self.layers} must be >= 1")
         check(self.cross_every >= 1, f"ActionExpertConfig.cross_every={self.cross_every} must be >= 1")
+        check(self.action_patch >= 1, f"ActionExpertConfig.action_patch={self.action_patch} must be >= 1")
         check(self.time_embed_dim % 2 == 0, "ActionExpertConfig.time_embed_dim must be even")
         check_choice("ActionExpertConfig.activation", self.activation, _ACTIVATIONS)
         check(0.0 <= self.dropout < 1.0, f"ActionExpertConfig.dropout={self.dropout} must be in [0, 1)")
@@ -329,6 +333,11 @@ class PolicyConfig:
         )
         check(self.action_dim >= 1, f"PolicyConfig.action_dim={self.action_dim} must be >= 1")
         check(self.chunk_size >= 1, f"PolicyConfig.chunk_size={self.chunk_size} must be >= 1")
+        check(
+            self.chunk_size % self.expert.action_patch == 0,
+            f"PolicyConfig.chunk_size={self.chunk_size} is not a multiple of "
+            f"expert.action_patch={self.expert.action_patch}; change one of them",
+        )
         check(
             self.state_dim >= 0, f"PolicyConfig.state_dim={self.state_dim} must be >= 0 (0 = no state token)"
         )

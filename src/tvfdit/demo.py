@@ -48,6 +48,8 @@ class DemoConfig:
     # (AdapterConfig.readout_tokens): where the cube is, which attention over random features misses.
     # None: 4 with random encoder weights, 0 (the paper's adapter) with pretrained ones
     readout_tokens: int | None = None
+    # consecutive actions per action-expert token (ActionExpertConfig.action_patch); None: 1 (the paper)
+    action_patch: int | None = None
     compile: bool = True  # torch.compile the training step (about 1.5x faster on the CPU)
     record_workers: int = 0  # processes recording demonstrations at once; 0 = one per CPU core, up to 4
     approach_noise: float = 0.05  # metres: the expert's first waypoint above the cube is off by up to this
@@ -63,7 +65,9 @@ class DemoConfig:
             raise ValueError(
                 f"DemoConfig.record_workers={self.record_workers} must be >= 0 (0: one per core)"
             )
-        for name in ("episodes", "steps", "batch_size", "eval_episodes", "query_every", "chunk_size"):
+        for name in (
+            "episodes", "steps", "batch_size", "eval_episodes", "query_every", "chunk_size", "action_patch"
+        ):  # fmt: skip
             if getattr(self, name) is not None and getattr(self, name) < 1:  # chunk_size None: by the weights
                 raise ValueError(f"DemoConfig.{name}={getattr(self, name)} must be >= 1")
         if self.readout_tokens is not None and self.readout_tokens < 0:
@@ -98,7 +102,9 @@ def demo_policy_config(cfg: DemoConfig) -> Any:
         policy_cfg.adapter, patch_position=cfg.patch_position or policy_cfg.adapter.patch_position,
         readout_tokens=readout,
     )  # fmt: skip
-    return policy_cfg.replace(adapter=adapter)
+    patch = cfg.action_patch if cfg.action_patch is not None else 1
+    expert = dataclasses.replace(policy_cfg.expert, action_patch=patch)
+    return policy_cfg.replace(adapter=adapter, expert=expert)
 
 
 def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[str, Any]:
@@ -266,6 +272,7 @@ def _report(cfg, timings, wall, expert, episodes, history, evaluation, prompt, p
             "state_dim": cfg.state_dim,
             "patch_position": policy_cfg.adapter.patch_position,
             "readout_tokens": policy_cfg.adapter.readout_tokens,
+            "action_patch": policy_cfg.expert.action_patch,
             "compile": cfg.compile,
             "train_loss": _losses(history, "train"),
             "val_loss": _losses(history, "val"),

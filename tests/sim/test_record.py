@@ -122,3 +122,25 @@ def test_parallel_recording_gives_the_same_dataset(resumed, tmp_path) -> None:
             np.testing.assert_array_equal(a.episode_column(key, ep), b.episode_column(key, ep))
     with pytest.raises(ValueError, match="workers"):
         record_dataset(par, progress=False, overwrite=True, workers=0)
+
+
+def test_staged_episode_round_trips_exactly(tmp_path) -> None:
+    from types import SimpleNamespace
+
+    from tvfdit.sim.record import _load_staged, _stage_episode
+
+    rng = np.random.default_rng(0)
+    ep = SimpleNamespace(
+        seed=7,
+        actions=rng.standard_normal((5, 14)).astype(np.float32),
+        states=rng.standard_normal((5, 14)).astype(np.float32),
+        rewards=np.array([0, 1, 2, 4, 4], dtype=np.int64),
+        images={"top": rng.integers(0, 256, (5, 8, 8, 3), dtype=np.uint8)},
+    )
+    _stage_episode(tmp_path, ep)
+    back = _load_staged(tmp_path, 7)
+    assert sorted(back) == ["action", "image.top", "reward", "state"]
+    for key, want in (("action", ep.actions), ("state", ep.states), ("reward", ep.rewards)):
+        assert back[key].dtype == want.dtype and np.array_equal(back[key], want)
+    assert np.array_equal(back["image.top"], ep.images["top"]) and back["image.top"].dtype == np.uint8
+    assert not list(tmp_path.glob(".*.tmp"))  # written atomically: no temporary file left

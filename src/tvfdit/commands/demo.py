@@ -47,6 +47,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="per camera, adapter tokens read out of the current frame by a position-specific "
                         "linear map (default: 4 with random encoder weights, 0 = the paper's adapter "
                         "with pretrained ones)")  # fmt: skip
+    p.add_argument("--action-patch", type=int, default=d.action_patch,
+                   help="consecutive actions per action-expert token (the chunk must be a multiple; "
+                        "default 1, the paper's token per action)")  # fmt: skip
     p.add_argument("--no-compile", action="store_true", help="train without torch.compile")
     p.add_argument("--approach-noise", type=float, default=d.approach_noise,
                    help="metres: the expert's first waypoint above the cube is off by up to this, then "
@@ -76,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
         eval_max_steps=args.eval_max_steps, query_every=args.query_every, videos=args.videos, seed=args.seed,
         chunk_size=args.chunk_size, state_dim=args.state_dim, compile=not args.no_compile, record_workers=args.record_workers,
         approach_noise=args.approach_noise, fovy=fovy, patch_position=args.patch_position,
-        readout_tokens=args.readout_tokens,
+        readout_tokens=args.readout_tokens, action_patch=args.action_patch,
     )  # fmt: skip
     report = run_demo(cfg, progress=not args.no_progress)
     e = report["evaluation"]

@@ -1,9 +1,10 @@
 """The action expert: a DiT over the action chunk with AdaLN-Zero and cross-attention.
 
-Projection 1: ``Linear(A -> D)`` + learned position embedding over the H steps. Projection 2:
+Projection 1: ``Linear(A -> D)`` + learned position embedding over the H steps (with
+``action_patch`` p > 1, ``Linear(p*A -> D)`` over H/p tokens of p consecutive actions each). Projection 2:
 sinusoidal embedding of tau -> MLP -> c (B, D), the AdaLN conditioning. Blocks 0, 2, 4, 6 (every
 ``cross_every``-th) also cross-attend to the condition tokens, which enter only there. Projection 3:
-final AdaLN + ``Linear(D -> A)`` (zero-initialised) -> velocity. All zero-initialisation is in
+final AdaLN + ``Linear(D -> A)`` (``D -> p*A``; zero-initialised) -> velocity. All zero-initialisation is in
 :meth:`ActionExpert.initialize_weights`: a fresh block is the identity and a fresh expert outputs 0.
 """
 
@@ -64,8 +65,11 @@ class ActionExpert(nn.Module):
         super().__init__()
         d = cfg.width
         self.cfg = cfg
-        self.action_in = nn.Linear(action_dim, d)
-        self.pos_emb = nn.Parameter(torch.zeros(chunk_size, d))
+        p = cfg.action_patch
+        if chunk_size % p:
+            raise ValueError(f"chunk_size={chunk_size} is not a multiple of action_patch={p}")
+        self.action_in = nn.Linear(p * action_dim, d)
+        self.pos_emb = nn.Parameter(torch.zeros(chunk_size // p, d))
         self.time_mlp = nn.Sequential(
             nn.Linear(cfg.time_embed_dim, d),
             make_activation(cfg.activation, cfg.leaky_slope),
@@ -73,7 +77,7 @@ class ActionExpert(nn.Module):
         )
         cross = set(cfg.cross_blocks)
         self.blocks = nn.ModuleList(DiTBlock(cfg, cross=i in cross) for i in range(cfg.layers))
-        self.final = FinalLayer(d, action_dim)
+        self.final = FinalLayer(d, p * action_dim)
         self.initialize_weights()
 
     def initialize_weights(self) -> None:
@@ -125,9 +129,14 @@ class ActionExpert(nn.Module):
             if cond is None:
                 raise ValueError("ActionExpert.forward needs cond or kv")
             kv = self.precompute_kv(cond)
-        h = self.action_in(x.to(self.action_in.weight.dtype)) + self.pos_emb[: x.shape[1]]  # (B, H, D)
+        b, steps, a = x.shape
+        p = self.cfg.action_patch
+        if steps % p:
+            raise ValueError(f"the chunk has {steps} steps, not a multiple of action_patch={p}")
+        tokens = x.reshape(b, steps // p, p * a).to(self.action_in.weight.dtype)  # p actions per token
+        h = self.action_in(tokens) + self.pos_emb[: steps // p]  # (B, H/p, D)
         if mods is None:
             mods = self.time_modulations(tau)  # per block (B, 6D), final (B, 2D)
         for block, block_kv, mod in zip(self.blocks, kv, mods):
             h = block(h, None, block_kv, mod)
-        return self.final(h, None, mods[-1])
+        return self.final(h, None, mods[-1]).reshape(b, steps, a)

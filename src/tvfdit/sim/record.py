@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import zipfile
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -174,10 +175,19 @@ def _open_staging(config: RecordConfig, resume: bool, overwrite: bool) -> dict[i
     return done
 
 
+def _savez_fast(f: Any, arrays: dict[str, np.ndarray]) -> None:
+    """``np.savez_compressed`` at zlib level 1: the same ``.npz`` (``np.load`` reads it), about 3x
+    faster to write than the default level for rendered frames, 10% larger."""
+    with zipfile.ZipFile(f, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as z:
+        for name, array in arrays.items():
+            with z.open(f"{name}.npy", "w", force_zip64=True) as entry:
+                np.lib.format.write_array(entry, np.asanyarray(array), allow_pickle=False)
+
+
 def _stage_episode(staging: Path, ep: Any) -> None:
     arrays = {"action": ep.actions, "state": ep.states, "reward": ep.rewards}
     arrays.update({f"image.{c}": v for c, v in ep.images.items()})
-    _atomic_write(_stage_path(staging, ep.seed, True), lambda f: np.savez_compressed(f, **arrays))
+    _atomic_write(_stage_path(staging, ep.seed, True), lambda f: _savez_fast(f, arrays))
 
 
 def _load_staged(staging: Path, seed: int) -> dict[str, np.ndarray]:
