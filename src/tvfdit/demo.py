@@ -48,6 +48,8 @@ class DemoConfig:
     # (AdapterConfig.readout_tokens): where the cube is, which attention over random features misses.
     # None: 4 with random encoder weights, 0 (the paper's adapter) with pretrained ones
     readout_tokens: int | None = None
+    # observation frames per camera (PolicyConfig.n_frames); None: the preset's (3, the paper's)
+    n_frames: int | None = None
     # consecutive actions per action-expert token (ActionExpertConfig.action_patch); None: 1 (the paper)
     action_patch: int | None = None
     compile: bool = True  # torch.compile the training step (about 1.5x faster on the CPU)
@@ -66,7 +68,8 @@ class DemoConfig:
                 f"DemoConfig.record_workers={self.record_workers} must be >= 0 (0: one per core)"
             )
         for name in (
-            "episodes", "steps", "batch_size", "eval_episodes", "query_every", "chunk_size", "action_patch"
+            "episodes", "steps", "batch_size", "eval_episodes", "query_every", "chunk_size", "action_patch",
+            "n_frames",
         ):  # fmt: skip
             if getattr(self, name) is not None and getattr(self, name) < 1:  # chunk_size None: by the weights
                 raise ValueError(f"DemoConfig.{name}={getattr(self, name)} must be >= 1")
@@ -94,6 +97,8 @@ def demo_policy_config(cfg: DemoConfig) -> Any:
 
     random_weights = cfg.weights == "random"
     policy_cfg = get_preset(cfg.preset, weights=cfg.weights).replace(state_dim=cfg.state_dim)
+    if cfg.n_frames is not None:
+        policy_cfg = policy_cfg.replace(n_frames=cfg.n_frames)
     chunk = cfg.chunk_size if cfg.chunk_size is not None else (100 if random_weights else None)
     if chunk is not None:
         policy_cfg = policy_cfg.replace(chunk_size=chunk)
@@ -273,6 +278,7 @@ def _report(cfg, timings, wall, expert, episodes, history, evaluation, prompt, p
             "patch_position": policy_cfg.adapter.patch_position,
             "readout_tokens": policy_cfg.adapter.readout_tokens,
             "action_patch": policy_cfg.expert.action_patch,
+            "n_frames": policy_cfg.n_frames,
             "compile": cfg.compile,
             "train_loss": _losses(history, "train"),
             "val_loss": _losses(history, "val"),

@@ -29,3 +29,24 @@ def test_modes_are_timed_in_alternating_blocks_after_their_warm_up():
     assert warm == ["online", "online", "cached", "cached"]
     # 5 timed steps per mode in 2 rounds: 3 + 2
     assert timed == ["online"] * 3 + ["cached"] * 3 + ["online"] * 2 + ["cached"] * 2
+
+
+def test_bench_applies_policy_overrides():
+    import pytest
+
+    from tvfdit.config import ConfigError
+    from tvfdit.train.bench import bench
+
+    out = bench("tiny", batch=2, warmup=1, steps=2, device="cpu",
+                overrides=["chunk_size=8", "expert.action_patch=4"])  # fmt: skip
+    assert out["overrides"] == ["chunk_size=8", "expert.action_patch=4"]
+    assert out["cached_samples_per_s"] > 0 and out["online_samples_per_s"] > 0
+    with pytest.raises(ConfigError, match=r"not a multiple of expert\.action_patch=4"):
+        bench(
+            "tiny",
+            batch=2,
+            warmup=1,
+            steps=1,
+            device="cpu",
+            overrides=["chunk_size=30", "expert.action_patch=4"],
+        )

@@ -50,6 +50,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--action-patch", type=int, default=d.action_patch,
                    help="consecutive actions per action-expert token (the chunk must be a multiple; "
                         "default 1, the paper's token per action)")  # fmt: skip
+    p.add_argument("--frames", type=int, default=d.n_frames,
+                   help="observation frames per camera (default: the preset's, 3 as in the paper)")  # fmt: skip
     p.add_argument("--no-compile", action="store_true", help="train without torch.compile")
     p.add_argument("--approach-noise", type=float, default=d.approach_noise,
                    help="metres: the expert's first waypoint above the cube is off by up to this, then "
@@ -80,6 +82,7 @@ def run(args: argparse.Namespace) -> int:
         chunk_size=args.chunk_size, state_dim=args.state_dim, compile=not args.no_compile, record_workers=args.record_workers,
         approach_noise=args.approach_noise, fovy=fovy, patch_position=args.patch_position,
         readout_tokens=args.readout_tokens, action_patch=args.action_patch,
+        n_frames=args.frames,
     )  # fmt: skip
     report = run_demo(cfg, progress=not args.no_progress)
     e = report["evaluation"]

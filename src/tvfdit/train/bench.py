@@ -11,6 +11,7 @@ import argparse
 import json
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +32,9 @@ def register_bench(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--weights", default="random", choices=("random", "pretrained"),
                    help="encoder weights (default random: the speed does not depend on their values)")  # fmt: skip
     p.add_argument("--compile", action="store_true", help="torch.compile the training step (both modes)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="policy_overrides",
+                   help="change a field of the preset's policy config, as in `tvfdit train` (repeatable): "
+                        "--set chunk_size=100 --set expert.action_patch=4")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
 
@@ -95,7 +99,7 @@ def measure(trainers: dict[str, Any], warmup: int, steps: int, rounds: int = 4) 
 
 def bench(preset: str, dataset: str | None = None, batch: int | None = None, warmup: int | None = None,
           steps: int | None = None, device: str | None = None, weights: str = "random",
-          compile: bool = False) -> dict[str, Any]:  # fmt: skip
+          compile: bool = False, overrides: Sequence[str] = ()) -> dict[str, Any]:  # fmt: skip
     import torch
     from accelerate import Accelerator
 
@@ -108,7 +112,7 @@ def bench(preset: str, dataset: str | None = None, batch: int | None = None, war
 
     d_batch, d_warm, d_steps, episodes, frames = _DEFAULTS.get(preset, _DEFAULTS["paper"])
     batch, warmup, steps = batch or d_batch, warmup or d_warm, steps or d_steps
-    cfg = get_preset(preset, weights=weights)
+    cfg = get_preset(preset, weights=weights).with_overrides(overrides)
     use_cpu = (device or ("cuda" if torch.cuda.is_available() else "cpu")) == "cpu"
     # measure() drives the trainer's steps itself: no fit(), so no logging, validation or checkpoints
     recipe = get_train_preset(preset).replace(
@@ -131,7 +135,7 @@ def bench(preset: str, dataset: str | None = None, batch: int | None = None, war
         cache_s = time.perf_counter() - t0
         del policy
         out: dict[str, Any] = {"preset": preset, "weights": weights, "device": str(acc.device), "batch_size": batch,
-                               "compile": compile,
+                               "compile": compile, "overrides": list(overrides),
                                "timed_steps": steps, "cache_build_s": cache_s,
                                "cache_frames_per_s": ds.num_frames * len(cfg.cameras) / cache_s}  # fmt: skip
 
@@ -158,13 +162,15 @@ def run(args: argparse.Namespace) -> int:
         args.device,
         args.weights,
         args.compile,
+        args.policy_overrides,
     )
     if args.json:
         print(json.dumps(r))
         return 0
     print(f"tvfdit bench train: preset {r['preset']}, {r['device']}, micro-batch {r['batch_size']}, "
           f"{r['timed_steps']} timed steps per mode (median, in alternating blocks)"
-          f"{', compiled' if r['compile'] else ''}")  # fmt: skip
+          f"{', compiled' if r['compile'] else ''}"
+          f"{''.join(f', --set {o}' for o in r['overrides'])}")  # fmt: skip
     print(f"{'mode':<10}{'samples/s':>12}")
     print(f"{'online':<10}{r['online_samples_per_s']:>12.2f}")
     print(f"{'cached':<10}{r['cached_samples_per_s']:>12.2f}")
