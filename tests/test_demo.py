@@ -57,7 +57,7 @@ def test_demo_end_to_end_tiny_budget(tmp_path, capsys):
     assert json.loads((out / "report.json").read_text())["dataset"] == report["dataset"]
 
 
-@pytest.mark.parametrize("field", ["chunk_size", "steps", "eval_episodes", "action_patch"])
+@pytest.mark.parametrize("field", ["chunk_size", "steps", "eval_episodes", "action_patch", "n_frames"])
 def test_demo_config_refuses_non_positive_sizes(field):
     from tvfdit.demo import DemoConfig
 
@@ -78,7 +78,11 @@ def test_demo_policy_config_resolves_chunk_and_readout_by_the_encoder_weights():
     offline = demo_policy_config(DemoConfig())  # tiny, random encoders: what the offline demo needs
     resolved = (offline.chunk_size, offline.adapter.readout_tokens, offline.adapter.patch_position)
     assert resolved == (100, 4, True)
+    assert (offline.n_frames, offline.expert.action_patch) == (1, 4)  # 25 expert tokens, one frame
     paper = demo_policy_config(DemoConfig(preset="paper", weights="pretrained"))  # the paper's model
     assert (paper.chunk_size, paper.adapter.readout_tokens) == (32, 0)
+    assert (paper.n_frames, paper.expert.action_patch) == (3, 1)
+    custom = demo_policy_config(DemoConfig(n_frames=2, action_patch=5))
+    assert (custom.n_frames, custom.expert.action_patch) == (2, 5)
     mine = demo_policy_config(DemoConfig(chunk_size=32, readout_tokens=0, patch_position=False))
     assert (mine.chunk_size, mine.adapter.readout_tokens, mine.adapter.patch_position) == (32, 0, False)

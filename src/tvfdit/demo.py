@@ -48,9 +48,12 @@ class DemoConfig:
     # (AdapterConfig.readout_tokens): where the cube is, which attention over random features misses.
     # None: 4 with random encoder weights, 0 (the paper's adapter) with pretrained ones
     readout_tokens: int | None = None
-    # observation frames per camera (PolicyConfig.n_frames); None: the preset's (3, the paper's)
+    # observation frames per camera (PolicyConfig.n_frames). None: 1 with random encoder weights, the
+    # preset's (3, the paper's) with pretrained ones
     n_frames: int | None = None
-    # consecutive actions per action-expert token (ActionExpertConfig.action_patch); None: 1 (the paper)
+    # consecutive actions per action-expert token (ActionExpertConfig.action_patch). None: 4 with random
+    # encoder weights (25 tokens for the 100-action chunk), 1 (the paper's token per action) with
+    # pretrained ones
     action_patch: int | None = None
     compile: bool = True  # torch.compile the training step (about 1.5x faster on the CPU)
     record_workers: int = 0  # processes recording demonstrations at once; 0 = one per CPU core, up to 4
@@ -91,14 +94,16 @@ def _stage(name: str, timings: dict[str, float], log: Any) -> Iterator[None]:
 
 
 def demo_policy_config(cfg: DemoConfig) -> Any:
-    """The policy config the demo trains: the preset with the demo's inputs, chunk and adapter options
-    (``chunk_size`` / ``readout_tokens`` None resolved by the encoder weights)."""
+    """The policy config the demo trains: the preset with the demo's inputs, chunk, adapter and expert
+    options (``chunk_size`` / ``readout_tokens`` / ``n_frames`` / ``action_patch`` None resolved by the
+    encoder weights)."""
     from tvfdit.config import get_preset
 
     random_weights = cfg.weights == "random"
     policy_cfg = get_preset(cfg.preset, weights=cfg.weights).replace(state_dim=cfg.state_dim)
-    if cfg.n_frames is not None:
-        policy_cfg = policy_cfg.replace(n_frames=cfg.n_frames)
+    frames = cfg.n_frames if cfg.n_frames is not None else (1 if random_weights else None)
+    if frames is not None:
+        policy_cfg = policy_cfg.replace(n_frames=frames)
     chunk = cfg.chunk_size if cfg.chunk_size is not None else (100 if random_weights else None)
     if chunk is not None:
         policy_cfg = policy_cfg.replace(chunk_size=chunk)
@@ -107,7 +112,7 @@ def demo_policy_config(cfg: DemoConfig) -> Any:
         policy_cfg.adapter, patch_position=cfg.patch_position or policy_cfg.adapter.patch_position,
         readout_tokens=readout,
     )  # fmt: skip
-    patch = cfg.action_patch if cfg.action_patch is not None else 1
+    patch = cfg.action_patch if cfg.action_patch is not None else (4 if random_weights else 1)
     expert = dataclasses.replace(policy_cfg.expert, action_patch=patch)
     return policy_cfg.replace(adapter=adapter, expert=expert)
 
