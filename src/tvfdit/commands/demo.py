@@ -48,10 +48,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "linear map (default: 4 with random encoder weights, 0 = the paper's adapter "
                         "with pretrained ones)")  # fmt: skip
     p.add_argument("--action-patch", type=int, default=d.action_patch,
-                   help="consecutive actions per action-expert token (the chunk must be a multiple; "
-                        "default 1, the paper's token per action)")  # fmt: skip
+                   help="consecutive actions per action-expert token, the chunk a multiple of it "
+                        "(default: 4 with random encoder weights, 1 = the paper's token per action with "
+                        "pretrained ones)")  # fmt: skip
     p.add_argument("--frames", type=int, default=d.n_frames,
-                   help="observation frames per camera (default: the preset's, 3 as in the paper)")  # fmt: skip
+                   help="observation frames per camera (default: 1 with random encoder weights, the "
+                        "preset's 3 as in the paper with pretrained ones)")  # fmt: skip
     p.add_argument("--no-compile", action="store_true", help="train without torch.compile")
     p.add_argument("--approach-noise", type=float, default=d.approach_noise,
                    help="metres: the expert's first waypoint above the cube is off by up to this, then "

@@ -177,7 +177,7 @@ def _open_staging(config: RecordConfig, resume: bool, overwrite: bool) -> dict[i
 
 def _savez_fast(f: Any, arrays: dict[str, np.ndarray]) -> None:
     """``np.savez_compressed`` at zlib level 1: the same ``.npz`` (``np.load`` reads it), about 3x
-    faster to write than the default level for rendered frames, 10% larger."""
+    faster to write than the default level for rendered frames, about 10% larger."""
     with zipfile.ZipFile(f, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as z:
         for name, array in arrays.items():
             with z.open(f"{name}.npy", "w", force_zip64=True) as entry:
