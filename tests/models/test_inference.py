@@ -35,13 +35,24 @@ def _stream(cfg, n_steps):
         yield obs, ids
 
 
-@pytest.mark.parametrize("readout", [False, True])
-def test_optimised_path_equals_plain_path(tiny_cfg, tiny_policy, readout):
-    if readout:  # the adapter's read-out tokens: kept per frame by the engine like its keys/values
-        import dataclasses
+@pytest.mark.parametrize("variant", ["preset", "readout", "action_patch"])
+def test_optimised_path_equals_plain_path(tiny_cfg, tiny_policy, variant):
+    import dataclasses
 
+    if (
+        variant == "readout"
+    ):  # the adapter's read-out tokens: kept per frame by the engine like its keys/values
         tiny_cfg = tiny_cfg.replace(adapter=dataclasses.replace(tiny_cfg.adapter, readout_tokens=2))
         tiny_policy = _readout_policy(tiny_cfg)
+    elif variant == "action_patch":  # 4 actions per expert token: 8 tokens for the 32-action chunk
+        from helpers import unit_stats
+
+        tiny_cfg = tiny_cfg.replace(expert=dataclasses.replace(tiny_cfg.expert, action_patch=4))
+        torch.manual_seed(0)
+        tiny_policy = TVFDiTPolicy(tiny_cfg)
+        tiny_policy.set_normalization(unit_stats(tiny_cfg.action_dim))
+        tiny_policy.eval()
+        assert tiny_policy.expert.pos_emb.shape[0] == tiny_cfg.chunk_size // 4
     policy = _perturbed(tiny_policy)
     plain = InferenceEngine(policy, PLAIN)
     plain_out = [
