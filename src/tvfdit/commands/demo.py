@@ -71,8 +71,9 @@ def run(args: argparse.Namespace) -> int:
     from tvfdit.config import ConfigError
     from tvfdit.demo import DemoConfig, run_demo
     from tvfdit.sim.aloha import parse_fovy
+    from tvfdit.train.commands import default_weights
 
-    weights = args.weights or ("random" if args.preset == "tiny" else "pretrained")
+    weights = args.weights or default_weights(args.preset)
     try:
         fovy = parse_fovy(args.fovy)
     except ValueError as err:

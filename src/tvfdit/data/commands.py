@@ -79,8 +79,9 @@ def _cache(args: argparse.Namespace) -> int:
     from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
     from tvfdit.data.windows import SampleConfig, TrainingSamples
     from tvfdit.models import TVFDiTPolicy
+    from tvfdit.train.commands import default_weights
 
-    weights = args.weights or ("random" if args.preset == "tiny" else "pretrained")  # as tvfdit train
+    weights = args.weights or default_weights(args.preset)
     cfg = get_preset(args.preset, weights=weights)
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     torch.manual_seed(args.seed)  # same seed -> same policy build as `tvfdit train --seed`

@@ -22,6 +22,8 @@ _DEFAULTS = {  # preset -> (batch, warm-up steps, timed steps, episodes, frames 
 
 
 def register_bench(subparsers: argparse._SubParsersAction) -> None:
+    from tvfdit.train.commands import add_policy_overrides
+
     p = subparsers.add_parser("train", help="training samples/s: online encoders vs. feature cache")
     p.add_argument("--preset", default="tiny", help="policy preset (tiny | paper | dinov3-smollm2)")
     p.add_argument("--dataset", default=None, help="use this dataset instead of a synthetic one")
@@ -32,9 +34,7 @@ def register_bench(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--weights", default="random", choices=("random", "pretrained"),
                    help="encoder weights (default random: the speed does not depend on their values)")  # fmt: skip
     p.add_argument("--compile", action="store_true", help="torch.compile the training step (both modes)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="policy_overrides",
-                   help="change a field of the preset's policy config, as in `tvfdit train` (repeatable): "
-                        "--set chunk_size=100 --set expert.action_patch=4")  # fmt: skip
+    add_policy_overrides(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
 

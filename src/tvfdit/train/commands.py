@@ -29,6 +29,14 @@ _OVERRIDES: dict[str, tuple[str, type]] = {
 }
 
 
+def add_policy_overrides(p: argparse.ArgumentParser) -> None:
+    """``--set KEY=VALUE`` (repeatable) into ``args.policy_overrides``, for
+    :meth:`~tvfdit.config.PolicyConfig.with_overrides`."""
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="policy_overrides",
+                   help="change a field of the preset's policy config, nested keys dotted (repeatable): "
+                        "--set chunk_size=100 --set adapter.readout_tokens=4")  # fmt: skip
+
+
 def default_weights(preset: str) -> str:
     """``tiny`` has no pretrained weights (its encoders are shrunk); every other preset uses them."""
     return "random" if preset == "tiny" else "pretrained"
@@ -59,9 +67,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--cpu", action="store_true", help="train on the CPU even if a GPU is there")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="policy_overrides",
-                   help="change a field of the preset's policy config, nested keys dotted (repeatable): "
-                        "--set chunk_size=100 --set adapter.readout_tokens=4")  # fmt: skip
+    add_policy_overrides(p)
     p.add_argument("--compile", action="store_const", const=True, default=None, dest="compile",
                    help="torch.compile the training step (about 1.5x faster steps; the first ones compile)")  # fmt: skip
     for flag, (field, tp) in _OVERRIDES.items():
