@@ -13,16 +13,22 @@ def _perturbed(policy):
     return policy
 
 
-def _readout_policy(cfg):
+def _fresh_policy(cfg):
+    """A policy of ``cfg`` built as the ``tiny_policy`` fixture builds its own."""
     from helpers import unit_stats
 
     torch.manual_seed(0)
     policy = TVFDiTPolicy(cfg)
     policy.set_normalization(unit_stats(cfg.action_dim))
+    return policy.eval()
+
+
+def _readout_policy(cfg):
+    policy = _fresh_policy(cfg)
     with torch.no_grad():  # read-out tokens large enough to move the actions
         for p in policy.adapter.readout.parameters():
             p.normal_(0.0, 0.05)
-    return policy.eval()
+    return policy
 
 
 def _stream(cfg, n_steps):
@@ -45,13 +51,8 @@ def test_optimised_path_equals_plain_path(tiny_cfg, tiny_policy, variant):
         tiny_cfg = tiny_cfg.replace(adapter=dataclasses.replace(tiny_cfg.adapter, readout_tokens=2))
         tiny_policy = _readout_policy(tiny_cfg)
     elif variant == "action_patch":  # 4 actions per expert token: 8 tokens for the 32-action chunk
-        from helpers import unit_stats
-
         tiny_cfg = tiny_cfg.replace(expert=dataclasses.replace(tiny_cfg.expert, action_patch=4))
-        torch.manual_seed(0)
-        tiny_policy = TVFDiTPolicy(tiny_cfg)
-        tiny_policy.set_normalization(unit_stats(tiny_cfg.action_dim))
-        tiny_policy.eval()
+        tiny_policy = _fresh_policy(tiny_cfg)
         assert tiny_policy.expert.pos_emb.shape[0] == tiny_cfg.chunk_size // 4
     policy = _perturbed(tiny_policy)
     plain = InferenceEngine(policy, PLAIN)
