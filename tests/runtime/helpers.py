@@ -44,7 +44,7 @@ class CountingRobot:
         self.reset()
 
     def reset(self, seed: int | None = None) -> None:
-        self.n_observe, self.commands = 0, []
+        self.n_observe, self.commands, self.stops = 0, [], 0
         self.qpos = np.zeros(self.description.action_dim, np.float32)
 
     def observe(self) -> dict[str, Any] | None:
@@ -63,3 +63,29 @@ class CountingRobot:
     def act(self, action: np.ndarray) -> None:
         self.commands.append(np.array(action, copy=True))
         self.qpos = np.asarray(action, np.float32)
+
+    def stop(self) -> None:
+        self.stops += 1
+
+
+def outside(x: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    return np.maximum(low - x, 0) + np.maximum(x - high, 0)
+
+
+def assert_safe_command(description: RobotDescription, command: Any, reference: np.ndarray) -> None:
+    """The safety layer's three invariants for one command sent after ``reference`` (the previous
+    command, or the measured start): finite; within the joint limits, or moving back into them at the
+    rate limit; and within the rate limit of the reference. Exact in float32 (compared in float64);
+    1e-6 rad of slack only on the back-into-limits distance (a rounding of one ulp)."""
+    low = np.asarray(description.joint_low, np.float32).astype(np.float64)
+    high = np.asarray(description.joint_high, np.float32).astype(np.float64)
+    md = np.asarray(description.max_delta, np.float32).astype(np.float64)
+    c = np.asarray(command)
+    assert c.dtype == np.float32 and c.shape == low.shape, f"command {c.dtype} {c.shape}"
+    c64, r64 = c.astype(np.float64), np.asarray(reference, np.float32).astype(np.float64)
+    assert np.all(np.isfinite(c64)), f"non-finite command {c.tolist()}"
+    step = np.abs(c64 - r64)
+    assert np.all(step <= md), f"rate limit broken: step {step.tolist()} > {md.tolist()}"
+    d_c, d_r = outside(c64, low, high), outside(r64, low, high)
+    ok = (d_c == 0) | (d_c <= np.maximum(d_r - md, 0) + 1e-6)
+    assert np.all(ok), f"joint limits broken: outside by {d_c.tolist()} after {d_r.tolist()}"

@@ -64,18 +64,66 @@ def test_hold_repeats_the_last_chunk_action():
         assert runner.stats().holds == 2
 
 
-def test_model_exception_reaches_the_control_side():
+def test_a_model_that_keeps_failing_reaches_the_control_side():
     spec = small_spec()
     robot = CountingRobot()
-    runner = AsyncPolicyRunner(FakeModel(spec, fail_at=0), spec).start()
-    runner.observe(0, robot.observe())
+    runner = AsyncPolicyRunner(FakeModel(spec, fail_at=0), spec, RunnerConfig(max_consecutive_failures=3))
+    runner.start()
+    for k in range(2):
+        runner.observe(k, robot.observe())
+        wait_for(lambda k=k: runner.stats().failed_inferences == k + 1)
+    assert runner.error is None and runner.action(2).source == "hold"  # two failures: still running
+    runner.observe(2, robot.observe())
     wait_for(lambda: runner.error is not None)
-    with pytest.raises(PolicyError, match="fake model failure") as info:
-        runner.action(0)
+    with pytest.raises(PolicyError, match=r"3 model calls in a row failed.*fake model failure") as info:
+        runner.action(3)
     assert isinstance(info.value.__cause__, RuntimeError)
     with pytest.raises(PolicyError):
-        runner.observe(1, robot.observe())
+        runner.observe(4, robot.observe())
     assert runner.stop()
+
+
+class _BadChunks:
+    """A model whose chunks are bad on the calls in ``bad`` ({call: kind}) and fine otherwise."""
+
+    def __init__(self, spec, bad):
+        self.spec, self.bad, self.n = spec, bad, 0
+        self.good = FakeModel(spec)
+
+    def __call__(self, model_input):
+        i, self.n = self.n, self.n + 1
+        chunk = self.good(model_input)
+        kind = self.bad.get(i)
+        if kind == "nan":
+            chunk[3, 5] = np.nan
+        elif kind == "inf":
+            chunk[0, 0] = -np.inf
+        elif kind == "shape":
+            chunk = chunk[:, :7]
+        elif kind == "object":
+            chunk = {"not": "an array"}
+        elif kind == "raise":
+            raise ValueError("shape mismatch inside the model")
+        return chunk
+
+
+def test_bad_chunks_are_counted_and_skipped_and_the_runner_goes_on():
+    spec = small_spec()
+    bad = {0: "nan", 1: "shape", 2: "inf", 3: "object", 4: "raise"}
+    runner = AsyncPolicyRunner(_BadChunks(spec, bad), spec, RunnerConfig(max_consecutive_failures=6))
+    robot = CountingRobot()
+    with runner:
+        for k in range(5):
+            runner.observe(k, robot.observe())
+            wait_for(lambda k=k: runner.stats().rejected_chunks + runner.stats().failed_inferences == k + 1)
+            assert not runner.has_chunk and runner.action(k).source == "hold"
+        stats = runner.stats()
+        assert (stats.rejected_chunks, stats.failed_inferences, stats.inferences) == (4, 1, 0)
+        assert "ValueError: shape mismatch inside the model" in stats.last_failure
+        runner.observe(5, robot.observe())  # a good chunk: the runner is alive and answers from it
+        wait_for(lambda: runner.has_chunk)
+        assert runner.action(6).source == "chunk" and runner.action(6).action[0] == 6
+        assert runner.error is None and runner.stats().inferences == 1
 
 
 def test_reset_discards_chunks_in_flight():

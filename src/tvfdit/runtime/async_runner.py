@@ -6,6 +6,12 @@ model. The inference thread takes the newest pending observation, runs ``infer(m
 skips the actions that are already in the past. When no chunk covers tick k, ``action(k)`` holds the
 last command and says so (``source="hold"``).
 
+A model call that raises, or returns a chunk that is not a finite (H, A) array, is counted and
+skipped: the control side holds (through the safety layer) and the thread goes on with the next
+observation. Only ``max_consecutive_failures`` failures in a row (or an exception that is not an
+``Exception``, such as KeyboardInterrupt) end the thread; the control side then gets a
+:class:`PolicyError`.
+
 ``infer`` is any callable taking the model input of :mod:`tvfdit.runtime.spec`: a local torch
 policy (:class:`tvfdit.runtime.policy_io.PolicyInference`) or a remote one
 (:meth:`tvfdit.client.PolicyClient.infer_chunk`), so both sides share these semantics.
@@ -22,7 +28,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from tvfdit.runtime.ensemble import ChunkBuffer, EnsembleConfig
+from tvfdit.runtime.ensemble import BadChunkError, ChunkBuffer, EnsembleConfig
 from tvfdit.runtime.spec import FrameHistory, PolicySpec
 
 InferFn = Callable[[dict[str, Any]], np.ndarray]
@@ -35,11 +41,13 @@ class PolicyError(RuntimeError):
 @dataclass(frozen=True)
 class RunnerConfig:
     """``prompt``: the task instruction sent with every observation. ``stop_timeout_s``: how long
-    ``stop()`` waits for an inference call in flight."""
+    ``stop()`` waits for an inference call in flight. ``max_consecutive_failures``: model calls in a
+    row that may raise or return a bad chunk before the runner gives up (a broken model, not a glitch)."""
 
     ensemble: EnsembleConfig = field(default_factory=EnsembleConfig)
     prompt: str = ""
     stop_timeout_s: float = 2.0
+    max_consecutive_failures: int = 20
 
     def __post_init__(self) -> None:
         if not isinstance(self.ensemble, EnsembleConfig):
@@ -50,6 +58,10 @@ class RunnerConfig:
             raise ValueError(f"RunnerConfig.prompt must be a str, got {type(self.prompt).__name__}")
         if not self.stop_timeout_s > 0:
             raise ValueError(f"RunnerConfig.stop_timeout_s={self.stop_timeout_s} must be > 0 seconds")
+        if not (isinstance(self.max_consecutive_failures, int) and self.max_consecutive_failures >= 1):
+            raise ValueError(
+                f"RunnerConfig.max_consecutive_failures={self.max_consecutive_failures!r} must be an int >= 1"
+            )
 
 
 @dataclass(frozen=True)
@@ -78,6 +90,9 @@ class RunnerStats:
     stale_chunks: int  # chunks that arrived entirely in the past
     infer_ms_mean: float
     infer_ms_max: float
+    rejected_chunks: int = 0  # chunks that were not finite (H, A) arrays
+    failed_inferences: int = 0  # model calls that raised
+    last_failure: str | None = None  # the newest of those two, as text
 
 
 class AsyncPolicyRunner:
@@ -103,7 +118,11 @@ class AsyncPolicyRunner:
         self._last_action: np.ndarray | None = None
         self._last_chunk_time = clock()
         self._got_chunk = False
-        self._n = dict(observations=0, dropped=0, inferences=0, chunk_actions=0, holds=0)
+        self._n = dict(
+            observations=0, dropped=0, inferences=0, chunk_actions=0, holds=0, rejected=0, failed=0
+        )
+        self._consecutive_failures = 0
+        self._last_failure: str | None = None
         self._infer_s_sum = 0.0
         self._infer_s_max = 0.0
 
@@ -195,6 +214,8 @@ class AsyncPolicyRunner:
 
     def raise_if_failed(self) -> None:
         if self._error is not None:
+            if isinstance(self._error, PolicyError):
+                raise self._error
             raise PolicyError(f"the inference thread failed: {self._error!r}") from self._error
 
     def stats(self) -> RunnerStats:
@@ -209,6 +230,9 @@ class AsyncPolicyRunner:
             stale_chunks=self.buffer.stale_chunks,
             infer_ms_mean=1e3 * self._infer_s_sum / max(n["inferences"], 1),
             infer_ms_max=1e3 * self._infer_s_max,
+            rejected_chunks=n["rejected"],
+            failed_inferences=n["failed"],
+            last_failure=self._last_failure,
         )
 
     # ---- inference thread -----------------------------------------------------------------
@@ -233,20 +257,39 @@ class AsyncPolicyRunner:
                 assert self._pending is not None
                 epoch, tick, parts = self._pending
                 self._pending = None
+            t0 = time.perf_counter()
             try:
-                t0 = time.perf_counter()
                 chunk = self.infer(self._model_input(tick, parts))  # (H, A)
                 dt = time.perf_counter() - t0
                 with self._cond:
                     if epoch != self._epoch:
                         continue  # reset() while this call was in flight
-                    skipped = self.buffer.add(tick, chunk)
+                    skipped = self.buffer.add(tick, chunk)  # raises BadChunkError
                     if skipped < self.spec.chunk_size:
                         self._last_chunk_time = self.clock()
                         self._got_chunk = True
-            except BaseException as exc:  # surfaced to the control side by raise_if_failed()
+            except Exception as exc:  # counted; the control side holds, the next observation is tried
+                if self._failed(tick, exc):
+                    return
+                continue
+            except BaseException as exc:  # KeyboardInterrupt and the like: surfaced by raise_if_failed()
                 self._error = exc
                 return
+            self._consecutive_failures = 0
             self._n["inferences"] += 1
             self._infer_s_sum += dt
             self._infer_s_max = max(self._infer_s_max, dt)
+
+    def _failed(self, tick: int, exc: Exception) -> bool:
+        """Count a failed model call; True when it is one too many in a row (the thread ends)."""
+        self._n["rejected" if isinstance(exc, BadChunkError) else "failed"] += 1
+        self._last_failure = f"tick {tick}: {type(exc).__name__}: {exc}"
+        self._consecutive_failures += 1
+        if self._consecutive_failures < self.config.max_consecutive_failures:
+            return False
+        err = PolicyError(
+            f"{self._consecutive_failures} model calls in a row failed; the last: {self._last_failure}"
+        )
+        err.__cause__ = exc
+        self._error = err
+        return True

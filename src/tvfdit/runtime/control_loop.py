@@ -5,8 +5,13 @@ the next deadline is an *overrun*; if the loop falls a whole period or more behi
 are skipped (``missed_ticks``) so that tick numbers stay tied to time, which the chunk stamps rely
 on. The loop never waits for the model: the runner answers from its chunks or holds.
 
-An exception in the model thread stops the loop and is raised from :meth:`ControlLoop.run` (or
-:meth:`ControlLoop.join`) as :class:`~tvfdit.runtime.async_runner.PolicyError`.
+Nothing a robot or a model does ends the loop by itself: an observation that raises, or that is not
+a finite ``qpos`` of the robot's width with the policy's camera images, is counted and not fed to
+the model (the watchdog holds when they stop coming); a bad chunk is counted by the runner, and the
+safety layer holds. Only a model that keeps failing (the runner's ``max_consecutive_failures``)
+stops the loop, raised from :meth:`ControlLoop.run` (or :meth:`ControlLoop.join`) as
+:class:`~tvfdit.runtime.async_runner.PolicyError`. However the loop ends, it calls the robot's
+``stop()``.
 """
 
 from __future__ import annotations
@@ -16,14 +21,16 @@ import sys
 import threading
 import time
 from collections import Counter, deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from tvfdit.runtime.async_runner import AsyncPolicyRunner, RunnerStats
 from tvfdit.runtime.robot import Robot
 from tvfdit.runtime.safety import SafetyLayer, SafetyStats
+from tvfdit.runtime.spec import ObservationError
 
 
 @dataclass(frozen=True)
@@ -68,7 +75,8 @@ class TickRecord:
     deadline: float
     start: float
     end: float
-    source: str  # "chunk" | "hold" (no chunk covers the tick) | "watchdog" | "rejected" (non-finite)
+    source: str  # "chunk" | "hold" (no chunk covers the tick) | "watchdog" | "rejected" (a bad action)
+    # | "unknown" (nothing sent: no usable measurement of the robot's position yet)
     stamps: tuple[int, ...]  # chunks behind the proposed action
     proposed: np.ndarray | None  # (A,) from the runner
     command: np.ndarray | None  # (A,) sent to the robot, None if nothing was sent
@@ -90,13 +98,18 @@ class LoopStats:
     overruns: int
     sources: dict[str, int]
     stale_observations: int  # observe() returned nothing new (None or the same tick)
-    observe_errors: int
+    observe_errors: int  # observe() raised, or returned an observation that is not usable
     last_observe_error: str | None
     period_error_ms: dict[str, float]  # |actual - nominal| interval between tick starts
     lateness_ms: dict[str, float]  # tick start - deadline
     compute_ms: dict[str, float]  # tick start -> act() returned
     runner: RunnerStats
     safety: SafetyStats
+
+    @property
+    def watchdog_share(self) -> float:
+        """The share of ticks the watchdog held (0 when no tick ran)."""
+        return self.safety.watchdog_ticks / self.ticks if self.ticks else 0.0
 
     def summary(self) -> str:
         def fmt(d: dict[str, float]) -> str:
@@ -113,10 +126,14 @@ class LoopStats:
                 f"observe errors {self.observe_errors}",
                 f"model: {r.inferences} chunks, {r.infer_ms_mean:.1f} ms mean / {r.infer_ms_max:.1f} ms max, "
                 f"stale actions skipped {r.stale_actions}, stale chunks {r.stale_chunks}, "
-                f"observations not inferred {r.dropped_observations}",
+                f"observations not inferred {r.dropped_observations}, rejected chunks {r.rejected_chunks}, "
+                f"failed calls {r.failed_inferences}",
                 f"safety: clamped {s.clamped_ticks}  rate-limited {s.rate_limited_ticks}  "
-                f"watchdog trips {s.watchdog_trips} ({s.watchdog_ticks} ticks held)",
+                f"rejected actions {s.rejected_actions}  watchdog trips {s.watchdog_trips} "
+                f"({s.watchdog_ticks} ticks held, {100 * self.watchdog_share:.1f}%)",
             ]
+            + ([f"last observe error: {self.last_observe_error}"] if self.last_observe_error else [])
+            + ([f"last model failure: {r.last_failure}"] if r.last_failure else [])
         )
 
 
@@ -261,24 +278,53 @@ class ControlLoop:
             self.runner.start()
             return self._run(max_ticks, duration_s)
         finally:
-            self.runner.stop()
-            sys.setswitchinterval(old_switch)
-            if old_sched is not None:
-                os.sched_setscheduler(0, *old_sched)
+            try:
+                self.robot.stop()  # a real arm holds or brakes: nothing more will be commanded
+            finally:
+                self.runner.stop()
+                sys.setswitchinterval(old_switch)
+                if old_sched is not None:
+                    os.sched_setscheduler(0, *old_sched)
+
+    def _check(self, obs: Any) -> str | None:
+        """Why ``obs`` cannot be used (None if it can): a mapping with a finite ``qpos`` (A,). The
+        images are checked by the runner's frame history (an ObservationError)."""
+        if not isinstance(obs, Mapping):
+            return f"observation is a {type(obs).__name__}, not a mapping"
+        try:
+            qpos = np.asarray(obs.get("qpos"), dtype=np.float32)
+        except (TypeError, ValueError) as exc:
+            return f"qpos is not numeric: {exc}"
+        if qpos.shape != (self.robot.description.action_dim,):
+            return f"qpos has shape {qpos.shape}, the robot has {self.robot.description.action_dim} joints"
+        if not np.all(np.isfinite(qpos)):
+            return f"qpos is not finite: {qpos.tolist()}"
+        if not isinstance(obs.get("images"), Mapping):
+            return "observation has no 'images' mapping {camera: uint8 (H, W, 3)}"
+        return None
 
     def _observe(self, k: int, start: float, tally: _Tally) -> bool:
-        """Read the robot; feed a fresh observation to the runner. Returns whether it was fresh."""
+        """Read the robot; feed a fresh, usable observation to the runner. Returns whether it did."""
         try:
             obs = self.robot.observe()
         except Exception as exc:  # a camera timeout must not stop the arm's loop: the watchdog acts
             obs, tally.last_error = None, f"{type(exc).__name__}: {exc}"
             tally.errors += 1
-        if obs is None or ("tick" in obs and obs["tick"] == self._last_obs_tick):
+        if obs is None or (isinstance(obs, Mapping) and "tick" in obs and obs["tick"] == self._last_obs_tick):
             tally.stale += 1
+            return False
+        problem = self._check(obs)
+        if problem is None:
+            try:
+                self.runner.observe(k, obs)  # raises ObservationError for a wrong camera image
+            except ObservationError as exc:
+                problem = str(exc)
+        if problem is not None:
+            tally.errors += 1
+            tally.last_error = f"unusable observation: {problem}"
             return False
         self._last_obs_tick, self._last_obs_time = obs.get("tick"), start
         self._qpos = np.asarray(obs["qpos"], dtype=np.float32)
-        self.runner.observe(k, obs)
         return True
 
     def _tick(self, k: int, deadline: float, tally: _Tally) -> TickRecord:
@@ -296,11 +342,9 @@ class ControlLoop:
         if safe.command is not None:
             self.robot.act(safe.command)
         end = self.clock()
-        source = result.source
-        if safe.held is not None and self.safety.tripped is not None:
-            source = "watchdog"
-        elif safe.held == "non-finite action rejected":
-            source = "rejected"
+        source = result.source if safe.kind in ("action", "hold") else safe.kind
+        if safe.kind == "none":
+            source = "unknown"
         return TickRecord(k, deadline, start, end, source, result.stamps, result.action, safe.command, fresh)
 
     def _run(self, max_ticks: int | None, duration_s: float | None) -> LoopStats:

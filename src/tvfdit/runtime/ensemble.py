@@ -23,6 +23,10 @@ EnsembleMode = Literal["temporal", "newest"]
 _MODES = ("temporal", "newest")
 
 
+class BadChunkError(ValueError):
+    """A chunk that is not a finite (H, A) array: the policy's output is broken for this observation."""
+
+
 @dataclass(frozen=True)
 class EnsembleConfig:
     """How the chunks that cover a tick are combined.
@@ -103,14 +107,17 @@ class ChunkBuffer:
 
     def add(self, stamp: int, actions: np.ndarray) -> int:
         """Store a chunk (H, A) predicted from the observation of tick ``stamp``; returns #actions skipped."""
-        actions = np.asarray(actions, dtype=np.float32)
+        try:
+            actions = np.asarray(actions, dtype=np.float32)
+        except (TypeError, ValueError) as exc:
+            raise BadChunkError(f"chunk for tick {stamp} is not a numeric array: {exc}") from exc
         if actions.shape != (self.chunk_size, self.action_dim):
-            raise ValueError(
+            raise BadChunkError(
                 f"chunk for tick {stamp} has shape {actions.shape}, expected (H, A) = "
                 f"({self.chunk_size}, {self.action_dim}); check the policy's chunk_size and action_dim"
             )
         if not np.all(np.isfinite(actions)):
-            raise ValueError(f"chunk for tick {stamp} contains NaN or inf; the policy output is broken")
+            raise BadChunkError(f"chunk for tick {stamp} contains NaN or inf; the policy output is broken")
         with self._lock:
             past = 0 if self._last_executed is None else self._last_executed - stamp + 1
             skipped = int(min(max(past, 0), self.chunk_size))

@@ -6,6 +6,8 @@ A robot is anything with a ``description`` and three methods (:class:`Robot`)::
                  or None when nothing new is available (the watchdog counts that)
     act(action: float32 (A,)) -> None       # joint-position command; must not block
     reset(seed: int | None = None) -> None
+    stop() -> None                          # the loop has ended (normally or on a fault): nothing
+                                            # more will be commanded; a real arm holds or brakes
 
 ``tick`` (if present) identifies the capture; an observation whose tick equals the previous one is
 not fresh. The MuJoCo ALOHA simulator (``tvfdit.sim``) implements the same protocol; until it is
@@ -111,6 +113,8 @@ class Robot(Protocol):
 
     def reset(self, seed: int | None = None) -> None: ...
 
+    def stop(self) -> None: ...
+
 
 class KinematicSimRobot:
     """Stand-in simulator: ``qpos`` follows the command with time constant ``tau_s`` per ``act``.
@@ -171,6 +175,9 @@ class KinematicSimRobot:
         target = np.clip(np.asarray(action, dtype=np.float32), self._low, self._high)
         self.qpos = self.qpos + self._alpha * (target - self.qpos)
         self.tick += 1
+
+    def stop(self) -> None:
+        """Nothing to do: the stand-in's joints stay where the last command left them."""
 
 
 @dataclass(frozen=True)
@@ -254,6 +261,9 @@ class ReplayRobot:
     def act(self, action: np.ndarray) -> None:
         self.commands.append(np.asarray(action, dtype=np.float32).copy())
         self.index += 1
+
+    def stop(self) -> None:
+        """Nothing to do: a replay drives no hardware."""
 
 
 def playback_infer(episode: Episode, chunk_size: int) -> Callable[[dict[str, Any]], np.ndarray]:

@@ -145,9 +145,10 @@ class FrameHistory:
                 raise ObservationError(
                     f"robot observation lacks camera {cam!r}; the policy needs {list(self.spec.cameras)}"
                 )
-            if img.dtype != np.uint8 or img.shape != want:
+            if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.shape != want:
+                got = f"{img.dtype} {img.shape}" if isinstance(img, np.ndarray) else type(img).__name__
                 raise ObservationError(
-                    f"camera {cam!r} delivered {img.dtype} {img.shape}; the policy needs uint8 (H, W, 3) = {want}. "
+                    f"camera {cam!r} delivered {got}; the policy needs uint8 (H, W, 3) = {want}. "
                     "Configure the camera (or the robot's image_size) to the policy's image_size"
                 )
         for cam in self.spec.cameras:

@@ -163,6 +163,9 @@ class AlohaSim:
         self.max_reward = max(self.max_reward, self.reward)
         self.tick += 1
 
+    def stop(self) -> None:
+        """Nothing to do: the simulated arms keep their last joint targets until the next act()."""
+
     # ------------------------------------------------------------------ beyond the protocol
     @property
     def success(self) -> bool:
