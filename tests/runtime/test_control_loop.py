@@ -139,7 +139,7 @@ def test_model_exception_reaches_the_caller():
         loop.run(max_ticks=1000)
     assert isinstance(info.value.__cause__, RuntimeError)
     assert len(robot.commands) < 1000 and time.perf_counter() - t0 < 10
-    assert loop.runner._thread is None  # the runner was stopped
+    assert loop.runner._thread is None and robot.stops == 1  # the runner was stopped, the robot told
     loop2, _, _ = make_loop(FakeModel(small_spec(), fail_at=0))
     loop2.start(max_ticks=1000)
     with pytest.raises(PolicyError):
@@ -182,3 +182,28 @@ def test_config_and_mismatch_errors():
     loop, _, _ = make_loop(FakeModel(small_spec()))
     with pytest.raises(ValueError, match="max_ticks or duration_s"):
         loop.run()
+
+
+def test_bad_chunks_are_held_through_and_the_loop_goes_on():
+    """A NaN chunk and a wrong-shape chunk used to kill the runner and stop the loop commanding."""
+    good = FakeModel(small_spec(chunk_size=4), latency_s=0.005)
+
+    def model(model_input):
+        chunk = good(model_input)
+        if len(good.calls) == 2:
+            chunk[1, 3] = np.nan
+        elif len(good.calls) == 3:
+            chunk = chunk[:, :5]
+        return chunk
+
+    model.spec = good.spec
+    robot = CountingRobot()
+    loop, records, _ = make_loop(model, robot=robot, safety=SafetyConfig(action_timeout_s=0.3))
+    stats = loop.run(max_ticks=40)
+    assert stats.ticks == 40 and len(robot.commands) == 40 and robot.stops == 1
+    assert stats.runner.rejected_chunks == 2 and "contains NaN or inf" not in (
+        stats.runner.last_failure or "x"
+    )
+    assert "shape (4, 5)" in stats.runner.last_failure
+    assert all(np.all(np.isfinite(c)) for c in robot.commands)
+    assert records[-1].source == "chunk" and stats.runner.inferences > 5

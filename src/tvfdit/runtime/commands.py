@@ -24,6 +24,13 @@ def _token(args: argparse.Namespace) -> str | None:
     return args.token
 
 
+def _share(text: str) -> float:
+    value = float(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"{text} is not a share between 0 and 1")
+    return value
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     run = sub.add_parser("run", help="drive a robot with a policy through the 50 Hz runtime loop")
     src = run.add_mutually_exclusive_group(required=True)
@@ -59,6 +66,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     run.add_argument("--seed", type=int, default=0, help="seed of the sampling noise and the sim's start")
     run.add_argument("--realtime-priority", type=int, default=None, help="SCHED_FIFO priority of the loop")
+    run.add_argument("--max-watchdog-share", type=_share, default=0.1, metavar="SHARE",
+                     help="exit with an error (code 1) when the watchdog held more than this share of the "
+                     "ticks (default 0.1: a run that mostly held is no success)")  # fmt: skip
     run.add_argument("--json", action="store_true", help="print the stats as one JSON object")
     _add_token_args(run)
     run.set_defaults(func=run_command)
@@ -203,6 +213,7 @@ def _run(args: argparse.Namespace) -> int:
         extra["mean_abs_deviation_from_recording"] = float(
             np.abs(np.stack(robot.commands) - robot.episode.actions[:n]).mean()
         )
+    held_too_long = stats.watchdog_share > args.max_watchdog_share
     if args.json:
         print(json.dumps({"ticks": stats.ticks, "sources": stats.sources, **_timing(stats), **extra}))
     else:
@@ -210,6 +221,17 @@ def _run(args: argparse.Namespace) -> int:
         for key, value in extra.items():
             shown = f"{value:.4f}" if isinstance(value, float) else str(value)
             print(f"{key.replace('_', ' ')}: {shown}")
+    if held_too_long:
+        reasons = sorted(
+            {e.reason.split(" for ")[0] for e in stats.safety.events if e.kind == "watchdog_trip"}
+        )
+        print(
+            f"error: the watchdog held the robot for {stats.safety.watchdog_ticks} of {stats.ticks} ticks "
+            f"({100 * stats.watchdog_share:.0f}% > --max-watchdog-share {args.max_watchdog_share:g}): "
+            f"{'; '.join(reasons) or 'see the summary'}. The model or the cameras did not keep up",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 
@@ -220,6 +242,11 @@ def _timing(stats: Any) -> dict[str, Any]:
         "overruns": stats.overruns,
         "holds": stats.runner.holds,
         "watchdog_trips": stats.safety.watchdog_trips,
+        "watchdog_ticks": stats.safety.watchdog_ticks,
+        "watchdog_share": stats.watchdog_share,
+        "rejected_chunks": stats.runner.rejected_chunks,
+        "failed_inferences": stats.runner.failed_inferences,
+        "observe_errors": stats.observe_errors,
     }
 
 
