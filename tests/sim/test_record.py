@@ -76,6 +76,18 @@ def test_a_recording_that_fails_before_its_first_seed_leaves_no_staging(tmp_path
     assert (config.staging / "seed_00000000.failed").exists()
 
 
+def test_overwrite_refuses_an_out_that_is_not_a_dataset_before_recording(tmp_path) -> None:
+    from tvfdit.data.errors import UnsafeOutputError
+
+    config = RecordConfig(task="transfer_cube", episodes=1, out=tmp_path / "work", image_size=SIZE)
+    config.out.mkdir()
+    (config.out / "thesis.tex").write_text("keep me")
+    with pytest.raises(UnsafeOutputError, match=r"refusing to replace .*work: it holds \['thesis\.tex'\]"):
+        record_dataset(config, overwrite=True, progress=False)
+    assert (config.out / "thesis.tex").read_text() == "keep me"
+    assert not config.staging.exists()  # refused before a seed was recorded
+
+
 def test_resume_refuses_episodes_of_an_older_expert(tmp_path) -> None:
     config = RecordConfig(task="transfer_cube", episodes=1, out=tmp_path / "ds", image_size=SIZE)
     config.staging.mkdir(parents=True)

@@ -31,3 +31,8 @@ class VideoDecodeError(DatasetError):
 
 class NonFiniteValueError(DatasetError):
     """A numeric column holds NaN or inf."""
+
+
+class UnsafeOutputError(DatasetError, FileExistsError):
+    """A writer's output path holds something it must not replace: its own inputs, or a directory that
+    is not a dataset it wrote."""

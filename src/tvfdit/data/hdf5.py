@@ -26,7 +26,7 @@ from tqdm.auto import tqdm
 
 from tvfdit.data import v3_format as fmt
 from tvfdit.data.errors import DatasetError, DatasetFormatError, LengthMismatchError
-from tvfdit.data.lerobot_v3_write import LeRobotV3Writer, vector_feature, video_feature
+from tvfdit.data.lerobot_v3_write import LeRobotV3Writer, check_output, vector_feature, video_feature
 from tvfdit.data.video import VideoEncoding
 
 _OPTIONAL = {"/observations/qvel": "observation.velocity", "/observations/effort": "observation.effort"}
@@ -122,15 +122,18 @@ def convert_hdf5(
     """Convert ALOHA/ACT HDF5 episode files (or directories of them) into a v3 dataset at ``out``.
 
     Every episode gets the task ``task``. All files must have the same cameras, image sizes and keys.
-    Returns ``out``.
+    ``overwrite`` replaces a dataset at ``out``; an ``out`` that holds or lies inside the inputs, or
+    that is not a dataset, is refused (:class:`~tvfdit.data.errors.UnsafeOutputError`). Returns ``out``.
     """
     files = find_hdf5_files(paths)
     if not task:
         raise ValueError("convert_hdf5 needs a task (the instruction the policy is prompted with)")
+    inputs = [*([paths] if isinstance(paths, (str, Path)) else paths), *files]
+    check_output(out, overwrite=overwrite, inputs=inputs)  # before any file is opened
     with h5py.File(files[0], "r") as f:
         features, cams = _features(f)
     writer = LeRobotV3Writer(
-        out, fps, features, robot_type=robot_type, encoding=encoding, overwrite=overwrite
+        out, fps, features, robot_type=robot_type, encoding=encoding, overwrite=overwrite, inputs=inputs
     )
     with writer:
         bar = tqdm(files, desc="convert", unit="episode", disable=not progress)

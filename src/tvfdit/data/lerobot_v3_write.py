@@ -10,13 +10,20 @@
 Episodes go back to back into ``data/chunk-XXX/file-XXX.parquet`` (one row group per episode) and
 ``videos/<camera>/chunk-XXX/file-XXX.mp4``; a new file starts once one passes its size limit.
 Statistics (per episode in ``meta/episodes``, over the dataset in ``meta/stats.json``) are exact.
+
+The dataset is built in a hidden folder beside ``out`` and renamed to ``out`` by ``finalize``, so
+``out`` never holds a half-written dataset. An existing ``out`` is replaced only with
+``overwrite=True`` and only if it is a dataset as this writer leaves one; an ``out`` that is, holds
+or lies inside one of the ``inputs`` is refused (:func:`check_output`).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
-from collections.abc import Mapping, Sequence
+import uuid
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -25,11 +32,83 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from tvfdit.data import v3_format as fmt
-from tvfdit.data.errors import LengthMismatchError, MissingFeatureError, NonFiniteValueError
+from tvfdit.data.errors import (
+    LengthMismatchError,
+    MissingFeatureError,
+    NonFiniteValueError,
+    UnsafeOutputError,
+)
 from tvfdit.data.stats import FeatureStats, ImageStats, stats_to_json
 from tvfdit.data.video import VideoEncoding, VideoWriter
 
 _FRAME_BATCH = 64  # frames read at a time from an array-like (e.g. an h5py dataset)
+_DATASET_ENTRIES = frozenset({"meta", "data", "videos"})  # the top level of a dataset the writer leaves
+
+
+def check_output(root: str | Path, *, overwrite: bool, inputs: Iterable[str | Path] = ()) -> Path:
+    """``root`` resolved, if a writer may write a dataset there; :class:`UnsafeOutputError` otherwise.
+
+    Refused: a ``root`` that is, contains or lies inside one of ``inputs`` (the files or folders the
+    dataset is made from), and an existing non-empty ``root`` unless ``overwrite`` is set and it is a
+    LeRobotDataset v3 as this writer leaves one (``meta/info.json`` of v3.0; only ``meta/``,
+    ``data/`` and ``videos/`` at its top).
+    """
+    target = Path(root).expanduser().resolve()
+    for p in inputs:
+        src = Path(p).expanduser().resolve()
+        if src == target or target in src.parents or src in target.parents:
+            where = "is" if src == target else "contains" if target in src.parents else "lies inside"
+            raise UnsafeOutputError(
+                f"the output {target} {where} the input {src}: writing the dataset there would delete or "
+                "mix with its own input. Choose an output directory (--out) outside the inputs."
+            )
+    if not target.exists() or (target.is_dir() and not any(target.iterdir())):
+        return target
+    if not overwrite:
+        raise UnsafeOutputError(
+            f"{target} exists and is not empty; pass overwrite (--overwrite) to replace the dataset "
+            "there, or choose another output path"
+        )
+    why = _not_a_dataset(target)
+    if why is not None:
+        raise UnsafeOutputError(
+            f"refusing to replace {target}: {why}, so it is not a dataset this writer wrote. "
+            "Delete it yourself if it is meant to go, or choose another output path."
+        )
+    return target
+
+
+def _not_a_dataset(root: Path) -> str | None:
+    """Why ``root`` is not a LeRobotDataset v3 as the writer leaves one; None when it is one."""
+    if not root.is_dir():
+        return "it is not a directory"
+    extra = sorted(p.name for p in root.iterdir() if p.name not in _DATASET_ENTRIES)
+    if extra:
+        return f"it holds {extra[:5]} besides meta/, data/ and videos/"
+    info = root / fmt.INFO_PATH
+    try:
+        version = json.loads(info.read_text()).get("codebase_version")
+    except (OSError, ValueError, AttributeError) as e:
+        return f"{info} is missing or unreadable ({type(e).__name__})"
+    if version != fmt.CODEBASE_VERSION:
+        return f"{info} has codebase_version {version!r}, not {fmt.CODEBASE_VERSION!r}"
+    return None
+
+
+def _move_into_place(new: Path, target: Path) -> None:
+    """Rename the finished dataset ``new`` to ``target``. An old ``target`` is renamed aside first and
+    deleted only once ``new`` is in place, so an interruption leaves one of the two whole."""
+    if not target.exists():
+        os.replace(new, target)
+        return
+    old = target.with_name(f".{target.name}.replaced-{uuid.uuid4().hex[:8]}")
+    os.replace(target, old)
+    try:
+        os.replace(new, target)
+    except BaseException:
+        os.replace(old, target)
+        raise
+    shutil.rmtree(old)
 
 
 def video_feature(height: int, width: int) -> dict[str, Any]:
@@ -46,7 +125,11 @@ def vector_feature(dim: int, names: Sequence[str] | None = None, dtype: str = "f
 
 
 class LeRobotV3Writer:
-    """Builds a v3.0 dataset in ``root`` episode by episode; call :meth:`finalize` at the end."""
+    """Builds a v3.0 dataset in ``root`` episode by episode; call :meth:`finalize` at the end.
+
+    ``overwrite``: replace a dataset already at ``root``. ``inputs``: the files or folders the episodes
+    are read from; ``root`` must neither be, hold nor lie inside any of them (see :func:`check_output`).
+    """
 
     def __init__(
         self,
@@ -57,16 +140,13 @@ class LeRobotV3Writer:
         robot_type: str | None = None,
         encoding: VideoEncoding | None = None,
         overwrite: bool = False,
+        inputs: Iterable[str | Path] = (),
         data_files_size_mb: float = fmt.DATA_FILES_SIZE_MB,
         video_files_size_mb: float = fmt.VIDEO_FILES_SIZE_MB,
     ) -> None:
         self.root = Path(root)
-        if self.root.exists() and any(self.root.iterdir()):
-            if not overwrite:
-                raise FileExistsError(
-                    f"{self.root} exists and is not empty; pass overwrite=True or another path"
-                )
-            shutil.rmtree(self.root)
+        self._overwrite, self._inputs = overwrite, tuple(inputs)
+        self._target = check_output(self.root, overwrite=overwrite, inputs=self._inputs)
         self.fps, self.robot_type = int(fps), robot_type
         self.encoding = encoding or VideoEncoding()
         clash = [k for k in features if k in fmt.DEFAULT_FEATURES]
@@ -99,6 +179,9 @@ class LeRobotV3Writer:
         self._n_data_files = 0
         self._videos: dict[str, tuple[VideoWriter, int]] = {}
         self._n_video_files = dict.fromkeys(self._cams, 0)
+        # the dataset is built here and renamed to root by finalize (mkdir, not mkdtemp: umask modes)
+        self._dir = self._target.with_name(f".{self._target.name}.partial-{uuid.uuid4().hex[:8]}")
+        self._dir.mkdir(parents=True)
 
     @property
     def num_episodes(self) -> int:
@@ -192,7 +275,7 @@ class LeRobotV3Writer:
             self._data = None
         if self._data is None:
             chunk, file = fmt.chunk_file(self._n_data_files)
-            path = self.root / fmt.DATA_PATH.format(chunk_index=chunk, file_index=file)
+            path = self._dir / fmt.DATA_PATH.format(chunk_index=chunk, file_index=file)
             path.parent.mkdir(parents=True, exist_ok=True)
             self._data = (pq.ParquetWriter(path, self._schema), self._n_data_files, 0.0)
             self._n_data_files += 1
@@ -213,7 +296,7 @@ class LeRobotV3Writer:
             self._videos.pop(key)[0].close()
         if key not in self._videos:
             chunk, file = fmt.chunk_file(self._n_video_files[key])
-            path = self.root / fmt.VIDEO_PATH.format(video_key=key, chunk_index=chunk, file_index=file)
+            path = self._dir / fmt.VIDEO_PATH.format(video_key=key, chunk_index=chunk, file_index=file)
             self._videos[key] = (VideoWriter(path, self.fps, h, w, self.encoding), self._n_video_files[key])
             self._n_video_files[key] += 1
         writer, n = self._videos[key]
@@ -237,24 +320,20 @@ class LeRobotV3Writer:
 
     # ---------------------------------------------------------------------------------- finish
     def finalize(self) -> Path:
-        """Close the files and write ``meta/`` (info, stats, tasks, episodes). Returns the root."""
+        """Close the files, write ``meta/`` (info, stats, tasks, episodes) and move the dataset to the
+        root (replacing the dataset there, if ``overwrite``). Returns the root."""
         if not self._episodes:
             raise ValueError(f"no episodes were added to {self.root}")
-        if self._data is not None:
-            self._data[0].close()
-            self._data = None
-        for writer, _ in self._videos.values():
-            writer.close()
-        self._videos.clear()
-        meta = self.root / "meta"
-        episodes_path = self.root / fmt.EPISODES_PATH.format(chunk_index=0, file_index=0)
+        self._close_files()
+        meta = self._dir / "meta"
+        episodes_path = self._dir / fmt.EPISODES_PATH.format(chunk_index=0, file_index=0)
         episodes_path.parent.mkdir(parents=True, exist_ok=True)
         rows = [{**r, "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0} for r in self._episodes]
         pq.write_table(pa.Table.from_pylist(rows), episodes_path)
         tasks = pa.table(
             {"task_index": pa.array(list(self._tasks.values()), pa.int64()), "task": list(self._tasks)}
         ).replace_schema_metadata(fmt.tasks_schema_metadata())
-        pq.write_table(tasks, self.root / fmt.TASKS_PATH)
+        pq.write_table(tasks, self._dir / fmt.TASKS_PATH)
         stats = {k: s.result() for k, s in self._stats.items()}
         (meta / "stats.json").write_text(json.dumps(stats_to_json(stats), indent=4))
         info = fmt.make_info(
@@ -262,16 +341,40 @@ class LeRobotV3Writer:
             *self._sizes_mb,
         )  # fmt: skip
         (meta / "info.json").write_text(json.dumps(info, indent=4))
+        try:  # the root may have changed while the episodes were written
+            check_output(self._target, overwrite=self._overwrite, inputs=self._inputs)
+        except UnsafeOutputError as e:
+            raise UnsafeOutputError(f"{e} The finished dataset is kept in {self._dir}.") from e
+        _move_into_place(self._dir, self._target)
         return self.root
+
+    def _close_files(self) -> None:
+        if self._data is not None:
+            self._data[0].close()
+            self._data = None
+        for writer, _ in self._videos.values():
+            writer.close()
+        self._videos.clear()
+
+    def _discard(self) -> None:
+        """Close the files and delete the unfinished dataset (the root is left as it was)."""
+        try:
+            self._close_files()
+        finally:
+            shutil.rmtree(self._dir, ignore_errors=True)
 
     def __enter__(self) -> LeRobotV3Writer:
         return self
 
     def __exit__(self, exc_type: object, *exc: object) -> None:
-        if exc_type is None:
+        if exc_type is not None:
+            self._discard()
+            return
+        try:
             self.finalize()
-        else:  # leave no half-open files behind; the partial dataset is not readable
-            if self._data is not None:
-                self._data[0].close()
-            for writer, _ in self._videos.values():
-                writer.close()
+        except UnsafeOutputError:  # the root changed meanwhile: the finished dataset stays for the user
+            raise
+        except BaseException:
+            if self._dir.exists():
+                self._discard()
+            raise

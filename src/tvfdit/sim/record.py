@@ -142,11 +142,11 @@ def _stage_path(staging: Path, seed: int, ok: bool) -> Path:
 
 def _open_staging(config: RecordConfig, resume: bool, overwrite: bool) -> dict[int, bool]:
     """Create (or, resuming, check) the staging folder; returns the seeds already done -> kept?"""
+    from tvfdit.data.lerobot_v3_write import check_output
+
     staging, manifest = config.staging, config.manifest()
-    if config.out.exists() and any(config.out.iterdir()) and not overwrite:
-        raise FileExistsError(
-            f"{config.out} exists and is not empty; pass overwrite (--overwrite) or another --out"
-        )
+    # before any seed is recorded: an --out the writer would refuse to replace ends the run now
+    check_output(config.out, overwrite=overwrite, inputs=[staging])
     if staging.exists() and not resume:
         if not overwrite:
             raise FileExistsError(
@@ -384,7 +384,9 @@ def _write_dataset(config: RecordConfig, result: RecordResult, progress: bool) -
     features["observation.state"] = vector_feature(14, JOINT_NAMES)
     features["action"] = vector_feature(14, JOINT_NAMES)
     task_prompt = prompts.prompt_variants(config.task)[prompts.DEFAULT_VARIANT]
-    with LeRobotV3Writer(config.out, fps=FPS, features=features, robot_type="aloha", overwrite=True) as w:
+    with LeRobotV3Writer(
+        config.out, fps=FPS, features=features, robot_type="aloha", overwrite=True, inputs=[config.staging]
+    ) as w:
         for seed in tqdm(result.kept_seeds, desc="write dataset", unit="ep", disable=not progress):
             staged = _load_staged(config.staging, seed)
             data = {CAMERA_KEYS[c]: staged[f"image.{c}"] for c in config.cameras}
