@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 import json
+import os
+import re
+import shutil
+import stat
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -119,3 +124,76 @@ def test_hub_download_failure_is_explained(monkeypatch):
     monkeypatch.setattr(huggingface_hub, "snapshot_download", offline)
     with pytest.raises(DatasetFormatError, match="could not download dataset 'nobody/no-such-dataset'"):
         LeRobotV3Dataset("nobody/no-such-dataset")
+
+
+FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "lerobot_v3_aloha_small"
+needs_fixture = pytest.mark.skipif(not FIXTURE.exists(), reason="lerobot fixture not available")
+
+
+def copy_fixture(tmp_path: Path) -> Path:
+    """A writable copy of the dataset lerobot 0.6.1 wrote (the original may be read-only)."""
+    root = tmp_path / "lerobot"
+    shutil.copytree(FIXTURE, root, copy_function=shutil.copyfile)
+    for p in [root, *root.rglob("*")]:
+        p.chmod(p.stat().st_mode | stat.S_IWUSR)
+    return root
+
+
+@pytest.fixture(params=["ours", pytest.param("lerobot", marks=needs_fixture)])
+def any_v3(request, make_v3, tmp_path) -> Path:
+    """A dataset from our writer and one from lerobot's own (the fixture), to be damaged."""
+    return make_v3()[0] if request.param == "ours" else copy_fixture(tmp_path)
+
+
+@pytest.mark.parametrize("name", [DATA, "meta/episodes/chunk-000/file-000.parquet", "meta/tasks.parquet"])
+def test_truncated_parquet_is_a_format_error(any_v3, name):
+    path = any_v3 / name
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(
+        DatasetFormatError, match=rf"{re.escape(name)} cannot be read as parquet .*re-download"
+    ):
+        LeRobotV3Dataset(any_v3)
+
+
+@pytest.mark.parametrize("name", ["meta/info.json", "meta/stats.json"])
+def test_malformed_json_is_a_format_error(any_v3, name):
+    path = any_v3 / name
+    path.write_text(path.read_text()[:-10])
+    with pytest.raises(DatasetFormatError, match=rf"{re.escape(name)} is not valid JSON .*re-download"):
+        LeRobotV3Dataset(any_v3)
+
+
+@pytest.mark.parametrize("key", ["data_path", "video_path"])
+@pytest.mark.parametrize("where", ["parent", "absolute"])
+def test_path_templates_stay_inside_the_root(any_v3, tmp_path, key, where):
+    info_path = any_v3 / "meta/info.json"
+    info = json.loads(info_path.read_text())
+    outside = tmp_path / "elsewhere"
+    template = info[key]
+    # a complete copy of the files outside the root: the reader would read them if it followed the path
+    for p in any_v3.glob("data/**/*.parquet" if key == "data_path" else "videos/**/*.mp4"):
+        dest = outside / p.relative_to(any_v3)
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(p, dest)
+    info[key] = (
+        os.path.relpath(outside, any_v3) + "/" + template if where == "parent" else f"{outside}/{template}"
+    )
+    info_path.write_text(json.dumps(info))
+    with pytest.raises(
+        DatasetFormatError, match=r"info\.json: the path template .* lies outside the dataset root"
+    ):
+        LeRobotV3Dataset(any_v3)
+
+
+@needs_fixture
+def test_truncated_moov_first_video_fails_at_open(tmp_path):
+    """lerobot's MP4s put the header (with the frame count) first: a cut file still claims every frame."""
+    root = copy_fixture(tmp_path)
+    path = root / "videos/observation.images.cam_high/chunk-000/file-000.mp4"
+    path.write_bytes(path.read_bytes()[: int(path.stat().st_size * 0.9)])
+    with pytest.raises(
+        VideoDecodeError, match=r"cam_high/chunk-000/file-000\.mp4: frame 34 of episode 4 .* does not decode"
+    ):
+        LeRobotV3Dataset(root)
+    ds = LeRobotV3Dataset(copy_fixture(tmp_path / "intact"))  # an intact file passes the same check
+    assert ds.frames("observation.images.cam_high", 4, [34]).shape == (1, 64, 80, 3)

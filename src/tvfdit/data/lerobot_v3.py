@@ -9,7 +9,6 @@ keyframe before the wanted timestamp. Open it, then use :meth:`LeRobotV3Dataset.
 
 from __future__ import annotations
 
-import json
 import os
 import re
 from collections import OrderedDict
@@ -20,7 +19,6 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from tvfdit.data import v3_format as fmt
 from tvfdit.data.errors import (
@@ -97,8 +95,10 @@ def _column_to_numpy(col: pa.ChunkedArray, feature: dict[str, Any], n: int) -> n
 class LeRobotV3Dataset:
     """A LeRobotDataset v3.0 opened for reading.
 
-    ``source``: a local directory or a hub repo id. ``check_videos`` opens every video file once and
-    checks that it covers its episodes (fast; turns truncated files into errors at open time).
+    ``source``: a local directory or a hub repo id. ``check_videos`` opens every video file once,
+    checks that it covers its episodes and decodes the last frame an episode needs from it (fast;
+    turns truncated files into errors at open time, also those whose header still promises every
+    frame). Every file the metadata names must lie inside the root.
     """
 
     def __init__(
@@ -221,35 +221,55 @@ class LeRobotV3Dataset:
         return self._readers[path]
 
     def _check_videos(self) -> None:
-        ends: dict[Path, tuple[float, int]] = {}
+        last: dict[Path, tuple[VideoSpan, int]] = {}  # file -> span and index of its last episode
         for e in self.episodes.values():
             for span in e.videos.values():
-                if span.to_timestamp > ends.get(span.path, (-1.0, 0))[0]:
-                    ends[span.path] = (span.to_timestamp, e.index)
-        for path, (end, ep) in ends.items():
+                if span.path not in last or span.to_timestamp > last[span.path][0].to_timestamp:
+                    last[span.path] = (span, e.index)
+        for path, (span, ep) in last.items():
             if not path.exists():
                 raise DatasetFormatError(
                     f"video file {path} (episode {ep}) is missing; re-download the dataset"
                 )
             try:
                 with VideoReader(path, self.fps) as r:
-                    duration = r.duration
+                    self._check_video_end(r, span, ep)
             except VideoDecodeError as e:
                 raise VideoDecodeError(f"{e} [holds episodes up to {ep}]") from e
-            if duration + 0.5 / self.fps < end:
-                n_have, n_want = round(duration * self.fps), round(end * self.fps)
-                raise LengthMismatchError(
-                    f"video {path} has {n_have} frames ({duration:.3f}s) but episode {ep} ends at {end:.3f}s "
-                    f"(frame {n_want - 1}); the file is truncated or the episodes metadata is wrong. "
-                    "Re-encode or re-download it."
-                )
+
+    def _check_video_end(self, reader: VideoReader, span: VideoSpan, ep: int) -> None:
+        """The file's header covers ``span`` (of episode ``ep``, the file's last) and the span's last
+        frame decodes: a frame count in a header written before the frames (moov first) survives a
+        truncated file."""
+        duration, path, end = reader.duration, reader.path, span.to_timestamp
+        if duration + 0.5 / self.fps < end:
+            n_have, n_want = round(duration * self.fps), round(end * self.fps)
+            raise LengthMismatchError(
+                f"video {path} has {n_have} frames ({duration:.3f}s) but episode {ep} ends at {end:.3f}s "
+                f"(frame {n_want - 1}); the file is truncated or the episodes metadata is wrong. "
+                "Re-encode or re-download it."
+            )
+        frame = self.episodes[ep].length - 1
+        t = span.from_timestamp + frame / self.fps
+        try:
+            reader.read([t])
+        except VideoDecodeError as e:
+            raise VideoDecodeError(
+                f"video {path}: frame {frame} of episode {ep} (t={t:.3f}s), the last one the file must "
+                f"hold, does not decode although its header lists {round(duration * self.fps)} frames; "
+                "the file is truncated or damaged. Re-download or re-encode it."
+            ) from e
 
     # ---------------------------------------------------------------------------------- loading
     def _read_info(self) -> dict[str, Any]:
         path = self.root / fmt.INFO_PATH
         if not path.exists():
             raise DatasetFormatError(f"{path} is missing: {self.root} is not a LeRobotDataset")
-        info = json.loads(path.read_text())
+        info = fmt.read_json(path)
+        if not isinstance(info, dict):
+            raise DatasetFormatError(
+                f"{path} holds a JSON {type(info).__name__}, not an object; re-download or re-convert the dataset"
+            )
         version = info.get("codebase_version")
         if version != fmt.CODEBASE_VERSION:
             raise DatasetFormatError(
@@ -259,13 +279,17 @@ class LeRobotV3Dataset:
         for key in ("fps", "features", "data_path"):
             if key not in info:
                 raise DatasetFormatError(f"{path} lacks the key {key!r}")
+        if any(fmt.is_video(f) for f in info["features"].values()) and not info.get("video_path"):
+            raise DatasetFormatError(
+                f"{path} declares video features but no video_path; lerobot writes {fmt.VIDEO_PATH!r}"
+            )
         return info
 
     def _read_tasks(self) -> list[str]:
         path = self.root / fmt.TASKS_PATH
         if not path.exists():
             raise DatasetFormatError(f"{path} is missing; every v3 dataset lists its tasks there")
-        t = pq.read_table(path)
+        t = fmt.read_parquet(path)
         name = "task" if "task" in t.column_names else "__index_level_0__"
         if name not in t.column_names or "task_index" not in t.column_names:
             raise DatasetFormatError(f"{path} needs columns 'task_index' and 'task', has {t.column_names}")
@@ -286,35 +310,39 @@ class LeRobotV3Dataset:
         vid += [f"videos/{k}/{c}" for k in self.camera_keys for c in ("from_timestamp", "to_timestamp")]
         episodes: dict[int, Episode] = {}
         for path in files:
-            names = pq.read_schema(path).names
+            names = fmt.read_parquet_schema(path).names
             missing = [c for c in base + vid if c not in names]
             if missing:
                 raise MissingFeatureError(
                     f"episodes metadata {path} lacks columns {missing}; rewrite the metadata"
                 )
-            for r in pq.read_table(path, columns=base + vid).to_pylist():
-                data_file = self.root / self.info["data_path"].format(
-                    chunk_index=r["data/chunk_index"], file_index=r["data/file_index"]
-                )
-                videos = {
-                    k: VideoSpan(
-                        self.root
-                        / self.info["video_path"].format(
-                            video_key=k,
-                            chunk_index=r[f"videos/{k}/chunk_index"],
-                            file_index=r[f"videos/{k}/file_index"],
-                        ),
-                        float(r[f"videos/{k}/from_timestamp"]),
-                        float(r[f"videos/{k}/to_timestamp"]),
-                    )
-                    for k in self.camera_keys
-                }
-                ep = int(r["episode_index"])
-                episodes[ep] = Episode(
-                    ep, int(r["length"]), tuple(r["tasks"] or ()), int(r["dataset_from_index"]),
-                    int(r["dataset_to_index"]), data_file, videos,
-                )  # fmt: skip
+            for r in fmt.read_parquet(path, columns=base + vid).to_pylist():
+                episodes[int(r["episode_index"])] = self._episode(r)
         return episodes
+
+    def _episode(self, r: dict[str, Any]) -> Episode:
+        """One row of ``meta/episodes``; its files' paths from the templates, kept inside the root."""
+        data_file = fmt.path_in_root(
+            self.root,
+            self.info["data_path"],
+            chunk_index=r["data/chunk_index"],
+            file_index=r["data/file_index"],
+        )
+        videos = {
+            k: VideoSpan(
+                fmt.path_in_root(
+                    self.root, self.info["video_path"], video_key=k,
+                    chunk_index=r[f"videos/{k}/chunk_index"], file_index=r[f"videos/{k}/file_index"],
+                ),
+                float(r[f"videos/{k}/from_timestamp"]),
+                float(r[f"videos/{k}/to_timestamp"]),
+            )
+            for k in self.camera_keys
+        }  # fmt: skip
+        return Episode(
+            int(r["episode_index"]), int(r["length"]), tuple(r["tasks"] or ()), int(r["dataset_from_index"]),
+            int(r["dataset_to_index"]), data_file, videos,
+        )  # fmt: skip
 
     def _read_data(self) -> tuple[dict[str, np.ndarray], np.ndarray]:
         keys = [k for k, f in self.features.items() if fmt.is_numeric(f)]  # image/string columns: not read
@@ -324,7 +352,7 @@ class LeRobotV3Dataset:
         for fi, path in enumerate(files):
             if not path.exists():
                 raise DatasetFormatError(f"data file {path} is missing; re-download the dataset")
-            table = pq.read_table(path)
+            table = fmt.read_parquet(path)
             missing = [k for k in keys if k not in table.column_names]
             if missing:
                 raise MissingFeatureError(
@@ -366,4 +394,4 @@ class LeRobotV3Dataset:
 
     def _read_stats(self) -> dict[str, dict[str, np.ndarray]]:
         path = self.root / fmt.STATS_PATH
-        return stats_from_json(json.loads(path.read_text())) if path.exists() else {}
+        return stats_from_json(fmt.read_json(path)) if path.exists() else {}

@@ -14,11 +14,16 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.parquet as pq
+
+from tvfdit.data.errors import DatasetFormatError
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000
@@ -44,6 +49,52 @@ ALOHA_MOTORS: tuple[str, ...] = tuple(
     for side in ("left", "right")
     for j in ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper")
 )
+
+
+_DAMAGED = "the file is truncated or corrupt: re-download or re-convert the dataset"
+
+
+def read_json(path: Path) -> Any:
+    """The JSON in ``path``; :class:`DatasetFormatError` naming the file if it does not parse."""
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DatasetFormatError(f"{path} is not valid JSON ({e}); {_DAMAGED}") from e
+
+
+def read_parquet(path: Path, columns: Sequence[str] | None = None) -> pa.Table:
+    """``path`` read as a parquet table; :class:`DatasetFormatError` naming the file if it cannot be."""
+    try:
+        return pq.read_table(path, columns=columns)
+    except (pa.ArrowException, OSError) as e:
+        raise DatasetFormatError(
+            f"{path} cannot be read as parquet ({type(e).__name__}: {e}); {_DAMAGED}"
+        ) from e
+
+
+def read_parquet_schema(path: Path) -> pa.Schema:
+    """The schema of the parquet file ``path`` (:class:`DatasetFormatError` as :func:`read_parquet`)."""
+    try:
+        return pq.read_schema(path)
+    except (pa.ArrowException, OSError) as e:
+        raise DatasetFormatError(
+            f"{path} cannot be read as parquet ({type(e).__name__}: {e}); {_DAMAGED}"
+        ) from e
+
+
+def path_in_root(root: Path, template: str, **fields: Any) -> Path:
+    """``root / template.format(**fields)``, refused (:class:`DatasetFormatError`) if it lies outside
+    ``root``: an absolute path or ``..`` in a ``data_path``/``video_path`` of ``meta/info.json`` would
+    make a dataset read (and a cache sign) files that are not its own. The check is on the path as
+    written, so symlinks inside the root (a hub snapshot's links into its blob store) are fine."""
+    rel = template.format(**fields)
+    if not Path(os.path.abspath(root / rel)).is_relative_to(os.path.abspath(root)):
+        raise DatasetFormatError(
+            f"{root / INFO_PATH}: the path template {template!r} gives {rel!r}, which lies outside the "
+            f"dataset root {root}. Every file of a dataset must lie inside its root: fix the template "
+            f"(lerobot writes {DATA_PATH!r} and {VIDEO_PATH!r})."
+        )
+    return root / rel
 
 
 def chunk_file(n: int, chunks_size: int = CHUNKS_SIZE) -> tuple[int, int]:
