@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import json
+import os
+
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 import torch
 
@@ -157,3 +162,75 @@ def test_incomplete_cache_and_new_prompts_are_errors(tiny, tmp_path):
 def test_smolvlm_baseline_cannot_be_cached():
     with pytest.raises(ValueError, match="train it online"):
         encoder_fingerprint(None, get_preset("smolvlm2"))
+
+
+def _reopen(ds, policy, root):
+    """Open the cache under ``root`` for the dataset as it is on disk now."""
+    now = TrainingSamples(
+        LeRobotV3Dataset(ds.root), SampleConfig.from_policy(policy.config), load_images=False
+    )
+    return FeatureCache.open(root, policy.encoders, policy.config, now)
+
+
+def _swap(a, b):
+    tmp = a.with_name("swap.tmp")
+    os.replace(a, tmp)
+    os.replace(b, a)
+    os.replace(tmp, b)
+
+
+def test_changed_videos_or_data_are_detected(tiny, tmp_path):
+    ds, policy, samples = tiny
+    cache = _build(samples, policy, tmp_path / "cache")
+    assert _reopen(ds, policy, tmp_path / "cache").dir == cache.dir  # unchanged dataset: reused
+
+    # two cameras' videos swapped: the same frame count, so the reader cannot tell
+    left, right = (
+        ds.root / f"videos/observation.images.cam_{c}/chunk-000/file-000.mp4"
+        for c in ("left_wrist", "right_wrist")
+    )
+    _swap(left, right)
+    with pytest.raises(
+        CacheMismatchError,
+        match=r"cam_left_wrist/chunk-000/file-000\.mp4 \(.*content.*\).*delete .* run `tvfdit cache` again",
+    ):
+        _reopen(ds, policy, tmp_path / "cache")
+    with pytest.raises(CacheMismatchError, match="the dataset changed"):
+        _build(samples, policy, tmp_path / "cache")  # nor does a rebuild mix the two
+    _swap(left, right)  # back as they were
+    _reopen(ds, policy, tmp_path / "cache")
+
+    # one value of the data rewritten in place
+    data = ds.root / "data/chunk-000/file-000.parquet"
+    table = pq.read_table(data)
+    state = np.stack(table.column("observation.state").to_pylist()).astype(np.float32)
+    state[3, 0] += 1
+    col = pa.FixedSizeListArray.from_arrays(pa.array(state.ravel()), 14)
+    original, signed = data.read_bytes(), data.stat()
+    pq.write_table(
+        table.set_column(table.schema.get_field_index("observation.state"), "observation.state", col), data
+    )
+    with pytest.raises(CacheMismatchError, match=r"data/chunk-000/file-000\.parquet \(.*content.*\)"):
+        _reopen(ds, policy, tmp_path / "cache")
+
+    # same bytes, new modification time: refused, with the way to re-sign a cache that is still right
+    data.write_bytes(original)
+    os.utime(data, ns=(signed.st_atime_ns, signed.st_mtime_ns + 10**9))
+    with pytest.raises(
+        CacheMismatchError,
+        match=r"file-000\.parquet \(modification time\)\..*Only modification times changed.*dataset\.json",
+    ):
+        _reopen(ds, policy, tmp_path / "cache")
+    (cache.dir / "dataset.json").unlink()
+    _reopen(ds, policy, tmp_path / "cache")
+    _reopen(ds, policy, tmp_path / "cache")  # signed anew
+
+
+def test_a_cache_signed_without_the_files_is_refused(tiny, tmp_path):
+    ds, policy, samples = tiny
+    cache = _build(samples, policy, tmp_path / "cache")
+    path = cache.dir / "dataset.json"
+    old = {k: v for k, v in json.loads(path.read_text()).items() if k != "files"}  # an older cache
+    path.write_text(json.dumps(old))
+    with pytest.raises(CacheMismatchError, match="cannot tell whether they changed"):
+        _reopen(ds, policy, tmp_path / "cache")

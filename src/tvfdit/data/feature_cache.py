@@ -4,12 +4,14 @@ The encoders never train, so their output for a frame never changes. The cache s
 ``ROOT/<key>/`` where ``key`` is a hash of the :func:`encoder_fingerprint`::
 
     fingerprint.json                      # encoder config, weight hash, resolution, format version
-    dataset.json                          # which dataset (meta/info.json hash, episode lengths)
+    dataset.json                          # which dataset (meta/info.json hash, episode lengths,
+                                          #   size, mtime and sampled hash of every data/video file)
     vision/<camera key>/episode_000007.npy  # (frames, P, Dv) float16, one unit per (episode, camera)
     text/<sha1 of prompt>.npy             # (L, Dt) float16, one per prompt (after prompt overrides)
 
 A changed encoder (other weights, config or resolution) has another key, so it can never read a
-stale cache: :meth:`FeatureCache.open` raises :class:`CacheMismatchError` naming what differs.
+stale cache: :meth:`FeatureCache.open` raises :class:`CacheMismatchError` naming what differs. A
+changed dataset (a video re-encoded or swapped, a data file rewritten) is refused the same way.
 Every unit is written to a temporary file and renamed when complete, so an interrupted build
 leaves only finished units behind and a rerun computes just the missing ones.
 """
@@ -34,6 +36,7 @@ from tvfdit.data.windows import TrainingSamples, resize_images
 CACHE_FORMAT = "tvfdit-feature-cache"
 CACHE_VERSION = 1
 CACHE_DTYPE = np.float16
+SAMPLE_BYTES = 64 * 1024  # a file's signature hashes its first and last SAMPLE_BYTES (headers, index)
 
 
 class CacheMismatchError(ValueError):
@@ -98,12 +101,30 @@ def default_cache_root(dataset_root: str | os.PathLike) -> Path:
     return root.parent / f"{root.name}.tvfdit-cache"
 
 
+def file_signature(path: Path) -> dict[str, Any]:
+    """Size, mtime and sha256 of the first and last :data:`SAMPLE_BYTES` of ``path`` (all of a small
+    file): a re-encoded or swapped video changes its size or its header and index (an MP4's moov
+    sits at one end), a rewritten parquet file its footer."""
+    st = path.stat()
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        h.update(f.read(SAMPLE_BYTES))
+        if st.st_size > SAMPLE_BYTES:
+            f.seek(max(SAMPLE_BYTES, st.st_size - SAMPLE_BYTES))
+            h.update(f.read())
+    return {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "sample_sha256": h.hexdigest()}
+
+
 def dataset_signature(samples: TrainingSamples) -> dict[str, Any]:
+    """What the cached features of ``samples``' dataset depend on: ``meta/info.json``, the episode
+    lengths and the :func:`file_signature` of every episodes metadata, data and video file."""
     ds = samples.dataset
-    info = (Path(ds.root) / "meta" / "info.json").read_bytes()
+    root = Path(ds.root)
+    info = (root / "meta" / "info.json").read_bytes()
     return {
         "info_sha256": hashlib.sha256(info).hexdigest(),
         "episodes": {str(ep): ds.episode(ep).length for ep in ds.episode_indices},
+        "files": {p.relative_to(root).as_posix(): file_signature(p) for p in ds.files()},
     }
 
 
@@ -327,6 +348,8 @@ def _check_or_write_meta(dir: Path, fp: dict[str, Any], signature: dict[str, Any
         path = dir / name
         if path.exists():
             have = json.loads(path.read_text())
+            if name == "dataset.json" and want != have:
+                raise _dataset_changed(dir, want, have)
             diff = _diff(want, have)
             if diff:
                 raise CacheMismatchError(
@@ -334,6 +357,48 @@ def _check_or_write_meta(dir: Path, fp: dict[str, Any], signature: dict[str, Any
                 )
         else:
             _write_json_atomic(path, want)
+
+
+def _dataset_changed(dir: Path, now: dict[str, Any], then: dict[str, Any]) -> CacheMismatchError:
+    """The error for a dataset that is not the one the cache in ``dir`` was built from: which files
+    (and which of size, content, modification time) or which metadata changed, and how to rebuild."""
+    resign = f"delete {dir / 'dataset.json'} and it is signed anew on next use"
+    rebuild = f"Rebuild it: delete {dir} and run `tvfdit cache` again with the same options"
+    if "files" not in then:
+        return CacheMismatchError(
+            f"the feature cache {dir} was built before caches recorded their dataset's video and data "
+            f"files, so it cannot tell whether they changed since. {rebuild}; if you are sure they did "
+            f"not, {resign}."
+        )
+    changed = _changed_files(now["files"], then["files"])
+    changed += _diff(*({k: v for k, v in d.items() if k != "files"} for d in (now, then)))
+    hint = ""
+    if all(c.endswith("(modification time)") for c in changed):
+        hint = (
+            f" Only modification times changed (a copy that kept none?): if the files are the same, {resign}."
+        )
+    more = " ..." if len(changed) > 4 else ""
+    return CacheMismatchError(
+        f"the dataset changed since the feature cache {dir} was built, so its features would be stale: "
+        f"{'; '.join(changed[:4])}{more}. {rebuild}.{hint}"
+    )
+
+
+def _changed_files(now: dict[str, dict], then: dict[str, dict]) -> list[str]:
+    """``"<file> (<what changed>)"`` for each file whose :func:`file_signature` differs."""
+    out = []
+    for name in sorted(set(now) | set(then)):
+        a, b = now.get(name), then.get(name)
+        if a == b:
+            continue
+        if a is None or b is None:
+            out.append(f"{name} ({'gone' if a is None else 'new'})")
+            continue
+        what = [f"size {b['size']} -> {a['size']} bytes"] if a["size"] != b["size"] else []
+        what += ["content"] if a["sample_sha256"] != b["sample_sha256"] else []
+        what += ["modification time"] if a["mtime_ns"] != b["mtime_ns"] else []
+        out.append(f"{name} ({', '.join(what)})")
+    return out
 
 
 # ---------------------------------------------------------------------------------------------- read

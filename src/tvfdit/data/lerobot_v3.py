@@ -141,6 +141,14 @@ class LeRobotV3Dataset:
             raise IndexError(f"episode {ep} is not in {self.root} (episodes {self.episode_indices[:5]}...)")
         return self.episodes[ep]
 
+    def files(self) -> list[Path]:
+        """The episodes metadata, data and video files the dataset's frames come from, sorted."""
+        out = set((self.root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+        for e in self.episodes.values():
+            out.add(e.data_file)
+            out.update(span.path for span in e.videos.values())
+        return sorted(out)
+
     def require(self, key: str) -> dict[str, Any]:
         """The ``info.json`` feature ``key``; :class:`MissingFeatureError` naming what exists otherwise."""
         if key not in self.features:
