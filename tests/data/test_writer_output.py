@@ -89,3 +89,22 @@ def test_a_failed_write_leaves_the_old_dataset_whole(tmp_path):
         raise RuntimeError("interrupted")
     assert _snapshot(root) == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]
+
+
+def test_an_empty_folder_or_a_mount_point_is_written_in_place(tmp_path, monkeypatch):
+    root = tmp_path / "out"
+    root.mkdir()
+    writer = LeRobotV3Writer(root, 50, {"action": vector_feature(2)})
+    with pytest.raises(RuntimeError, match="interrupted"), writer as w:
+        w.add_episode({"action": np.zeros((3, 2))}, task="t")
+        raise RuntimeError("interrupted")
+    assert root.is_dir() and not any(root.iterdir())  # emptied again, not removed
+    _write(root, 2)
+    assert LeRobotV3Dataset(root).num_episodes == 2 and sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    # a mount point cannot be renamed: its old dataset is replaced in place
+    import tvfdit.data.lerobot_v3_write as write
+
+    monkeypatch.setattr(write.os.path, "ismount", lambda p: Path(p) == root)
+    monkeypatch.setattr(write, "_move_into_place", lambda *a: pytest.fail("a mount point was renamed"))
+    _write(root, 1, overwrite=True)
+    assert LeRobotV3Dataset(root).num_episodes == 1 and sorted(p.name for p in tmp_path.iterdir()) == ["out"]

@@ -12,9 +12,11 @@ Episodes go back to back into ``data/chunk-XXX/file-XXX.parquet`` (one row group
 Statistics (per episode in ``meta/episodes``, over the dataset in ``meta/stats.json``) are exact.
 
 The dataset is built in a hidden folder beside ``out`` and renamed to ``out`` by ``finalize``, so
-``out`` never holds a half-written dataset. An existing ``out`` is replaced only with
-``overwrite=True`` and only if it is a dataset as this writer leaves one; an ``out`` that is, holds
-or lies inside one of the ``inputs`` is refused (:func:`check_output`).
+``out`` never holds a half-written dataset and an old dataset there is removed only once the new one
+is whole. An existing ``out`` is replaced only with ``overwrite=True`` and only if it is a dataset as
+this writer leaves one; an ``out`` that is, holds or lies inside one of the ``inputs`` is refused
+(:func:`check_output`). An ``out`` that is an empty folder, or a mount point (which cannot be
+renamed), is written in place instead; a failed write empties it again.
 """
 
 from __future__ import annotations
@@ -93,6 +95,16 @@ def _not_a_dataset(root: Path) -> str | None:
     if version != fmt.CODEBASE_VERSION:
         return f"{info} has codebase_version {version!r}, not {fmt.CODEBASE_VERSION!r}"
     return None
+
+
+def _empty(folder: Path) -> None:
+    """Delete what ``folder`` holds (it was empty, a dataset :func:`check_output` accepted, or what
+    this writer put there), keeping the folder itself."""
+    for p in folder.iterdir():
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
 
 
 def _move_into_place(new: Path, target: Path) -> None:
@@ -179,9 +191,14 @@ class LeRobotV3Writer:
         self._n_data_files = 0
         self._videos: dict[str, tuple[VideoWriter, int]] = {}
         self._n_video_files = dict.fromkeys(self._cams, 0)
-        # the dataset is built here and renamed to root by finalize (mkdir, not mkdtemp: umask modes)
-        self._dir = self._target.with_name(f".{self._target.name}.partial-{uuid.uuid4().hex[:8]}")
-        self._dir.mkdir(parents=True)
+        t = self._target
+        self._in_place = t.is_dir() and (not any(t.iterdir()) or os.path.ismount(t))
+        if self._in_place:  # empty (nothing to lose) or a mount point: the old dataset goes now
+            _empty(t)
+            self._dir = t
+        else:  # built here and renamed to the root by finalize (mkdir, not mkdtemp: umask modes)
+            self._dir = t.with_name(f".{t.name}.partial-{uuid.uuid4().hex[:8]}")
+            self._dir.mkdir(parents=True)
 
     @property
     def num_episodes(self) -> int:
@@ -341,6 +358,8 @@ class LeRobotV3Writer:
             *self._sizes_mb,
         )  # fmt: skip
         (meta / "info.json").write_text(json.dumps(info, indent=4))
+        if self._in_place:
+            return self.root
         try:  # the root may have changed while the episodes were written
             check_output(self._target, overwrite=self._overwrite, inputs=self._inputs)
         except UnsafeOutputError as e:
@@ -357,11 +376,14 @@ class LeRobotV3Writer:
         self._videos.clear()
 
     def _discard(self) -> None:
-        """Close the files and delete the unfinished dataset (the root is left as it was)."""
+        """Close the files and delete the unfinished dataset (the root is left as it was, or empty)."""
         try:
             self._close_files()
         finally:
-            shutil.rmtree(self._dir, ignore_errors=True)
+            if self._in_place:
+                _empty(self._dir)
+            else:
+                shutil.rmtree(self._dir, ignore_errors=True)
 
     def __enter__(self) -> LeRobotV3Writer:
         return self
