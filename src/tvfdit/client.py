@@ -36,11 +36,34 @@ _NO_PROXY = {"proxy": None} if "proxy" in inspect.signature(connect).parameters 
 
 
 class ServerError(RuntimeError):
-    """The server refused or failed a request; the message is the server's explanation."""
+    """The server refused or failed a request; the message is the server's explanation.
+
+    ``code``: the server's error kind where it gave one: ``bad_request`` (this client's fault),
+    ``inference_failed`` / ``internal`` (the server's), ``overloaded`` / ``refused`` (not admitted).
+    """
+
+    def __init__(self, message: str, code: str | None = None) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+PROTOCOL = 2  # the server protocol this client speaks (request ids echoed in replies)
+PRIORITY_HEADER = "X-Tvfdit-Priority"
+
+
+def _closed(uri: str, exc: ConnectionClosed) -> str:
+    rcvd = exc.rcvd
+    return f"connection to {uri} closed ({f'code {rcvd.code}: {rcvd.reason}' if rcvd else 'no close frame'})"
 
 
 class PolicyClient:
-    """A websocket connection to a policy server. Thread-safe: one request at a time."""
+    """A websocket connection to a policy server. Thread-safe: one request at a time.
+
+    ``priority=True`` claims the server's reserved robot slot: this connection's requests go before
+    every other client's (``priority_token``: the server's secret for it, if it has one). Each request
+    carries an id; a reply whose id is not the current request's (the late answer to a request that
+    timed out) is discarded and counted in ``late_replies``.
+    """
 
     def __init__(
         self,
@@ -48,14 +71,18 @@ class PolicyClient:
         token: str | None = None,
         open_timeout_s: float = 10.0,
         timeout_s: float | None = 60.0,
+        priority: bool = False,
+        priority_token: str | None = None,
     ) -> None:
         self.uri, self.timeout_s = uri, timeout_s
-        headers = {"Authorization": f"Bearer {token}"} if token else None
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        if priority or priority_token:
+            headers[PRIORITY_HEADER] = priority_token or "1"
         self._stack = contextlib.ExitStack()  # enter the connection the way websockets >= 17 asks
         try:
             connection = connect(
                 uri,
-                additional_headers=headers,
+                additional_headers=headers or None,
                 open_timeout=open_timeout_s,
                 compression=None,  # images do not compress; deflate would only add latency
                 max_size=None,  # replies are small action chunks from a server we chose
@@ -68,33 +95,67 @@ class PolicyClient:
                 f"{uri} refused the connection: HTTP {exc.response.status_code} {body}"
             ) from exc
         self._lock = threading.Lock()
-        self.metadata: dict[str, Any] = unpack(self._ws.recv(timeout_s))
-        if self.metadata.get("type") != "metadata":
-            raise ServerError(f"{uri} did not start with metadata; is it a tvfdit policy server?")
+        self._next_id = 0
+        self.late_replies = 0
+        self.metadata: dict[str, Any] = self._first_message()
         self.spec = PolicySpec.from_dict(self.metadata)
         self.max_message_bytes = int(self.metadata["max_message_bytes"])
+        self.priority = bool(self.metadata.get("priority", False))
+
+    def _first_message(self) -> dict[str, Any]:
+        """The server's metadata, or :class:`ServerError` if it did not admit this connection."""
+        try:
+            first = unpack(self._ws.recv(self.timeout_s))
+        except ConnectionClosed as exc:
+            self.close()
+            raise ServerError(f"{self.uri} refused the connection: {_closed(self.uri, exc)}") from exc
+        if isinstance(first, dict) and first.get("type") == "error":
+            self.close()
+            code = first.get("code")
+            raise ServerError(f"{self.uri} refused the connection: {code}: {first.get('error')}", code)
+        if not isinstance(first, dict) or first.get("type") != "metadata":
+            self.close()
+            raise ServerError(f"{self.uri} did not start with metadata; is it a tvfdit policy server?")
+        if int(first.get("protocol", 0)) < PROTOCOL:
+            self.close()
+            raise ServerError(
+                f"{self.uri} speaks protocol {first.get('protocol')}, this client needs {PROTOCOL} (replies "
+                "matched to requests by id); update tvfdit on the server"
+            )
+        return first
 
     def request(self, message: dict[str, Any], check_size: bool = True) -> dict[str, Any]:
-        """Send one request and return the reply; raises :class:`ServerError` for an error reply."""
-        payload = pack(message)
-        if check_size and len(payload) > self.max_message_bytes:
-            raise ServerError(
-                f"message of {len(payload)} bytes exceeds the server's limit of {self.max_message_bytes}; "
-                "send fewer/smaller images or start the server with a larger --max-message-mb"
-            )
+        """Send one request and return its reply; raises :class:`ServerError` for an error reply."""
         with self._lock:
+            self._next_id += 1
+            rid = self._next_id
+            payload = pack({**message, "id": rid})
+            if check_size and len(payload) > self.max_message_bytes:
+                raise ServerError(
+                    f"message of {len(payload)} bytes exceeds the server's limit of {self.max_message_bytes}; "
+                    "send fewer/smaller images or start the server with a larger --max-message-mb"
+                )
             try:
                 self._ws.send(payload)
-                reply = unpack(self._ws.recv(self.timeout_s))
+                reply = self._reply_to(rid)
             except ConnectionClosed as exc:
-                rcvd = exc.rcvd
-                why = f"code {rcvd.code}: {rcvd.reason}" if rcvd is not None else "no close frame"
-                raise ServerError(f"connection to {self.uri} closed ({why})") from exc
+                raise ServerError(_closed(self.uri, exc)) from exc
             except TimeoutError as exc:
-                raise ServerError(f"no reply from {self.uri} within {self.timeout_s} s") from exc
+                raise ServerError(f"no reply from {self.uri} within {self.timeout_s} s", "timeout") from exc
         if reply.get("type") == "error":
-            raise ServerError(f"{reply.get('code', 'error')}: {reply.get('error')}")
+            code = reply.get("code")
+            raise ServerError(f"{code or 'error'}: {reply.get('error')}", code)
         return reply
+
+    def _reply_to(self, rid: int) -> dict[str, Any]:
+        """The reply with id ``rid``; replies to earlier requests (they timed out) are dropped."""
+        deadline = None if self.timeout_s is None else time.monotonic() + self.timeout_s
+        while True:
+            left = None if deadline is None else max(deadline - time.monotonic(), 0.0)
+            reply = unpack(self._ws.recv(left))
+            if isinstance(reply, dict) and reply.get("id") == rid:
+                return reply
+            self.late_replies += 1
 
     def infer(self, observation: dict[str, Any]) -> dict[str, Any]:
         """``{"actions": float32 (H, A), "tick", "timing": {decode_ms, queue_ms, infer_ms, server_ms}}``."""

@@ -158,6 +158,23 @@ def test_prompt_features_are_computed_once(tiny_cfg, tiny_policy, monkeypatch):
     assert torch.equal(a[0], b[1]) and torch.equal(a[1], b[0])
 
 
+def test_prompt_cache_keeps_the_most_recently_used_within_its_bound(tiny_policy, monkeypatch):
+    calls = []
+    real = tiny_policy.encoders.encode_text
+    monkeypatch.setattr(tiny_policy.encoders, "encode_text", lambda p: calls.append(list(p)) or real(p))
+    tiny_policy.prompt_cache_size = 2
+    first = tiny_policy.encode_prompts(["a"])
+    tiny_policy.encode_prompts(["b"])
+    tiny_policy.encode_prompts(["a"])  # a is now the most recently used
+    tiny_policy.encode_prompts(["c"])  # evicts b, not a
+    assert [key[0] for key in tiny_policy._prompt_cache] == ["a", "c"]
+    for i in range(10):  # a server fed ever new prompts keeps only the bound
+        tiny_policy.encode_prompts([f"prompt {i}"])
+    assert len(tiny_policy._prompt_cache) == 2
+    assert torch.equal(tiny_policy.encode_prompts(["a", "x", "y", "a"])[0], first[0])  # more than the bound
+    assert calls[:4] == [["a"], ["b"], ["c"], ["prompt 0"]]
+
+
 def test_deployment_checkpoint_without_text_tower(tiny_cfg, tiny_policy, tmp_path):
     policy = _perturbed(tiny_policy)
     prompts = ["transfer the cube", "insert the peg"]

@@ -25,6 +25,22 @@ def test_bench_runtime_text_output(capsys):
     assert "period error" in text and "(target p99 <= 2 ms)" in text and "overhead" in text
 
 
+def test_bench_server_reports_the_robots_round_trip_beside_flooders(capsys):
+    argv = ["bench", "server", "--flooders", "0,3", "--max-connections", "2", "--seconds", "0.6",
+            "--image-size", "32", "--service-ms", "5", "--json"]  # fmt: skip
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [r["flooders"] for r in out["runs"]] == [0, 3] and out["request_mib"] > 0
+    quiet, flooded = out["runs"]
+    assert quiet["server"]["refused"] == 0 and quiet["flood"] == {}
+    assert flooded["flood"]["connected"] == 2 and flooded["server"]["refused"] == 1  # beyond the cap
+    assert flooded["flood"]["requests"] > 10  # they did flood
+    for r in out["runs"]:
+        robot = r["robot"]
+        assert robot["priority"] and robot["requests"] >= 20 and robot["errors"] == {}
+        assert 5 <= robot["rtt_ms"]["p50"] <= robot["rtt_ms"]["p99"] < 500 and robot["over_watchdog"] == 0
+
+
 def episode(n=40, image_size=(224, 224)) -> Episode:
     d = aloha_description(image_size=image_size)
     home = np.asarray(d.home, np.float32)

@@ -28,7 +28,7 @@ def model_input(spec, seed=0, tick=7):
 
 def serve(infer, spec, **config):
     return ServerThread(
-        PolicyServer(infer, spec, ServerConfig(host="127.0.0.1", port=0, **config), checkpoint="fake")
+        PolicyServer(infer, spec, ServerConfig(host="127.0.0.1", port=0, **config), label="fake")
     )
 
 
@@ -40,17 +40,19 @@ def test_round_trip_equals_in_process_inference():
     with serve(PolicyInference(policy, seed=0), spec) as server, PolicyClient(server.uri) as client:
         meta = client.metadata
         assert meta["cameras"] == list(spec.cameras) and meta["image_size"] == [16, 16]
-        assert (meta["action_dim"], meta["chunk_size"], meta["control_hz"], meta["checkpoint"]) == (
+        assert (meta["action_dim"], meta["chunk_size"], meta["control_hz"], meta["label"]) == (
             14,
             32,
             50.0,
             "fake",
         )
+        assert meta["protocol"] == 2 and meta["priority"] is False
         assert client.spec == spec
         reply = client.infer(obs)
     assert reply["actions"].dtype == np.float32 and reply["actions"].shape == (32, 14)
     np.testing.assert_array_equal(reply["actions"], local)  # bit-identical through the wire
     assert reply["tick"] == 7 and set(reply["timing"]) == {"decode_ms", "queue_ms", "infer_ms", "server_ms"}
+    assert reply["id"] == 1  # the client's first request id, echoed
     assert reply["timing"]["server_ms"] >= reply["timing"]["infer_ms"] > 0
     seen = policy.seen[-1]["images"]["top"]  # (B, T, 3, H, W) built from (T, H, W, 3)
     np.testing.assert_array_equal(seen[0].permute(0, 2, 3, 1).numpy(), obs["images"]["top"])

@@ -73,3 +73,27 @@ def test_spec_round_trips_through_a_dict_and_validates():
     assert PolicySpec.from_dict({**spec.to_dict(), "unrelated": 1}) == spec
     with pytest.raises(ValueError, match="n_frames=0"):
         small_spec(n_frames=0)
+
+
+def test_state_and_tick_must_be_finite_and_in_range():
+    spec = small_spec(state_dim=3)
+    for state in (
+        np.array([0.0, 3e38, 0.0], np.float32),
+        np.array([0.0, 1e300, 0.0]),
+        np.array([np.inf, 0, 0.0]),
+    ):
+        with pytest.raises(ObservationError, match=r"state'\]\[\d\] = .* not finite or beyond \+-1e\+06"):
+            validate_model_input(model_input(spec, state=state), spec)
+    ok = validate_model_input(model_input(spec, state=np.array([-1e6, 0.5, 1e6]), tick=2.0), spec)
+    assert ok["state"].dtype == np.float32 and ok["tick"] == 2 and isinstance(ok["tick"], int)
+    for tick in (1e30, 2**63, 0.5, "3", None, False):
+        with pytest.raises(ObservationError, match="observation\\['tick'\\]"):
+            validate_model_input(model_input(small_spec(), tick=tick), small_spec())
+    with pytest.raises(ObservationError, match="2001 characters"):
+        validate_model_input(model_input(small_spec(), prompt="x" * 2001), small_spec())
+
+
+def test_model_input_errors_share_the_runtime_class():
+    from tvfdit.models.inputs import ObservationError as ModelObservationError
+
+    assert issubclass(ModelObservationError, ObservationError)

@@ -30,6 +30,8 @@ def test_refuses_to_encode_objects():
         pack({"x": np.array([1, "a"], dtype=object)})
     with pytest.raises(WireError, match="type set"):
         pack({1, 2})
+    with pytest.raises(WireError, match=r"cannot send the integer 10{30}: msgpack integers"):
+        pack({"tick": 10**30})
 
 
 def fake_array(**changes):

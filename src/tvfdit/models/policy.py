@@ -11,6 +11,7 @@ import json
 import os
 import shutil
 import tempfile
+from collections import OrderedDict
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -66,9 +67,12 @@ class TVFDiTPolicy(nn.Module):
         self.trained_prompts: list[str] = []
         # prompt -> text features (L, Dt): precomputed ones of a deployment checkpoint (no text tower) ...
         self.prompt_table: dict[str, torch.Tensor] = {}
-        # ... and, when ``cache_prompts``, those computed so far (the text tower is frozen: they never change)
+        # ... and, when ``cache_prompts``, the ``prompt_cache_size`` most recently used of those computed so
+        # far (the text tower is frozen: they never change; the bound keeps a server fed with ever new
+        # prompts from growing without end)
         self.cache_prompts = True
-        self._prompt_cache: dict[tuple[str, torch.device, torch.dtype], torch.Tensor] = {}
+        self.prompt_cache_size = 64
+        self._prompt_cache: OrderedDict[tuple[str, torch.device, torch.dtype], torch.Tensor] = OrderedDict()
 
     # ------------------------------------------------------------------ normalisation
     def set_normalization(
@@ -143,11 +147,17 @@ class TVFDiTPolicy(nn.Module):
         if not self.cache_prompts:
             return self.encoders.encode_text(prompts)
         key = lambda p: (p, self.device, self.encoders.text_tower.dtype)  # noqa: E731
-        new = sorted({p for p in prompts if key(p) not in self._prompt_cache})
+        cache = self._prompt_cache
+        new = sorted({p for p in prompts if key(p) not in cache})
+        found = {p: cache[key(p)] for p in set(prompts) - set(new)}
         if new:
-            for p, feats in zip(new, self.encoders.encode_text(new)):
-                self._prompt_cache[key(p)] = feats
-        return torch.stack([self._prompt_cache[key(p)] for p in prompts])
+            found.update(zip(new, self.encoders.encode_text(new)))
+        for p in dict.fromkeys(prompts):  # least recently used first out, beyond the bound
+            cache[key(p)] = found[p]
+            cache.move_to_end(key(p))
+        while len(cache) > max(self.prompt_cache_size, 0):
+            cache.popitem(last=False)
+        return torch.stack([found[p] for p in prompts])
 
     def condition(self, obs: Mapping[str, Any]) -> torch.Tensor:
         """Condition tokens (B, N, D) of an observation (or a batch with cached features)."""

@@ -1,5 +1,6 @@
 """``tvfdit bench runtime``: control-period accuracy at 50 Hz with a fake model of a given latency,
-and the policy server's loopback round trip for a 3-camera observation.
+and the policy server's loopback round trip for a 3-camera observation (``tvfdit bench server``, the
+round trip under load, is in :mod:`tvfdit.runtime.bench_server`).
 
 The loop drives the stand-in simulator (rendering its cameras every tick) through the real runner,
 safety layer and control loop; only the model is fake (it sleeps for its latency, like a GPU call
@@ -27,6 +28,9 @@ def register_bench(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--realtime-priority", type=int, default=None, help="SCHED_FIFO priority of the loop")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
+    from tvfdit.runtime import bench_server  # ``tvfdit bench server``: the robot beside flooding clients
+
+    bench_server.register(sub)
 
 
 def bench_loop(

@@ -20,8 +20,12 @@ def _add_token_args(p: argparse.ArgumentParser) -> None:
 
 def _token(args: argparse.Namespace) -> str | None:
     if args.token_file is not None:
-        return args.token_file.read_text().strip() or None
+        return _secret(args.token_file)
     return args.token
+
+
+def _secret(path: Path | None) -> str | None:
+    return None if path is None else (path.read_text().strip() or None)
 
 
 def _share(text: str) -> float:
@@ -70,6 +74,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help="exit with an error (code 1) when the watchdog held more than this share of the "
                      "ticks (default 0.1: a run that mostly held is no success)")  # fmt: skip
     run.add_argument("--json", action="store_true", help="print the stats as one JSON object")
+    run.add_argument("--priority-token-file", type=Path, default=None,
+                     help="--server: the server's priority token, for the robot's priority slot")  # fmt: skip
     _add_token_args(run)
     run.set_defaults(func=run_command)
 
@@ -79,7 +85,16 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--host", default="127.0.0.1", help="interface to bind (0.0.0.0 exposes it: set a token)"
     )
     serve.add_argument("--port", type=int, default=8000)
-    serve.add_argument("--max-message-mb", type=float, default=16.0, help="largest request accepted")
+    serve.add_argument("--max-message-mb", type=float, default=None,
+                       help="largest request accepted (default: twice a full observation of the policy)")  # fmt: skip
+    serve.add_argument("--max-connections", type=int, default=8,
+                       help="ordinary clients at once; the robot's priority slot comes on top")  # fmt: skip
+    serve.add_argument("--priority-token-file", type=Path, default=None,
+                       help="file whose first line a client must send to claim the robot's priority slot "
+                       "(default: the first client that claims it gets it)")  # fmt: skip
+    serve.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
+                       help="a browser origin allowed to connect, e.g. http://localhost:3000 (repeatable; "
+                       "default: browsers are refused)")  # fmt: skip
     serve.add_argument("--control-hz", type=float, default=50.0, help="control rate announced to clients")
     serve.add_argument("--device", default=None, help="torch device (default: cpu)")
     serve.add_argument(
@@ -171,7 +186,9 @@ def _run(args: argparse.Namespace) -> int:
     elif args.server is not None:
         from tvfdit.client import PolicyClient
 
-        client = PolicyClient(args.server, token=_token(args))
+        client = PolicyClient(  # the robot: its requests go before any other client's
+            args.server, token=_token(args), priority=True, priority_token=_secret(args.priority_token_file)
+        )
         infer, spec = client.infer_chunk, client.spec
     else:
         episode = Episode.load(args.playback)
@@ -257,8 +274,11 @@ def serve_command(args: argparse.Namespace) -> int:
         host=args.host,
         port=args.port,
         token=_token(args),
-        max_message_bytes=int(args.max_message_mb * 2**20),
+        max_message_bytes=None if args.max_message_mb is None else int(args.max_message_mb * 2**20),
         control_hz=args.control_hz,
+        max_connections=args.max_connections,
+        priority_token=_secret(args.priority_token_file),
+        allowed_origins=tuple(args.allow_origin),
     )
     if config.host not in ("127.0.0.1", "localhost", "::1") and config.token is None:
         print(
@@ -266,7 +286,7 @@ def serve_command(args: argparse.Namespace) -> int:
         )
     infer = _load_policy(args.checkpoint, args.device, args.seed, args.dtype)
     print(f"policy warmed up in {infer.warm_up():.1f} s")
-    server = PolicyServer(infer, infer.spec, config, checkpoint=str(args.checkpoint))
+    server = PolicyServer(infer, infer.spec, config)  # no checkpoint path: clients need not know the disk
     print(f"serving {args.checkpoint} on ws://{config.host}:{config.port} (health: /healthz); Ctrl-C stops")
     server.serve_forever()
     return 0

@@ -22,7 +22,20 @@ import numpy as np
 
 
 class ObservationError(ValueError):
-    """An observation does not match the policy; the message names the field and the fix."""
+    """An observation does not match the policy; the message names the field and the fix.
+
+    The model's own input errors (:class:`tvfdit.models.inputs.ObservationError`) derive from it, so a
+    caller such as the policy server tells the sender's mistakes from the model's failures by this class.
+    """
+
+
+# Bounds of a model input that no real observation comes near. A state is in robot units (rad, m, N):
+# beyond 1e6 it is a wrong unit or a corrupted reading, and the model's float arithmetic would
+# overflow long before 3.4e38. A prompt is a task instruction; 2000 characters also bound the memory of
+# the policy's prompt cache. A tick is echoed in the reply, so it must fit msgpack's 64-bit integers.
+STATE_ABS_LIMIT = 1e6
+MAX_PROMPT_CHARS = 2000
+TICK_RANGE = (-(2**63), 2**63 - 1)
 
 
 @dataclass(frozen=True)
@@ -109,18 +122,56 @@ def validate_model_input(obs: Any, spec: PolicySpec) -> dict[str, Any]:
     prompt = obs.get("prompt", "")
     if not isinstance(prompt, str):
         raise ObservationError(f"observation['prompt'] must be a str, got {type(prompt).__name__}")
+    if len(prompt) > MAX_PROMPT_CHARS:
+        raise ObservationError(
+            f"observation['prompt'] has {len(prompt)} characters, more than {MAX_PROMPT_CHARS}; "
+            "send the task instruction (a sentence), not a document"
+        )
     out: dict[str, Any] = {"images": out_images, "prompt": prompt}
     if spec.state_dim > 0:
-        state = obs.get("state")
-        if not isinstance(state, np.ndarray) or state.shape != (spec.state_dim,) or state.dtype.kind != "f":
-            raise ObservationError(
-                f"observation['state'] must be float (S,) = ({spec.state_dim},) because state_dim > 0, got "
-                f"{getattr(state, 'shape', type(state).__name__)}"
-            )
-        out["state"] = state.astype(np.float32, copy=False)
+        out["state"] = check_state(obs.get("state"), spec.state_dim)
     if "tick" in obs:
-        out["tick"] = int(obs["tick"])
+        out["tick"] = check_tick(obs["tick"])
     return out
+
+
+def check_state(state: Any, state_dim: int) -> np.ndarray:
+    """A float (S,) state with every value finite and within ``STATE_ABS_LIMIT``; returns float32."""
+    if not isinstance(state, np.ndarray) or state.shape != (state_dim,) or state.dtype.kind != "f":
+        raise ObservationError(
+            f"observation['state'] must be float (S,) = ({state_dim},) because state_dim > 0, got "
+            f"{getattr(state, 'shape', type(state).__name__)}"
+        )
+    with np.errstate(over="ignore"):
+        out = state.astype(np.float32, copy=False)  # a float64 beyond float32's range becomes inf here
+    bad = ~(np.abs(out) <= STATE_ABS_LIMIT)  # NaN compares False, so it is bad too
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise ObservationError(
+            f"observation['state'][{i}] = {state[i]!r} is not finite or beyond +-{STATE_ABS_LIMIT:g} "
+            f"({int(bad.sum())} of {state_dim} values); send the measured joints in robot units "
+            "(rad, m) and check the robot's sensors"
+        )
+    return out
+
+
+def check_tick(tick: Any) -> int:
+    """The control tick as an int: an integer (or an integral float) in the 64-bit range."""
+    lo, hi = TICK_RANGE
+    integral = isinstance(tick, (int, np.integer)) or (isinstance(tick, float) and tick.is_integer())
+    if isinstance(tick, bool) or not integral or not lo <= tick <= hi:
+        raise ObservationError(
+            f"observation['tick'] = {tick!r} is not an integer in [-2**63, 2**63 - 1]; send the control "
+            "tick of the newest frame (0, 1, 2, ...) or leave 'tick' out"
+        )
+    return int(tick)
+
+
+def request_bytes(spec: PolicySpec) -> int:
+    """The size of one full infer request for ``spec`` (images, state, a prompt and msgpack framing)."""
+    h, w = spec.image_size
+    images = len(spec.cameras) * spec.n_frames * h * w * 3
+    return images + 8 * spec.state_dim + MAX_PROMPT_CHARS * 4 + 1024
 
 
 class FrameHistory:

@@ -31,6 +31,8 @@ def _encode(obj: Any) -> Any:
         return obj.item()
     if isinstance(obj, tuple):
         return list(obj)
+    if isinstance(obj, int):  # msgpack hands over only the ints it cannot pack
+        raise WireError(f"cannot send the integer {obj}: msgpack integers are within -2**63 .. 2**64 - 1")
     raise WireError(
         f"cannot send an object of type {type(obj).__name__}; send numbers, str, bytes, lists, dicts or arrays"
     )
