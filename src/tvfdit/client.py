@@ -2,7 +2,7 @@
 
     from tvfdit.client import PolicyClient
 
-    with PolicyClient("ws://127.0.0.1:8000", token=None) as client:
+    with PolicyClient("ws://127.0.0.1:8000", token=None, priority=True) as client:  # the robot
         print(client.metadata)                       # cameras, image size, chunk length, ...
         reply = client.infer(model_input)            # {"actions": (H, A), "timing": {...}}
         runner = client.runner(prompt="insert the peg")  # same async semantics as in-process

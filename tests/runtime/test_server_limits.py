@@ -7,6 +7,7 @@ import time
 import numpy as np
 import pytest
 from websockets.exceptions import ConnectionClosedError, InvalidStatus
+from websockets.protocol import State
 from websockets.sync.client import connect
 
 from tvfdit.client import PolicyClient, ServerError, health
@@ -173,6 +174,23 @@ def test_the_priority_connection_goes_before_waiting_clients():
     ticks = [c[0] for c in model.calls]
     assert ticks[:2] == [100, 1]  # behind only the request the model was running
     assert sorted(ticks[2:]) == [101, 102, 200, 201, 202, 300, 301, 302]
+
+
+def test_the_request_of_a_client_that_left_is_not_run():
+    spec, gate = small_spec(), threading.Event()
+    model = FakeModel(spec, gate=gate)
+    with serve(model, spec) as server, raw(server.uri) as stays:
+        stays.send(pack({"type": "infer", "observation": model_input(spec, tick=1)}))
+        wait_until(lambda: server.server.health()["busy"])
+        with raw(server.uri) as leaves:
+            leaves.send(pack({"type": "infer", "observation": model_input(spec, tick=2)}))
+            wait_until(lambda: server.server.health()["waiting"] == 1)
+        conns = server.server._server.connections
+        wait_until(lambda: sum(c.state is State.OPEN for c in conns) == 1)  # the server saw it leave
+        gate.set()
+        assert unpack(stays.recv(10))["tick"] == 1
+        assert request(stays, {"type": "infer", "observation": model_input(spec, tick=3)})["tick"] == 3
+    assert [c[0] for c in model.calls] == [1, 3]
 
 
 # ---- error kinds and checks on what goes out --------------------------------------------------

@@ -19,6 +19,10 @@ from dataclasses import dataclass
 from typing import Any
 
 
+class RequestAbandoned(Exception):
+    """The asking connection closed before the model ran its request, so it was not run."""
+
+
 @dataclass
 class _Job:
     args: Any
@@ -65,9 +69,11 @@ class ModelWorker:
         for queue in self._queues:
             while queue:
                 job = queue.popleft()
-                if not job.future.done() and job.wanted():
+                if job.future.done():
+                    continue
+                if job.wanted():
                     return job
-                job.future.cancel()
+                job.future.set_exception(RequestAbandoned("the client left before the model ran its request"))
         return None
 
     def _call(self, args: Any) -> tuple[Any, float, float]:
