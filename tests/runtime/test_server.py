@@ -162,3 +162,12 @@ def test_config_validation():
         ServerConfig(port=70000)
     with pytest.raises(ValueError, match="token is empty"):
         ServerConfig(token="")
+    with pytest.raises(ValueError, match="priority_token is empty"):
+        ServerConfig(priority_token="")
+    with pytest.raises(ValueError, match="max_connections=0 must be >= 1"):
+        ServerConfig(max_connections=0)
+    with pytest.raises(ValueError, match="allowed_origins has \\['\\*'\\]; give exact origins"):
+        ServerConfig(allowed_origins=["*"])
+    assert ServerConfig(allowed_origins=["http://localhost:3000"]).allowed_origins == (
+        "http://localhost:3000",
+    )
