@@ -3,19 +3,18 @@ import torch
 
 from tvfdit.config import get_preset
 from tvfdit.encoders import ByteTokenizer, VisionLanguageEncoders
-from tvfdit.encoders.preprocess import IMAGENET_MEAN, IMAGENET_STD, normalize_image, to_unit_float
+from tvfdit.encoders.preprocess import IMAGENET_MEAN, IMAGENET_STD, ImageTransform
 
 
 def test_preprocess_resize_and_normalise():
     img = torch.full((1, 3, 64, 64), 255, dtype=torch.uint8)
-    x = to_unit_float(img, 32)
-    assert x.shape == (1, 3, 32, 32) and torch.allclose(x, torch.ones_like(x))
-    y = normalize_image(x, IMAGENET_MEAN, IMAGENET_STD)
-    assert torch.allclose(
-        y[0, :, 0, 0], torch.tensor([(1 - m) / s for m, s in zip(IMAGENET_MEAN, IMAGENET_STD)])
-    )
+    t = ImageTransform(32, "bicubic", "center_crop", IMAGENET_MEAN, IMAGENET_STD)
+    y = t(img)
+    assert y.shape == (1, 3, 32, 32)
+    want = torch.tensor([(1 - m) / s for m, s in zip(IMAGENET_MEAN, IMAGENET_STD)])
+    assert torch.allclose(y, want[None, :, None, None].expand_as(y))  # white stays white, normalised
     with pytest.raises(TypeError, match="uint8"):
-        to_unit_float(img.float(), 32)
+        t(img.float())
 
 
 def test_byte_tokenizer_pads_and_truncates():

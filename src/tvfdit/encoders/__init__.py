@@ -11,7 +11,7 @@ from tvfdit.config import EncoderConfig
 from tvfdit.encoders.dinov3 import DinoV3Encoder
 from tvfdit.encoders.frozen import FrozenModule
 from tvfdit.encoders.hub import PretrainedWeightsError, resolve_pretrained
-from tvfdit.encoders.preprocess import to_unit_float
+from tvfdit.encoders.preprocess import PREPROCESSING_VERSION, write_processor_config
 from tvfdit.encoders.siglip2 import (
     Siglip2TextEncoder,
     Siglip2VisionEncoder,
@@ -91,16 +91,30 @@ class VisionLanguageEncoders(FrozenModule):
 
     @torch.no_grad()
     def encode_images(self, images: torch.Tensor) -> torch.Tensor:
-        """uint8 (N, 3, H, W) -> (N, P, Dv) with Dv = 384 + 768 for TVF-DiT (in the encoders' dtype)."""
+        """uint8 (N, 3, H, W) -> (N, P, Dv) with Dv = 384 + 768 for TVF-DiT (in the encoders' dtype).
+
+        Each tower gets the pixels its own reference transform makes (DINOv3: timm's; SigLIP2: its
+        image processor's), on the encoders' device."""
         images = images.to(self.device)
-        resized: dict[int, torch.Tensor] = {}
+        pixels: dict[object, torch.Tensor] = {}
         feats = []
         for tower in self.vision_towers:
-            size = tower.cfg.image_size
-            if size not in resized:  # both towers at 224 px: resize once
-                resized[size] = to_unit_float(images, size)
-            feats.append(tower(resized[size]))
+            if tower.transform not in pixels:  # towers with the same transform share its output
+                pixels[tower.transform] = tower.transform(images)
+            feats.append(tower(pixels[tower.transform]))
         return torch.cat(feats, dim=-1)  # (N, P, Dv)
+
+    def preprocessing_signature(self) -> dict[str, object]:
+        """What the encoders' input functions are (image transforms, text conventions and a hash of
+        the token ids of probe prompts), for the feature cache's fingerprint: a change to how images
+        or prompts are prepared changes the fingerprint, so a cache of the old inputs is never read."""
+        towers = {"dinov3": self.dinov3, "siglip2_vision": self.siglip2_vision, "smolvlm2": self.smolvlm2}
+        text = self.text_tower
+        return {
+            "version": PREPROCESSING_VERSION,
+            "images": {n: t.transform.signature() for n, t in towers.items() if t is not None},
+            "text": text.tokenizer.signature() if text is not None else None,
+        }
 
     @torch.no_grad()
     def encode_text(self, prompts: list[str]) -> torch.Tensor:
@@ -122,6 +136,8 @@ class VisionLanguageEncoders(FrozenModule):
             tower = self.siglip2_text or self.siglip2_vision
             with quiet_transformers():  # its diff against SiglipTextConfig() warns about that default's ids
                 tower.hf_config.save_pretrained(str(d))
+            if self.siglip2_vision is not None:
+                write_processor_config(d, self.siglip2_vision.processor_config)
             if self.siglip2_text is not None and isinstance(self.siglip2_text.tokenizer, HFTokenizer):
                 self.siglip2_text.tokenizer.save(d)
         for name in ("smollm2", "smolvlm2"):

@@ -7,11 +7,15 @@ import torch
 from tvfdit.config import DinoV3Config
 from tvfdit.encoders.frozen import FrozenModule
 from tvfdit.encoders.hub import PretrainedWeightsError, resolve_pretrained
-from tvfdit.encoders.preprocess import IMAGENET_MEAN, IMAGENET_STD, normalize_image
+from tvfdit.encoders.preprocess import timm_transform
 
 
 class DinoV3Encoder(FrozenModule):
-    """uint8-free core: takes (N, 3, S, S) in [0, 1] at ``cfg.image_size`` -> (N, P, D) patch tokens."""
+    """(N, 3, S, S) normalised pixels at ``cfg.image_size`` -> (N, P, D) patch tokens.
+
+    :attr:`transform` makes those pixels from uint8 camera images as timm's eval transform of the
+    model's ``pretrained_cfg`` does (bicubic, shorter edge to S, centre crop, ImageNet mean/std).
+    """
 
     def __init__(self, cfg: DinoV3Config, weights: str = "random") -> None:
         super().__init__()
@@ -35,11 +39,11 @@ class DinoV3Encoder(FrozenModule):
         self.num_prefix = int(self.model.num_prefix_tokens)
         self.out_dim = int(self.model.embed_dim)
         self.num_patches = (cfg.image_size // 16) ** 2
+        self.transform = timm_transform(self.model, cfg.image_size)
         self.freeze()
 
     @torch.no_grad()
-    def forward(self, x01: torch.Tensor) -> torch.Tensor:
-        """(N, 3, S, S) in [0, 1] -> (N, P, D)."""
-        x = normalize_image(x01, IMAGENET_MEAN, IMAGENET_STD).to(self.dtype)
-        tokens = self.model.forward_features(x)  # (N, prefix + P, D)
+    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        """(N, 3, S, S) from :attr:`transform` -> (N, P, D)."""
+        tokens = self.model.forward_features(pixels.to(self.dtype))  # (N, prefix + P, D)
         return tokens[:, self.num_prefix :]

@@ -15,8 +15,14 @@ import torch
 from tvfdit.config import Siglip2Config
 from tvfdit.encoders.frozen import FrozenModule
 from tvfdit.encoders.hub import resolve_pretrained
-from tvfdit.encoders.preprocess import HALF_MEAN, HALF_STD, normalize_image
-from tvfdit.encoders.tokenizer import ByteTokenizer, HFTokenizer
+from tvfdit.encoders.preprocess import SIGLIP2_PROCESSOR, read_processor_config, siglip_transform
+from tvfdit.encoders.tokenizer import ByteTokenizer, HFTokenizer, TextConvention
+
+# SigLIP2's text conventions where its tokenizer files are silent: the model card says it was trained on
+# lowercased text; the Gemma vocabulary pads with <pad> = 0 on the right (google/siglip2-base-patch16-224
+# tokenizer.json: "padding": {"strategy": {"Fixed": 64}, "direction": "Right", "pad_id": 0}); no BOS and
+# EOS appended come from the tokenizer's own files (tokenizer_config.json add_bos_token / add_eos_token).
+SIGLIP2_TEXT = TextConvention(lowercase=True, padding_side="right", pad_id=0)
 
 
 @contextlib.contextmanager
@@ -70,30 +76,37 @@ def siglip_config(cfg: Siglip2Config):
 
 
 def load_siglip(cfg: Siglip2Config, weights: str, saved: Path | None = None):
-    """``(SiglipModel, tokenizer)``: pretrained, random, or the skeleton of a saved policy checkpoint."""
+    """``(SiglipModel, tokenizer, folder of its files or None)``: pretrained, random, or the skeleton of
+    a saved policy checkpoint."""
     from transformers import SiglipModel
 
+    files = saved
     if saved is not None:  # our checkpoint: architecture + tokenizer saved beside the weights
         model = SiglipModel(_saved_config(saved))
         tok = (
-            HFTokenizer.from_dir(saved, cfg.text_length)
+            HFTokenizer.from_dir(saved, cfg.text_length, SIGLIP2_TEXT)
             if (saved / "tokenizer_config.json").exists()
             else None
         )
     elif weights == "pretrained":
-        local = resolve_pretrained(cfg.hub_id, component="SigLIP2")
+        local = files = resolve_pretrained(cfg.hub_id, component="SigLIP2")
         model = SiglipModel.from_pretrained(str(local))
-        tok = HFTokenizer.from_dir(local, cfg.text_length)
+        tok = HFTokenizer.from_dir(local, cfg.text_length, SIGLIP2_TEXT)
     else:
         model = SiglipModel(siglip_config(cfg))
         tok = None
-    return model, tok or ByteTokenizer(cfg.text_length)
+    return model, tok or ByteTokenizer(cfg.text_length, lowercase=SIGLIP2_TEXT.lowercase), files
 
 
 class Siglip2VisionEncoder(FrozenModule):
-    """(N, 3, S, S) in [0, 1] -> (N, P, 768): ``last_hidden_state`` before the pooling head."""
+    """(N, 3, S, S) normalised pixels -> (N, P, 768): ``last_hidden_state`` before the pooling head.
 
-    def __init__(self, cfg: Siglip2Config, vision_model, hf_config) -> None:
+    :attr:`transform` makes the pixels as the checkpoint's ``SiglipImageProcessor`` does (its
+    ``preprocessor_config.json`` in ``files`` when there is one, else google/siglip2-base-patch16-224's):
+    bilinear, squashed to S x S (the aspect ratio of a non-square camera is not kept), mean = std = 0.5.
+    """
+
+    def __init__(self, cfg: Siglip2Config, vision_model, hf_config, files: Path | None = None) -> None:
         super().__init__()
         self.cfg = cfg
         self.model = vision_model
@@ -106,12 +119,14 @@ class Siglip2VisionEncoder(FrozenModule):
         self.out_dim = int(hf_config.vision_config.hidden_size)
         self.image_size = int(hf_config.vision_config.image_size)
         self.num_patches = (self.image_size // int(hf_config.vision_config.patch_size)) ** 2
+        self.processor_config, source = read_processor_config(files, SIGLIP2_PROCESSOR)
+        self.transform = siglip_transform(self.processor_config, self.image_size, source)
         self.freeze()
 
     @torch.no_grad()
-    def forward(self, x01: torch.Tensor) -> torch.Tensor:
-        x = normalize_image(x01, HALF_MEAN, HALF_STD).to(self.dtype)
-        return self.model(pixel_values=x).last_hidden_state
+    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        """(N, 3, S, S) from :attr:`transform` -> (N, P, D)."""
+        return self.model(pixel_values=pixels.to(self.dtype)).last_hidden_state
 
 
 class Siglip2TextEncoder(FrozenModule):
@@ -146,8 +161,8 @@ def build_siglip2(cfg: Siglip2Config, weights: str, saved: Path | None = None, w
         hf_config = _saved_config(saved)
         model = SiglipVisionModel(hf_config.vision_config)
         vision_model = getattr(model, "vision_model", model)  # transformers 4 wraps the transformer
-        return Siglip2VisionEncoder(cfg, vision_model, hf_config), None
-    model, tok = load_siglip(cfg, weights, saved)
-    vision = Siglip2VisionEncoder(cfg, model.vision_model, model.config) if cfg.use_vision else None
+        return Siglip2VisionEncoder(cfg, vision_model, hf_config, saved), None
+    model, tok, files = load_siglip(cfg, weights, saved)
+    vision = Siglip2VisionEncoder(cfg, model.vision_model, model.config, files) if cfg.use_vision else None
     text = Siglip2TextEncoder(cfg, model.text_model, model.config, tok) if use_text else None
     return vision, text

@@ -9,7 +9,15 @@ import torch
 from tvfdit.config import SmolLM2Config
 from tvfdit.encoders.frozen import FrozenModule
 from tvfdit.encoders.hub import resolve_pretrained
-from tvfdit.encoders.tokenizer import ByteTokenizer, HFTokenizer
+from tvfdit.encoders.tokenizer import ByteTokenizer, HFTokenizer, TextConvention
+
+
+def smollm2_convention(hub_id: str) -> TextConvention:
+    """SmolLM2's model cards: the base models (``HuggingFaceTB/SmolLM2-135M``) are prompted with plain
+    text (``tokenizer.encode("Gravity is")``: no template, the special tokens its tokenizer adds,
+    none), the ``-Instruct`` ones through the chat template as a user turn. Case is kept. Pads go
+    on the right, after the prompt: the model is causal, so they never reach the prompt's states."""
+    return TextConvention(chat="instruct" in hub_id.lower(), padding_side="right", pad_id=-1)
 
 
 def llama_config(cfg: SmolLM2Config):
@@ -40,11 +48,11 @@ class SmolLM2TextEncoder(FrozenModule):
         if saved is not None:
             self.model = LlamaForCausalLM(LlamaConfig.from_pretrained(str(saved)))
             if (saved / "tokenizer_config.json").exists():
-                tok = HFTokenizer.from_dir(saved, cfg.text_length)
+                tok = HFTokenizer.from_dir(saved, cfg.text_length, smollm2_convention(cfg.hub_id))
         elif weights == "pretrained":
             local = resolve_pretrained(cfg.hub_id, component="SmolLM2")
             self.model = LlamaForCausalLM.from_pretrained(str(local))
-            tok = HFTokenizer.from_dir(local, cfg.text_length)
+            tok = HFTokenizer.from_dir(local, cfg.text_length, smollm2_convention(cfg.hub_id))
         else:
             self.model = LlamaForCausalLM(llama_config(cfg))
         self.cfg = cfg

@@ -14,7 +14,12 @@ import torch
 from tvfdit.config import SmolVLM2Config
 from tvfdit.encoders.frozen import FrozenModule
 from tvfdit.encoders.hub import resolve_pretrained
-from tvfdit.encoders.preprocess import HALF_MEAN, HALF_STD, normalize_image, to_unit_float
+from tvfdit.encoders.preprocess import (
+    SMOLVLM2_PROCESSOR,
+    read_processor_config,
+    smolvlm_transform,
+    write_processor_config,
+)
 from tvfdit.encoders.tokenizer import ByteTokenizer, HFTokenizer
 
 FAKE_TOKEN, GLOBAL_TOKEN, IMAGE_TOKEN = "<fake_token_around_image>", "<global-img>", "<image>"
@@ -56,13 +61,13 @@ class SmolVLM2Encoder(FrozenModule):
         super().__init__()
         from transformers import SmolVLMConfig, SmolVLMForConditionalGeneration
 
-        tok = None
+        tok, files = None, saved
         if saved is not None:
             self.model = SmolVLMForConditionalGeneration(SmolVLMConfig.from_pretrained(str(saved)))
             if (saved / "tokenizer_config.json").exists():
                 tok = HFTokenizer.from_dir(saved, cfg.text_length)
         elif weights == "pretrained":
-            local = resolve_pretrained(cfg.hub_id, component="SmolVLM2")
+            local = files = resolve_pretrained(cfg.hub_id, component="SmolVLM2")
             self.model = SmolVLMForConditionalGeneration.from_pretrained(str(local))
             tok = HFTokenizer.from_dir(local, cfg.text_length)
         else:
@@ -72,6 +77,10 @@ class SmolVLM2Encoder(FrozenModule):
         self.image_size = int(mc.vision_config.image_size)
         grid = self.image_size // int(mc.vision_config.patch_size)
         self.tokens_per_image = grid * grid // (int(mc.scale_factor) ** 2)
+        # the checkpoint's SmolVLMImageProcessor with one global tile: lanczos, the longer edge to 2048,
+        # then squashed to 512 x 512, mean = std = 0.5 (a 224 px camera image is upscaled)
+        self.processor_config, source = read_processor_config(files, SMOLVLM2_PROCESSOR)
+        self.transform = smolvlm_transform(self.processor_config, self.image_size, source)
         self.image_token_id = int(mc.image_token_id)
         if isinstance(tok, HFTokenizer):
             self.fake_id, self.global_id = tok.token_id(FAKE_TOKEN), tok.token_id(GLOBAL_TOKEN)
@@ -102,12 +111,8 @@ class SmolVLM2Encoder(FrozenModule):
     @torch.no_grad()
     def forward(self, images: torch.Tensor, prompts: list[str]) -> torch.Tensor:
         b, m = images.shape[:2]
-        x = to_unit_float(images.flatten(0, 1), self.image_size)
-        pixels = (
-            normalize_image(x, HALF_MEAN, HALF_STD)
-            .to(self.dtype)
-            .view(b, m, 3, self.image_size, self.image_size)
-        )
+        s = self.image_size
+        pixels = self.transform(images.flatten(0, 1)).to(self.dtype).view(b, m, 3, s, s)
         ids, mask = self._input_ids(m, prompts)
         out = self.model.model(
             input_ids=ids.to(self.device), attention_mask=mask.to(self.device), pixel_values=pixels
@@ -116,5 +121,6 @@ class SmolVLM2Encoder(FrozenModule):
 
     def save_extras(self, path: Path) -> None:
         self.model.config.save_pretrained(str(path))
+        write_processor_config(path, self.processor_config)
         if isinstance(self.tokenizer, HFTokenizer):
             self.tokenizer.save(path)
