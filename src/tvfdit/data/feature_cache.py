@@ -84,6 +84,7 @@ def encoder_fingerprint(encoders: Any, policy_config: Any, compute_dtype: str = 
         "num_patches": int(encoders.num_patches),
         "text_dim": int(encoders.text_dim),
         "text_length": int(encoders.text_length),
+        "preprocessing": encoders.preprocessing_signature(),  # image transforms, text function
     }
     return json.loads(json.dumps(fp))  # tuples -> lists, as read back from fingerprint.json
 
