@@ -23,6 +23,27 @@ def test_info_paper_json_matches_the_paper(capsys):
     assert info["weight_memory_bytes"] == {"fp32": 4 * total, "bf16": 2 * total}
 
 
+def test_info_paper_prints_counts_beside_table_i(capsys):
+    assert main(["info", "--preset", "paper"]) == 0
+    out = capsys.readouterr().out
+    rows = {line.split()[0]: line.split()[1:] for line in out.split("paper Table I")[1].splitlines()[1:5]}
+    assert rows == {
+        "dinov3": ["21.59M", "21M"],
+        "siglip2": ["375.19M", "375M"],
+        "adapter": ["35.13M", "33M"],
+        "action_expert": ["42.97M", "45M"],
+    }
+    assert "decoder_blocks 33.62M" in out and "cross_attention 4.21M" in out
+
+
+def test_info_breakdown_adds_up_to_each_part(capsys):
+    assert main(["info", "--preset", "paper", "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    for part, groups in info["breakdown"].items():
+        assert sum(groups.values()) == info["parameters"][part]["total"], part
+    assert info["paper_table_i_millions"]["adapter"] == 33
+
+
 @pytest.mark.parametrize(
     "preset,part,expected", [("smolvlm2", "smolvlm2", 256), ("dinov3-smollm2", "smollm2", 135)]
 )
