@@ -4,6 +4,10 @@ Each room registers its own commands: a module listed in ``_COMMAND_MODULES`` ex
 ``register(subparsers)`` and a module in ``_BENCH_MODULES`` exposes ``register_bench(subparsers)``;
 each parser sets ``func(args) -> int``. Registration modules keep heavy imports (torch, mujoco)
 inside the command functions, so ``tvfdit --help`` stays fast.
+
+A mistake a user can make (a bad option, a dataset that does not fit, a damaged checkpoint, weights
+that cannot be fetched; :data:`USER_ERRORS`) prints as one line naming the fix and exits with code 2;
+``--debug`` shows the traceback instead.
 """
 
 from __future__ import annotations
@@ -27,11 +31,26 @@ _BENCH_MODULES: tuple[str, ...] = (
     "tvfdit.train.bench",
     "tvfdit.sim.bench",
 )
+# (module, class): the project's errors whose message names the problem and its fix
+USER_ERRORS: tuple[tuple[str, str], ...] = (
+    ("tvfdit.config", "ConfigError"),
+    ("tvfdit.data.errors", "DatasetError"),
+    ("tvfdit.data.feature_cache", "CacheMismatchError"),
+    ("tvfdit.data.feature_cache", "CacheIncompleteError"),
+    ("tvfdit.train.checkpoint", "CheckpointError"),
+    ("tvfdit.encoders.hub", "PretrainedWeightsError"),
+    ("tvfdit.normalize", "MissingStatisticError"),
+    ("tvfdit.models.inputs", "ObservationError"),
+    ("tvfdit.runtime.spec", "ObservationError"),
+    ("tvfdit.runtime.wire", "WireError"),
+    ("tvfdit.client", "ServerError"),
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tvfdit", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="store_true", help="print the version and exit")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in _COMMAND_MODULES:
         importlib.import_module(name).register(sub)
@@ -42,7 +61,33 @@ def build_parser() -> argparse.ArgumentParser:
         bench_sub = bench.add_subparsers(dest="bench", metavar="BENCH", required=True)
         for name in _BENCH_MODULES:
             importlib.import_module(name).register_bench(bench_sub)
+    _add_debug(sub)
     return parser
+
+
+def _add_debug(sub: argparse._SubParsersAction) -> None:
+    """``--debug`` after the command too (``tvfdit train ... --debug``), in every (nested) command."""
+    for p in sub.choices.values():
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+        for action in p._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                _add_debug(action)
+
+
+def user_error(err: BaseException) -> bool:
+    """Whether ``err`` is one of :data:`USER_ERRORS` (only modules already imported are looked in: an
+    error of a module nobody imported cannot have been raised)."""
+    for module, name in USER_ERRORS:
+        cls = getattr(sys.modules.get(module), name, None)
+        if isinstance(cls, type) and isinstance(err, cls):
+            return True
+    return False
+
+
+def error_message(err: BaseException) -> str:
+    """The message on one line (a ``KeyError`` subclass's without the quotes ``KeyError`` adds)."""
+    text = str(err.args[0]) if isinstance(err, KeyError) and len(err.args) == 1 else str(err)
+    return " ".join(text.split()) or type(err).__name__
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -56,12 +101,12 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    from tvfdit.config import ConfigError
-
     try:
         return int(args.func(args) or 0)
-    except ConfigError as err:  # a bad preset or option: the message names it and the fix
-        print(f"tvfdit {args.command}: error: {err}", file=sys.stderr)
+    except Exception as err:
+        if args.debug or not user_error(err):
+            raise
+        print(f"tvfdit {args.command}: error: {error_message(err)}", file=sys.stderr)
         return 2
 
 

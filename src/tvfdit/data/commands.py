@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from tvfdit.commands.cameras import add_camera_option
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -68,12 +70,14 @@ def register_cache(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--batch-size", type=int, default=64, help="frames per encoder call")
     p.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
+    add_camera_option(p)
     p.set_defaults(func=_cache)
 
 
 def _cache(args: argparse.Namespace) -> int:
     import torch
 
+    from tvfdit.commands.cameras import dataset_cameras, parse_cameras, with_cameras
     from tvfdit.config import get_preset
     from tvfdit.data.feature_cache import build_cache, default_cache_root
     from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
@@ -82,12 +86,14 @@ def _cache(args: argparse.Namespace) -> int:
     from tvfdit.train.commands import default_weights
 
     weights = args.weights or default_weights(args.preset)
-    cfg = get_preset(args.preset, weights=weights)
+    mapping = parse_cameras(args.cameras)
+    cfg = with_cameras(get_preset(args.preset, weights=weights), mapping)  # as tvfdit train --camera
+    ds = LeRobotV3Dataset(args.dataset)
+    sample_config = SampleConfig.from_policy(cfg, prompt=args.prompt, cameras=dataset_cameras(cfg, ds, mapping))
+    samples = TrainingSamples(ds, sample_config, load_images=False)
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     torch.manual_seed(args.seed)  # same seed -> same policy build as `tvfdit train --seed`
     policy = TVFDiTPolicy(cfg).to(device)
-    ds = LeRobotV3Dataset(args.dataset)
-    samples = TrainingSamples(ds, SampleConfig.from_policy(cfg, prompt=args.prompt), load_images=False)
     root = args.out or default_cache_root(ds.root)
     cache = build_cache(samples, policy.encoders, cfg, root, batch_size=args.batch_size)
     print(f"feature cache ready: {cache.dir}")

@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
+from typing import Any
+
+from tvfdit.commands.cameras import VIDEO_PREFIX, add_camera_option, parse_cameras
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -41,6 +45,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="MM",
         help="grid of the drawn meshes (default: as the checkpoint's training data was recorded)",
     )
+    add_camera_option(p, "SCENE_CAMERA", help="render the policy's camera NAME from this scene camera "
+                      "(top, left_wrist, right_wrist, angle, ...) or recorded key (cam_high, cam_left_wrist, "
+                      "cam_right_wrist), repeatable; default: the scene camera of the policy camera's name")
     p.add_argument("--device", default=None)
     p.add_argument("--dtype", default="auto", choices=("auto", "fp32", "bf16", "fp16"))
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
@@ -58,6 +65,40 @@ def checkpoint_meta(path: Path) -> dict:
     }
 
 
+def scene_cameras(spec: Any, items: list[str]) -> dict[str, str]:
+    """Policy camera -> scene camera for ``--camera`` (a recorded dataset key names the scene camera
+    ``tvfdit sim record`` stores under it); unmapped policy cameras render the scene camera of their name."""
+    from tvfdit.config import ConfigError
+    from tvfdit.sim.record import CAMERA_KEYS
+
+    recorded = {key.removeprefix(VIDEO_PREFIX): cam for cam, key in CAMERA_KEYS.items()}
+    mapping = parse_cameras(items)
+    unknown = [name for name in mapping if name not in spec.cameras]
+    if unknown:
+        raise ConfigError(f"--camera {unknown[0]}=...: the policy has no camera {unknown[0]!r}; its cameras "
+                          f"are {list(spec.cameras)}")  # fmt: skip
+    out = {}
+    for cam in spec.cameras:
+        key = mapping.get(cam, cam)
+        out[cam] = recorded.get(key.removeprefix(VIDEO_PREFIX), key)
+    if len(set(out.values())) < len(out):
+        raise ConfigError(f"--camera: two policy cameras would render the same scene camera ({out})")
+    return out
+
+
+def with_scene_cameras(infer: Any, spec: Any, scene: dict[str, str]) -> tuple[Any, Any]:
+    """``(infer, spec)`` that render ``scene``'s cameras and hand them to the policy under its names."""
+    if all(cam == sc for cam, sc in scene.items()):
+        return infer, spec
+    to_policy = {sc: cam for cam, sc in scene.items()}
+
+    def renamed(model_input: dict[str, Any]) -> Any:
+        images = {to_policy[k]: v for k, v in model_input["images"].items()}
+        return infer({**model_input, "images": images})
+
+    return renamed, dataclasses.replace(spec, cameras=tuple(scene.values()))
+
+
 def run(args: argparse.Namespace) -> int:
     from tvfdit.config import ConfigError
     from tvfdit.eval.evaluate import EvalConfig, default_prompt, evaluate, recorded_scene
@@ -67,6 +108,7 @@ def run(args: argparse.Namespace) -> int:
     from tvfdit.sim.aloha import parse_fovy
 
     infer = load_inference(args.checkpoint, device=args.device, seed=0, dtype=args.dtype)
+    policy_fn, spec = with_scene_cameras(infer, infer.spec, scene_cameras(infer.spec, args.cameras))
     disturbance = (
         Disturbance(args.disturb_step, tuple(args.disturb_offset)) if args.disturb_step is not None else None
     )
@@ -87,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
         ecfg = EvalConfig(task=args.task, episodes=args.episodes, seed=args.seed, videos=args.videos, **scene)
     except ValueError as err:
         raise ConfigError(str(err)) from err
-    report = evaluate(infer, infer.spec, rcfg, ecfg, out, meta=checkpoint_meta(args.checkpoint))
+    report = evaluate(policy_fn, spec, rcfg, ecfg, out, meta=checkpoint_meta(args.checkpoint))
     if args.json:
         print(json.dumps(report))
     else:

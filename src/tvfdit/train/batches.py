@@ -8,7 +8,7 @@ at step ``k`` therefore continues with exactly the batches an uninterrupted run 
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -83,11 +83,13 @@ def build_split(
     prompt: str | Mapping[str, str] | None = None,
     cache: str | Path | None = "auto",
     log: Any = print,
+    cameras: Mapping[str, str] | Sequence[tuple[str, str]] | None = None,
 ) -> DataSplit:
-    """Train/val samples by episode; with ``cache`` ("auto": next to the dataset, a path, or None)."""
+    """Train/val samples by episode; with ``cache`` ("auto": next to the dataset, a path, or None).
+    ``cameras``: policy camera -> dataset key (None: the ALOHA keys)."""
     cfg = policy.config
     train_eps, val_eps = split_episodes(dataset.episode_indices, val_fraction, seed)
-    scfg = SampleConfig.from_policy(cfg, prompt=prompt)
+    scfg = SampleConfig.from_policy(cfg, prompt=prompt, **({"cameras": cameras} if cameras else {}))
     train = TrainingSamples(dataset, scfg, train_eps, load_images=True)
     val = TrainingSamples(dataset, scfg, val_eps, load_images=True) if val_eps else None
     feature_cache = _open_cache(

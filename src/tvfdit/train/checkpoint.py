@@ -12,7 +12,11 @@ A checkpoint is a directory ``RUN_DIR/checkpoints/step-000001000/``::
     state.json               # step, optimizer update, sampler position, configs (written last)
 
 It is assembled in ``.tmp-step-...`` and renamed into place only when complete, so a crash mid-write
-leaves the previous checkpoint untouched; a later save removes the stale temporary directory.
+leaves the previous checkpoint untouched; a later save removes the stale temporary directory. Every
+file and directory is fsynced before the rename and the parent after it, so a power cut cannot leave
+a renamed checkpoint with empty files. ``state.json`` holds the SHA-256 of every other file
+(``files``); :func:`resume_checkpoint` verifies them, and the trainable weights' digest, and skips a
+damaged checkpoint for the newest intact one with a :class:`DamagedCheckpointWarning`.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import json
 import os
 import random
 import shutil
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -31,13 +36,69 @@ import torch
 from torch import nn
 
 STEP_PREFIX = "step-"
+STATE_FILE = "state.json"
+
+
+class CheckpointError(Exception):
+    """A checkpoint cannot be used: every one in a run directory is damaged, or one is incomplete."""
+
+
+class DamagedCheckpointWarning(UserWarning):
+    """A damaged checkpoint was skipped for an older, intact one."""
 
 
 # ---------------------------------------------------------------------------------------------- files
+def fsync_file(path: Path) -> None:
+    with open(path, "rb") as f:
+        os.fsync(f.fileno())
+
+
+def fsync_dir(path: Path) -> None:
+    """Make a directory's entries (a rename, a new file) durable; a no-op where the OS cannot."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:  # e.g. Windows: directories cannot be opened
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def fsync_tree(root: Path) -> None:
+    """fsync every file and directory under ``root`` (files first, then their directories)."""
+    for dirpath, _, filenames in os.walk(root):
+        for name in filenames:
+            fsync_file(Path(dirpath) / name)
+    for dirpath, _, _ in os.walk(root, topdown=False):
+        fsync_dir(Path(dirpath))
+
+
 def write_json(path: Path, data: Any) -> None:
+    """Write ``data`` as JSON durably: a temporary file, fsynced, renamed over ``path``."""
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=2))
+    with open(tmp, "w") as f:
+        f.write(json.dumps(data, indent=2))
+        f.flush()
+        os.fsync(f.fileno())
     os.replace(tmp, path)
+    fsync_dir(path.parent)
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 20):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def file_manifest(root: Path) -> dict[str, str]:
+    """``{relative posix path: sha256}`` of every file under ``root`` except ``state.json``."""
+    files = sorted(p for p in root.rglob("*") if p.is_file() and p.name != STATE_FILE)
+    return {p.relative_to(root).as_posix(): file_sha256(p) for p in files}
 
 
 def save_tensors(path: Path, tensors: dict[str, torch.Tensor]) -> None:
@@ -47,11 +108,16 @@ def save_tensors(path: Path, tensors: dict[str, torch.Tensor]) -> None:
 
 
 def load_tensors(path: Path) -> dict[str, torch.Tensor]:
+    """A checkpoint's safetensors file; :class:`CheckpointError` naming it when missing or unreadable."""
+    from safetensors import SafetensorError
     from safetensors.torch import load_file
 
     if not path.is_file():
-        raise FileNotFoundError(f"checkpoint file {path} is missing; the checkpoint is incomplete")
-    return load_file(str(path))
+        raise CheckpointError(f"checkpoint file {path} is missing; the checkpoint is incomplete")
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CheckpointError(f"{path} is not a readable safetensors file ({e})") from e
 
 
 def step_dir_name(step: int) -> str:
@@ -59,16 +125,79 @@ def step_dir_name(step: int) -> str:
 
 
 def list_checkpoints(root: Path) -> list[Path]:
-    """Complete checkpoints under ``root``, oldest first (temporary directories are ignored)."""
+    """Checkpoint directories ``step-N`` under ``root``, oldest first (temporary directories are
+    ignored). Only a complete checkpoint is renamed into place, so one without ``state.json`` is damaged:
+    it is listed, and :func:`verify_checkpoint` says so."""
     if not root.is_dir():
         return []
-    dirs = [d for d in root.iterdir() if d.name.startswith(STEP_PREFIX) and (d / "state.json").is_file()]
+    dirs = [
+        d for d in root.iterdir()
+        if d.is_dir() and d.name.startswith(STEP_PREFIX) and d.name.removeprefix(STEP_PREFIX).isdigit()
+    ]  # fmt: skip
     return sorted(dirs, key=lambda d: int(d.name.removeprefix(STEP_PREFIX)))
 
 
 def latest_checkpoint(root: Path) -> Path | None:
     found = list_checkpoints(root)
     return found[-1] if found else None
+
+
+def read_json(path: Path) -> Any:
+    """A checkpoint's JSON file; :class:`CheckpointError` naming it when it is missing or not JSON."""
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError as e:
+        raise CheckpointError(f"{path} is missing") from e
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{path} is not valid JSON ({e})") from e
+
+
+def verify_checkpoint(path: Path) -> dict[str, Any]:
+    """``state.json`` of the checkpoint ``path`` once every file matches its recorded SHA-256 and the
+    trainable weights match their digest; :class:`CheckpointError` saying what is damaged otherwise."""
+    state = read_json(path / STATE_FILE)
+    if not isinstance(state, dict) or "step" not in state:
+        raise CheckpointError(f"{path / STATE_FILE} holds no training state")
+    for rel, want in (state.get("files") or {}).items():  # older checkpoints have no manifest
+        file = path / rel
+        if not file.is_file():
+            raise CheckpointError(f"{file} is missing")
+        if file_sha256(file) != want:
+            raise CheckpointError(f"{file} does not match its SHA-256 in {STATE_FILE} (a changed byte)")
+    rng = path / "rng_rank0.json"  # the trainer's: the digest of the trainable weights it saved
+    digest = read_json(rng).get("weights_sha256") if rng.is_file() else None
+    if digest is not None and tensors_sha256(load_tensors(path / "trainable.safetensors")) != digest:
+        raise CheckpointError(f"{path / 'trainable.safetensors'} does not match its weights_sha256")
+    return state
+
+
+def resume_checkpoint(root: Path) -> Path | None:
+    """The newest intact checkpoint under ``root`` (None: there is none yet).
+
+    A damaged newer one is skipped with a :class:`DamagedCheckpointWarning` naming it; when every
+    checkpoint is damaged, :class:`CheckpointError` names them and the way out.
+    """
+    found = list_checkpoints(root)
+    damaged: list[str] = []
+    for path in reversed(found):
+        try:
+            verify_checkpoint(path)
+        except CheckpointError as e:
+            damaged.append(str(e))
+            continue
+        for reason in damaged:
+            warnings.warn(
+                f"skipping a damaged checkpoint: {reason}; resuming from {path}",
+                DamagedCheckpointWarning,
+                stacklevel=2,
+            )
+        return path
+    if found:
+        raise CheckpointError(
+            f"no intact checkpoint under {root} to resume from: {'; '.join(damaged)}. Restore the run from "
+            "a backup, or start it over (tvfdit train --overwrite, or another --out)"
+        )
+    return None
 
 
 def begin_checkpoint(root: Path, step: int) -> Path:
@@ -82,18 +211,23 @@ def begin_checkpoint(root: Path, step: int) -> Path:
 
 
 def commit_checkpoint(tmp: Path, state: dict[str, Any], keep: int) -> Path:
-    """Write ``state.json`` last, rename ``tmp`` into place, drop all but the newest ``keep``."""
-    write_json(tmp / "state.json", state)
+    """Record every file's SHA-256 in ``state.json`` (written last), fsync the lot, rename ``tmp`` into
+    place, fsync the parent, drop all but the newest ``keep``."""
+    fsync_tree(tmp)
+    write_json(tmp / STATE_FILE, {**state, "files": file_manifest(tmp)})
     final = tmp.parent / tmp.name.removeprefix(".tmp-")
     if final.exists():  # re-saving the same step: move the old one aside only once the new one is complete
         old = final.with_name(f".old-{final.name}")
         os.replace(final, old)
         os.replace(tmp, final)
+        fsync_dir(final.parent)
         shutil.rmtree(old, ignore_errors=True)
     else:
         os.replace(tmp, final)
+        fsync_dir(final.parent)
     for old in list_checkpoints(final.parent)[:-keep]:
         shutil.rmtree(old, ignore_errors=True)
+    fsync_dir(final.parent)
     return final
 
 
@@ -187,10 +321,16 @@ def load_trainable_state(model: nn.Module, tensors: dict[str, torch.Tensor]) -> 
             p.copy_(tensors[name])
 
 
-def weights_sha256(model: nn.Module) -> str:
-    """Digest of the trainable weights (to check that data-parallel replicas are identical)."""
+def tensors_sha256(tensors: dict[str, torch.Tensor]) -> str:
+    """Digest of named tensors: names and raw bytes, in name order."""
     h = hashlib.sha256()
-    for name, t in sorted(trainable_state(model).items()):
+    for name, t in sorted(tensors.items()):
         h.update(name.encode())
         h.update(t.to("cpu").contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
     return h.hexdigest()
+
+
+def weights_sha256(model: nn.Module) -> str:
+    """Digest of the trainable weights (data-parallel replicas must agree; a resume checks it against
+    ``trainable.safetensors``)."""
+    return tensors_sha256(trainable_state(model))

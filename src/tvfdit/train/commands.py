@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
+
+from tvfdit.commands.cameras import add_camera_option
 
 # CLI flag -> TrainConfig field (all default to None: "take the recipe's value")
 _OVERRIDES: dict[str, tuple[str, type]] = {
@@ -64,7 +64,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--cache", default=None, help="feature cache root (default: next to the dataset, if there)"
     )
     p.add_argument("--no-cache", action="store_true", help="encode images online even if a cache exists")
-    p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --out")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --out from its newest intact checkpoint; give the run's options "
+                        "again (only --steps may change)")  # fmt: skip
+    p.add_argument("--overwrite", action="store_true",
+                   help="delete the run in --out (checkpoints, metrics, tensorboard, policy) and start afresh")  # fmt: skip
+    add_camera_option(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--cpu", action="store_true", help="train on the CPU even if a GPU is there")
     add_policy_overrides(p)
@@ -76,46 +81,40 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _configs(args: argparse.Namespace):
-    from tvfdit.config import ConfigError, PolicyConfig, get_preset
-    from tvfdit.train.checkpoint import latest_checkpoint
-    from tvfdit.train.config import TrainConfig, get_train_preset
+    """The recipe and policy config the options name. A resume resolves them the same way and the
+    trainer refuses any difference from the run's (naming it): nothing given is silently replaced."""
+    from tvfdit.commands.cameras import parse_cameras, with_cameras
+    from tvfdit.config import get_preset
+    from tvfdit.train.config import get_train_preset
 
     overrides = {f: getattr(args, f) for f, _ in _OVERRIDES.values() if getattr(args, f) is not None}
     if getattr(args, "compile", None):
         overrides["compile"] = True
-    last = latest_checkpoint(Path(args.out) / "checkpoints") if args.resume else None
-    if last is not None:  # the run's own settings; only --steps may extend it
-        extra = sorted(set(overrides) - {"steps"}) + (["state_dim"] if args.state_dim is not None else [])
-        extra += ["set"] if args.policy_overrides else []
-        if extra:
-            raise ConfigError(
-                f"--resume takes the run's saved settings; drop {extra} (only --steps may change)"
-            )
-        state = json.loads((last / "state.json").read_text())
-        cfg = TrainConfig.from_dict(state["train_config"]).replace(**overrides)
-        return cfg, PolicyConfig.from_dict(state["policy_config"]), state["prompt"]
     weights = args.weights or default_weights(args.preset)
     cfg = get_train_preset(args.recipe or args.preset).replace(**overrides)
     policy_config = get_preset(args.preset, weights=weights)
     if args.state_dim is not None:
         policy_config = policy_config.replace(state_dim=args.state_dim)
     policy_config = policy_config.with_overrides(args.policy_overrides)
+    policy_config = with_cameras(policy_config, parse_cameras(args.cameras), args.policy_overrides)
     return cfg, policy_config, args.prompt
 
 
 def run(args: argparse.Namespace) -> int:
     from accelerate import Accelerator
 
+    from tvfdit.commands.cameras import dataset_cameras, parse_cameras
     from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
     from tvfdit.train.trainer import Trainer
 
     cfg, policy_config, prompt = _configs(args)
     cache = None if args.no_cache else (args.cache or "auto")
     dataset = LeRobotV3Dataset(args.dataset)
+    cameras = dataset_cameras(policy_config, dataset, parse_cameras(args.cameras))
     accelerator = Accelerator(cpu=True) if args.cpu else None
     trainer = Trainer(
         cfg, policy_config, dataset, args.out, prompt=prompt, cache=cache, resume=args.resume,
-        accelerator=accelerator, progress=not args.no_progress,
+        overwrite=args.overwrite, cameras=cameras, accelerator=accelerator, progress=not args.no_progress,
     )  # fmt: skip
     history = trainer.fit()
     if trainer.acc.is_main_process:

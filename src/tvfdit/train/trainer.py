@@ -11,7 +11,7 @@ from __future__ import annotations
 import functools
 import json
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from contextlib import nullcontext
 from pathlib import Path
 from typing import Any
@@ -21,6 +21,7 @@ from torch import nn
 
 from tvfdit.config import ConfigError, PolicyConfig
 from tvfdit.data.stats import dataset_stats, policy_stats
+from tvfdit.data.windows import SampleConfig
 from tvfdit.models import TVFDiTPolicy
 from tvfdit.models.inference import cpu_has_bf16_matmul
 from tvfdit.train import checkpoint as ckpt
@@ -28,6 +29,7 @@ from tvfdit.train.batches import ResumableBatchSampler, build_split, to_device, 
 from tvfdit.train.config import TrainConfig, lr_at
 from tvfdit.train.ema import EMA
 from tvfdit.train.flat import FlatParameters
+from tvfdit.train.resume import check_resumable, dataset_signature, prepare_run_dir
 
 
 class PolicyLoss(nn.Module):
@@ -60,7 +62,13 @@ def resolve_precision(precision: str, device: torch.device) -> torch.dtype | Non
 
 
 class Trainer:
-    """Train ``policy_config`` on ``dataset`` into ``run_dir`` (see :meth:`fit`)."""
+    """Train ``policy_config`` on ``dataset`` into ``run_dir`` (see :meth:`fit`).
+
+    ``run_dir`` must be empty or missing, unless ``resume`` (continue from its newest intact
+    checkpoint, with the same settings and data) or ``overwrite`` (delete the old run first).
+    ``cameras``: policy camera -> dataset key (None: the ALOHA keys, see
+    :meth:`~tvfdit.data.windows.SampleConfig.from_policy`).
+    """
 
     def __init__(
         self,
@@ -72,6 +80,8 @@ class Trainer:
         prompt: str | None = None,
         cache: str | Path | None = "auto",
         resume: bool = False,
+        overwrite: bool = False,
+        cameras: Mapping[str, str] | Sequence[tuple[str, str]] | None = None,
         accelerator: Any = None,
         progress: bool = True,
         log: Any = print,
@@ -92,11 +102,21 @@ class Trainer:
             dtype=self.amp_dtype or torch.float32,
             enabled=self.amp_dtype is not None,
         )
-        start = ckpt.latest_checkpoint(self.checkpoint_root) if resume else None
+        prepare_run_dir(self.run_dir, resume=resume, overwrite=overwrite, clear=self.acc.is_main_process)
+        self.acc.wait_for_everyone()
+        picked = SampleConfig.from_policy(policy_config, **({"cameras": cameras} if cameras else {}))
+        self.cameras = picked.cameras
+        self.dataset_signature = dataset_signature(dataset)
+        start = ckpt.resume_checkpoint(self.checkpoint_root) if resume else None
         if resume and start is None:
             self.log(f"--resume: no checkpoint under {self.checkpoint_root}, starting a new run")
+        if start is not None:
+            check_resumable(self.run_dir, start, ckpt.read_json(start / ckpt.STATE_FILE),
+                            self._settings(policy_config))  # fmt: skip
         self.policy = self._build_policy(policy_config, start)
-        self.data = build_split(dataset, self.policy, cfg.val_fraction, cfg.seed, prompt, cache, self.log)
+        self.data = build_split(
+            dataset, self.policy, cfg.val_fraction, cfg.seed, prompt, cache, self.log, self.cameras
+        )
         self.policy.trained_prompts = self.data.prompts
         if start is None:
             sc, episodes = self.data.sample_config, self.data.train_episodes
@@ -341,42 +361,44 @@ class Trainer:
                 f"data-parallel replicas diverged at step {self.step}: weight digests {digests}"
             )
 
+    def _settings(self, policy_config: PolicyConfig) -> dict[str, Any]:
+        """What a resume must find unchanged in ``state.json`` (``train_config.steps`` excepted)."""
+        return {
+            "train_config": self.cfg.to_dict(),
+            "policy_config": policy_config.to_dict(),
+            "prompt": self.prompt,
+            "cameras": [list(pair) for pair in self.cameras],
+            "dataset_signature": self.dataset_signature,
+        }
+
     def _state(self) -> dict[str, Any]:
         return {
             "step": self.step,
             "update": self.update,
             "sampler": {"seed": self.cfg.seed, "n": len(self.data.train), **self.sampler.position(self.step)},
             "world_size": self.acc.num_processes,
-            "train_config": self.cfg.to_dict(),
-            "policy_config": self.policy.config.to_dict(),
-            "prompt": self.prompt,
+            "preset": self.policy.config.name,
+            **self._settings(self.policy.config),
             "data_mode": self.data.mode,
             "dataset": str(self.dataset.root),
             "last": self.history[-1] if self.history else None,
         }
 
     def _load(self, path: Path) -> None:
-        state = json.loads((path / "state.json").read_text())
+        state = ckpt.read_json(path / ckpt.STATE_FILE)
         self._check_resumable(state)
         self.step, self.update = int(state["step"]), int(state["update"])
         self.ema.load_state_dict(ckpt.load_tensors(path / "ema.safetensors"))
-        meta = json.loads((path / "optimizer.json").read_text())
+        meta = ckpt.read_json(path / "optimizer.json")
         sd = ckpt.optimizer_from_files(ckpt.load_tensors(path / "optimizer.safetensors"), meta)
         self.optimizer.load_state_dict(self.flat.flat_state(sd))
         rank = self.acc.process_index
-        rng_meta = json.loads((path / f"rng_rank{rank}.json").read_text())
+        rng_meta = ckpt.read_json(path / f"rng_rank{rank}.json")
         ckpt.set_rng_state(self.noise, ckpt.load_tensors(path / f"rng_rank{rank}.safetensors"), rng_meta)
         self.log(f"resumed from {path} (step {self.step}, update {self.update})")
 
     def _check_resumable(self, state: dict[str, Any]) -> None:
-        saved = TrainConfig.from_dict(state["train_config"])
-        diff = [k for k, v in self.cfg.to_dict().items() if k != "steps" and saved.to_dict()[k] != v]
-        diff = [k for k in diff if not (k == "betas" and tuple(saved.betas) == tuple(self.cfg.betas))]
-        if diff:
-            raise ConfigError(
-                f"--resume: the run in {self.run_dir} was trained with other settings ({diff}); resume with "
-                "the same options (only --steps may change) or start a new --out"
-            )
+        """What the settings check cannot see before the data is split: processes and sample count."""
         if state["world_size"] != self.acc.num_processes:
             raise ConfigError(
                 f"--resume: the checkpoint was written by {state['world_size']} processes, this run has "

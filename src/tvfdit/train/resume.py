@@ -1,0 +1,150 @@
+"""What may start or continue a run directory: a fresh run needs an empty one (or ``overwrite``), a
+resume needs the same settings and the same data as the run it continues.
+
+A run writes only :data:`RUN_OUTPUTS` into its directory; ``overwrite`` deletes those and refuses a
+directory that holds anything else. A resume compares the policy config, the training recipe (all but
+``steps``), the prompt, the camera mapping and the dataset's content signature with the checkpoint's
+``state.json`` and names every field that differs.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+from typing import Any
+
+from tvfdit.config import ConfigError
+
+# what a training run writes into its directory
+RUN_OUTPUTS = ("checkpoints", "metrics.jsonl", "tensorboard", "policy")
+_CHECKPOINT_ENTRIES = ("step-", ".tmp-step-", ".old-step-")
+_VIDEO_PROBE = 64 * 1024  # bytes hashed at each end of a video file (container headers, moov atom)
+_FRESH = (
+    "Resume with the run's options (only --steps may change), or start afresh: --overwrite (deletes the "
+    "run) or another --out"
+)
+
+
+def prepare_run_dir(run_dir: Path, *, resume: bool, overwrite: bool, clear: bool = True) -> None:
+    """Check that ``run_dir`` may take a run; with ``overwrite`` (and ``clear``) delete the old run's files.
+
+    ``clear=False`` only checks (the processes of a data-parallel run that are not the main one).
+    """
+    if resume and overwrite:
+        raise ConfigError("--resume continues the run in --out and --overwrite deletes it: pass one of them")
+    if run_dir.exists() and not run_dir.is_dir():
+        raise ConfigError(f"run directory {run_dir} is a file; choose another --out")
+    if resume or not run_dir.is_dir():
+        return
+    entries = sorted(p.name for p in run_dir.iterdir())
+    if not entries:
+        return
+    if not overwrite:
+        raise ConfigError(
+            f"run directory {run_dir} is not empty (it holds {entries}); continue that run with --resume, "
+            "delete it and start afresh with --overwrite, or choose another --out"
+        )
+    foreign = [e for e in entries if e not in RUN_OUTPUTS]
+    checkpoints = run_dir / "checkpoints"
+    if checkpoints.is_dir():
+        foreign += [
+            f"checkpoints/{p.name}" for p in sorted(checkpoints.iterdir())
+            if not p.name.startswith(_CHECKPOINT_ENTRIES)
+        ]  # fmt: skip
+    if foreign:
+        raise ConfigError(
+            f"--overwrite deletes only what a training run writes ({list(RUN_OUTPUTS)}), but {run_dir} also "
+            f"holds {foreign}: is it a run directory? Move those away or choose another --out"
+        )
+    if clear:
+        for name in entries:
+            path = run_dir / name
+            if path.is_dir() and not path.is_symlink():
+                shutil.rmtree(path)
+            else:
+                path.unlink()
+
+
+# ---------------------------------------------------------------------------------------------- dataset
+def _sha256(path: Path, limit: int | None = None) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        if limit is None:
+            while chunk := f.read(1 << 20):
+                h.update(chunk)
+        else:  # both ends: where MP4 containers keep their headers (moov first or last)
+            h.update(f.read(limit))
+            f.seek(max(f.seek(0, 2) - limit, 0))
+            h.update(f.read(limit))
+    return h.hexdigest()
+
+
+def dataset_signature(dataset: Any) -> dict[str, Any]:
+    """What a resume checks the data against: SHA-256 of every ``meta/`` and data (parquet) file, and
+    each video file's size and SHA-256 of its first and last 64 KiB. Paths are relative to the dataset
+    root, so a moved or copied dataset still matches; a changed action, episode or re-encoded video
+    does not."""
+    root = Path(dataset.root)
+    rel = lambda p: Path(p).resolve().relative_to(root.resolve()).as_posix()  # noqa: E731
+    meta = sorted(p for p in (root / "meta").rglob("*") if p.is_file())
+    data = sorted({Path(e.data_file) for e in dataset.episodes.values()})
+    videos = sorted({Path(v.path) for e in dataset.episodes.values() for v in e.videos.values()})
+    return {
+        "meta": {rel(p): _sha256(p) for p in meta},
+        "data": {rel(p): _sha256(p) for p in data},
+        "videos": {rel(p): [p.stat().st_size, _sha256(p, _VIDEO_PROBE)] for p in videos},
+    }
+
+
+# ---------------------------------------------------------------------------------------------- resume
+def diff(saved: Any, now: Any, prefix: str = "") -> list[str]:
+    """``'key: run X, now Y'`` for every leaf where two JSON-like values differ."""
+    if isinstance(saved, dict) and isinstance(now, dict):
+        out: list[str] = []
+        for k in [*saved, *(k for k in now if k not in saved)]:
+            out += diff(saved.get(k), now.get(k), f"{prefix}{k}.")
+        return out
+    return [] if saved == now else [f"{prefix.rstrip('.')}: run {_short(saved)}, now {_short(now)}"]
+
+
+def _short(v: Any, limit: int = 80) -> str:
+    s = json.dumps(v)
+    return s if len(s) <= limit else s[: limit - 3] + "..."
+
+
+def _jsonable(v: Any) -> Any:
+    """As ``state.json`` holds it (tuples -> lists)."""
+    return json.loads(json.dumps(v))
+
+
+def resume_differences(state: dict[str, Any], now: dict[str, Any]) -> list[str]:
+    """The fields of ``now`` (train_config, policy_config, prompt, cameras, dataset_signature) that differ
+    from the checkpoint's ``state``. ``steps`` may change; a field an older checkpoint lacks is skipped."""
+    out: list[str] = []
+    for key, value in now.items():
+        if key not in state:
+            continue
+        saved, value = _jsonable(state[key]), _jsonable(value)
+        if key == "train_config":
+            saved, value = {**saved, "steps": None}, {**value, "steps": None}
+        if key == "dataset_signature" and saved != value:  # name a few files, not hundreds of hashes
+            changed = diff(saved, value, "dataset.")
+            out += changed[:3] + ([f"... {len(changed) - 3} more dataset files"] if len(changed) > 3 else [])
+            continue
+        if isinstance(saved, dict) and isinstance(value, dict):
+            out += diff(saved, value, f"{key}.")
+        elif saved != value:
+            out.append(f"{key}: run {_short(saved)}, now {_short(value)}")
+    return [d.replace("policy_config.name:", "preset (policy_config.name):") for d in out]
+
+
+def check_resumable(run_dir: Path, checkpoint: Path, state: dict[str, Any], now: dict[str, Any]) -> None:
+    """:class:`ConfigError` naming every setting (old vs new value) that differs from the run's."""
+    differences = resume_differences(state, now)
+    if differences:
+        raise ConfigError(
+            f"--resume: the run in {run_dir} (checkpoint {checkpoint.name}) differs from this one: "
+            f"{'; '.join(differences)}. {_FRESH}"
+        )
