@@ -43,6 +43,12 @@ def dataset_root(tmp_path_factory) -> Path:
     return write_dataset(tmp_path_factory.mktemp("train-data") / "ds")
 
 
+@pytest.fixture(scope="session")
+def other_dataset_root(tmp_path_factory) -> Path:
+    """The same episodes and lengths as ``dataset_root``, other pixels."""
+    return write_dataset(tmp_path_factory.mktemp("train-data-other") / "ds", seed=1)
+
+
 @pytest.fixture
 def small_recipe():
     """tiny recipe at test size: 4-sample micro-batches, 2 of them per optimizer update."""

@@ -19,10 +19,12 @@ from tvfdit.config import ConfigError, did_you_mean
 VIDEO_PREFIX = "observation.images."
 
 
-def add_camera_option(p: argparse.ArgumentParser, target: str = "DATASET_KEY", help: str | None = None) -> None:
+def add_camera_option(
+    p: argparse.ArgumentParser, target: str = "DATASET_KEY", text: str | None = None
+) -> None:
     p.add_argument(
         "--camera", action="append", default=[], metavar=f"NAME={target}", dest="cameras",
-        help=help or "feed the policy's camera NAME from the dataset's camera (repeatable; the names given "
+        help=text or "feed the policy's camera NAME from the dataset's camera (repeatable; the names given "
         "become the policy's cameras): --camera top=cam_high --camera left_wrist=cam_left_wrist. "
         "Default: top, left_wrist, right_wrist from cam_high, cam_left_wrist, cam_right_wrist",
     )  # fmt: skip

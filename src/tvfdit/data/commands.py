@@ -89,7 +89,9 @@ def _cache(args: argparse.Namespace) -> int:
     mapping = parse_cameras(args.cameras)
     cfg = with_cameras(get_preset(args.preset, weights=weights), mapping)  # as tvfdit train --camera
     ds = LeRobotV3Dataset(args.dataset)
-    sample_config = SampleConfig.from_policy(cfg, prompt=args.prompt, cameras=dataset_cameras(cfg, ds, mapping))
+    sample_config = SampleConfig.from_policy(
+        cfg, prompt=args.prompt, cameras=dataset_cameras(cfg, ds, mapping)
+    )
     samples = TrainingSamples(ds, sample_config, load_images=False)
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     torch.manual_seed(args.seed)  # same seed -> same policy build as `tvfdit train --seed`

@@ -45,9 +45,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="MM",
         help="grid of the drawn meshes (default: as the checkpoint's training data was recorded)",
     )
-    add_camera_option(p, "SCENE_CAMERA", help="render the policy's camera NAME from this scene camera "
-                      "(top, left_wrist, right_wrist, angle, ...) or recorded key (cam_high, cam_left_wrist, "
-                      "cam_right_wrist), repeatable; default: the scene camera of the policy camera's name")
+    add_camera_option(
+        p,
+        "SCENE_CAMERA",
+        text="render the policy's camera NAME from this scene camera "
+        "(top, left_wrist, right_wrist, angle, ...) or recorded key (cam_high, cam_left_wrist, "
+        "cam_right_wrist), repeatable; default: the scene camera of the policy camera's name",
+    )
     p.add_argument("--device", default=None)
     p.add_argument("--dtype", default="auto", choices=("auto", "fp32", "bf16", "fp16"))
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")

@@ -119,6 +119,22 @@ def _jsonable(v: Any) -> Any:
     return json.loads(json.dumps(v))
 
 
+def _dataset_changes(saved: dict[str, Any], now: dict[str, Any]) -> list[str]:
+    """``['dataset: changed a, b and 3 more; missing c']`` naming files, not their hashes."""
+    files = lambda sig: {f: v for part in sig.values() for f, v in part.items()}  # noqa: E731
+    a, b = files(saved), files(now)
+    groups = (
+        ("changed", sorted(f for f in a.keys() & b.keys() if a[f] != b[f])),
+        ("missing", sorted(a.keys() - b.keys())),
+        ("new", sorted(b.keys() - a.keys())),
+    )
+    parts = [
+        f"{label} {', '.join(names[:3])}" + (f" and {len(names) - 3} more" if len(names) > 3 else "")
+        for label, names in groups if names
+    ]  # fmt: skip
+    return [f"dataset: its files are not the run's ({'; '.join(parts)})"] if parts else []
+
+
 def resume_differences(state: dict[str, Any], now: dict[str, Any]) -> list[str]:
     """The fields of ``now`` (train_config, policy_config, prompt, cameras, dataset_signature) that differ
     from the checkpoint's ``state``. ``steps`` may change; a field an older checkpoint lacks is skipped."""
@@ -129,9 +145,8 @@ def resume_differences(state: dict[str, Any], now: dict[str, Any]) -> list[str]:
         saved, value = _jsonable(state[key]), _jsonable(value)
         if key == "train_config":
             saved, value = {**saved, "steps": None}, {**value, "steps": None}
-        if key == "dataset_signature" and saved != value:  # name a few files, not hundreds of hashes
-            changed = diff(saved, value, "dataset.")
-            out += changed[:3] + ([f"... {len(changed) - 3} more dataset files"] if len(changed) > 3 else [])
+        if key == "dataset_signature":
+            out += _dataset_changes(saved, value)
             continue
         if isinstance(saved, dict) and isinstance(value, dict):
             out += diff(saved, value, f"{key}.")
