@@ -83,3 +83,35 @@ def test_rng_state_round_trip():
     got = (torch.rand(3), np.random.rand(3), random.random(), torch.rand(2, generator=gen))
     assert torch.equal(want[0], got[0]) and np.array_equal(want[1], got[1])
     assert want[2] == got[2] and torch.equal(want[3], got[3])
+
+
+def test_commit_fsyncs_every_file_and_directory_around_the_rename(tmp_path, monkeypatch):
+    events = []
+    monkeypatch.setattr(ckpt, "fsync_file", lambda p: events.append(("file", p.name)))
+    monkeypatch.setattr(ckpt, "fsync_dir", lambda p: events.append(("dir", p.name)))
+    real_replace = ckpt.os.replace
+
+    def replace(src, dst):
+        events.append(("rename", f"{ckpt.Path(src).name}->{ckpt.Path(dst).name}"))
+        real_replace(src, dst)
+
+    monkeypatch.setattr(ckpt.os, "replace", replace)
+    _write(tmp_path / "checkpoints", 100, 1.0)
+    commit = events.index(("rename", ".tmp-step-000000100->step-000000100"))
+    before, after = events[:commit], events[commit + 1 :]
+    for name in ("trainable.safetensors", "ema.safetensors"):
+        assert ("file", name) in before
+    assert ("dir", ".tmp-step-000000100") in before  # the new directory's entries
+    assert ("rename", ".state.json.tmp-" + str(ckpt.os.getpid()) + "->state.json") in before
+    assert ("dir", "checkpoints") in after  # the rename itself
+
+
+def test_a_damaged_file_is_a_checkpoint_error_naming_it(tmp_path):
+    path = _write(tmp_path / "checkpoints", 100, 1.0)
+    weights = path / "ema.safetensors"
+    weights.write_bytes(weights.read_bytes()[:20])
+    with pytest.raises(ckpt.CheckpointError, match=r"ema\.safetensors is not a readable safetensors file"):
+        ckpt.load_tensors(weights)
+    with pytest.raises(ckpt.CheckpointError, match=r"ema\.safetensors does not match its SHA-256"):
+        ckpt.verify_checkpoint(path)  # state.json records every file's hash
+    assert ckpt.resume_checkpoint(tmp_path / "nothing-yet") is None
