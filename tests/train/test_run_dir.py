@@ -154,3 +154,9 @@ def test_resume_with_every_checkpoint_damaged_names_them_and_the_fix(dataset_roo
             CheckpointError, match=r"no intact checkpoint.*step-000000004.*step-000000002.*--overwrite"
         ):
             _trainer(dataset_root, run_dir, resume=True)
+
+
+def test_resume_accepts_the_same_dataset_copied_elsewhere(dataset_root, run_dir, tmp_path):
+    copy = tmp_path / "elsewhere" / "ds"
+    shutil.copytree(dataset_root, copy)  # new paths and modification times, the same content
+    assert _trainer(copy, run_dir, resume=True).step == 4

@@ -87,15 +87,22 @@ def dataset_signature(dataset: Any) -> dict[str, Any]:
     root, so a moved or copied dataset still matches; a changed action, episode or re-encoded video
     does not."""
     root = Path(dataset.root)
-    rel = lambda p: Path(p).resolve().relative_to(root.resolve()).as_posix()  # noqa: E731
     meta = sorted(p for p in (root / "meta").rglob("*") if p.is_file())
     data = sorted({Path(e.data_file) for e in dataset.episodes.values()})
     videos = sorted({Path(v.path) for e in dataset.episodes.values() for v in e.videos.values()})
     return {
-        "meta": {rel(p): _sha256(p) for p in meta},
-        "data": {rel(p): _sha256(p) for p in data},
-        "videos": {rel(p): [p.stat().st_size, _sha256(p, _VIDEO_PROBE)] for p in videos},
+        "meta": {_relative(p, root): _sha256(p) for p in meta},
+        "data": {_relative(p, root): _sha256(p) for p in data},
+        "videos": {_relative(p, root): [p.stat().st_size, _sha256(p, _VIDEO_PROBE)] for p in videos},
     }
+
+
+def _relative(path: Path, root: Path) -> str:
+    """``path`` under ``root``, symlinks not followed (a hub snapshot's files link to its blob store)."""
+    try:
+        return path.relative_to(root).as_posix()
+    except ValueError:
+        return path.as_posix()
 
 
 # ---------------------------------------------------------------------------------------------- resume
