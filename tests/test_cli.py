@@ -144,3 +144,9 @@ def test_resume_refuses_another_preset(two_cameras, tmp_path, capsys):
     argv[at : at + 2] = []  # no --preset: the default, paper
     assert main(argv) == 2
     assert 'preset (policy_config.name): run "tiny", now "paper"' in _error_line(capsys)
+
+
+def test_too_few_samples_for_a_batch_is_one_line(two_cameras, tmp_path, capsys):
+    cams = ["--camera", "top=cam_high", "--camera", "left_wrist=cam_left_wrist"]
+    assert main(_train(two_cameras, tmp_path / "run", *cams, "--batch-size", "64")) == 2
+    assert "fewer than one micro-batch of 64" in _error_line(capsys)

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from tvfdit.config import ConfigError
 from tvfdit.data.feature_cache import CachedSamples, FeatureCache, default_cache_root
 from tvfdit.data.windows import SampleConfig, TrainingSamples, split_episodes
 
@@ -30,7 +31,7 @@ class ResumableBatchSampler:
         self.rank, self.world, self.start = rank, world, start
         self.global_batch = batch_size * world
         if n < self.global_batch:
-            raise ValueError(
+            raise ConfigError(
                 f"the training split has {n} samples, fewer than one micro-batch of {batch_size} x {world} "
                 "processes; use a smaller --batch-size or more episodes"
             )
@@ -108,7 +109,7 @@ def _open_cache(dataset: Any, policy: Any, cache: str | Path | None, samples: Tr
     cfg = policy.config
     if cfg.encoder.is_smolvlm:
         if cache != "auto":
-            raise ValueError(
+            raise ConfigError(
                 "the SmolVLM2 baseline encodes images and prompt jointly, so it cannot train on a feature "
                 "cache; drop --cache (it trains online)"
             )

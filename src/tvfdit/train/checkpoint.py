@@ -312,7 +312,7 @@ def trainable_state(model: nn.Module) -> dict[str, torch.Tensor]:
 def load_trainable_state(model: nn.Module, tensors: dict[str, torch.Tensor]) -> None:
     params = {name: p for name, p in model.named_parameters() if p.requires_grad}
     if set(params) != set(tensors):
-        raise ValueError(
+        raise CheckpointError(
             "trainable weights in the checkpoint do not match the model: missing "
             f"{sorted(set(params) - set(tensors))[:5]}, unexpected {sorted(set(tensors) - set(params))[:5]}"
         )
