@@ -68,6 +68,15 @@ def test_overwrite_replaces_the_old_run_whole(dataset_root, run_dir):
     assert state["train_config"]["steps"] == 2
 
 
+def test_overwrite_deletes_nothing_when_the_new_run_cannot_start(dataset_root, run_dir):
+    from tvfdit.data.errors import MissingFeatureError
+
+    with pytest.raises(MissingFeatureError, match="cam_nowhere"):
+        _trainer(dataset_root, run_dir, overwrite=True, cameras={"top": "observation.images.cam_nowhere",
+                 "left_wrist": "observation.images.cam_left_wrist", "right_wrist": "observation.images.cam_right_wrist"})  # fmt: skip
+    assert _steps(run_dir) == ["step-000000002", "step-000000004"]
+
+
 def test_overwrite_refuses_a_directory_that_is_not_a_run(dataset_root, run_dir):
     (run_dir / "notes.txt").write_text("mine")
     with pytest.raises(ConfigError, match=r"notes\.txt"):

@@ -27,26 +27,24 @@ _FRESH = (
 )
 
 
-def prepare_run_dir(run_dir: Path, *, resume: bool, overwrite: bool, clear: bool = True) -> None:
-    """Check that ``run_dir`` may take a run; with ``overwrite`` (and ``clear``) delete the old run's files.
-
-    ``clear=False`` only checks (the processes of a data-parallel run that are not the main one).
-    """
+def check_run_dir(run_dir: Path, *, resume: bool, overwrite: bool) -> list[Path]:
+    """:class:`ConfigError` unless ``run_dir`` may take this run; the old run's entries ``overwrite``
+    is to delete (:func:`clear_run_dir`, called once the new run is set up)."""
     if resume and overwrite:
         raise ConfigError("--resume continues the run in --out and --overwrite deletes it: pass one of them")
     if run_dir.exists() and not run_dir.is_dir():
         raise ConfigError(f"run directory {run_dir} is a file; choose another --out")
     if resume or not run_dir.is_dir():
-        return
-    entries = sorted(p.name for p in run_dir.iterdir())
+        return []
+    entries = sorted(run_dir.iterdir())
     if not entries:
-        return
+        return []
     if not overwrite:
         raise ConfigError(
-            f"run directory {run_dir} is not empty (it holds {entries}); continue that run with --resume, "
-            "delete it and start afresh with --overwrite, or choose another --out"
+            f"run directory {run_dir} is not empty (it holds {[p.name for p in entries]}); continue that run "
+            "with --resume, delete it and start afresh with --overwrite, or choose another --out"
         )
-    foreign = [e for e in entries if e not in RUN_OUTPUTS]
+    foreign = [p.name for p in entries if p.name not in RUN_OUTPUTS]
     checkpoints = run_dir / "checkpoints"
     if checkpoints.is_dir():
         foreign += [
@@ -58,13 +56,16 @@ def prepare_run_dir(run_dir: Path, *, resume: bool, overwrite: bool, clear: bool
             f"--overwrite deletes only what a training run writes ({list(RUN_OUTPUTS)}), but {run_dir} also "
             f"holds {foreign}: is it a run directory? Move those away or choose another --out"
         )
-    if clear:
-        for name in entries:
-            path = run_dir / name
-            if path.is_dir() and not path.is_symlink():
-                shutil.rmtree(path)
-            else:
-                path.unlink()
+    return entries
+
+
+def clear_run_dir(entries: list[Path]) -> None:
+    """Delete the old run's entries found by :func:`check_run_dir` (a symlink itself, not its target)."""
+    for path in entries:
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        elif path.exists() or path.is_symlink():
+            path.unlink()
 
 
 # ---------------------------------------------------------------------------------------------- dataset

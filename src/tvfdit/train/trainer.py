@@ -29,7 +29,7 @@ from tvfdit.train.batches import ResumableBatchSampler, build_split, to_device, 
 from tvfdit.train.config import TrainConfig, lr_at
 from tvfdit.train.ema import EMA
 from tvfdit.train.flat import FlatParameters
-from tvfdit.train.resume import check_resumable, dataset_signature, prepare_run_dir
+from tvfdit.train.resume import check_resumable, check_run_dir, clear_run_dir, dataset_signature
 
 
 class PolicyLoss(nn.Module):
@@ -102,8 +102,7 @@ class Trainer:
             dtype=self.amp_dtype or torch.float32,
             enabled=self.amp_dtype is not None,
         )
-        prepare_run_dir(self.run_dir, resume=resume, overwrite=overwrite, clear=self.acc.is_main_process)
-        self.acc.wait_for_everyone()
+        old_run = check_run_dir(self.run_dir, resume=resume, overwrite=overwrite)
         picked = SampleConfig.from_policy(policy_config, **({"cameras": cameras} if cameras else {}))
         self.cameras = picked.cameras
         self.dataset_signature = dataset_signature(dataset)
@@ -144,6 +143,9 @@ class Trainer:
             PolicyLoss(self.policy), self.optimizer, device_placement=[False, True]
         )
         self._forward = torch.compile(self.model) if cfg.compile else self.model
+        if old_run and self.acc.is_main_process:  # --overwrite: only now that this run is set up
+            clear_run_dir(old_run)
+        self.acc.wait_for_everyone()
 
     # ------------------------------------------------------------------------------------------ setup
     @property
