@@ -11,7 +11,9 @@ import pytest
 
 from helpers import shallow
 from tvfdit.config import ConfigError, get_preset
+from tvfdit.data.errors import MissingFeatureError
 from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
+from tvfdit.data.windows import ALOHA_CAMERAS
 from tvfdit.train.checkpoint import CheckpointError, DamagedCheckpointWarning
 from tvfdit.train.config import get_train_preset
 from tvfdit.train.trainer import Trainer
@@ -69,11 +71,9 @@ def test_overwrite_replaces_the_old_run_whole(dataset_root, run_dir):
 
 
 def test_overwrite_deletes_nothing_when_the_new_run_cannot_start(dataset_root, run_dir):
-    from tvfdit.data.errors import MissingFeatureError
-
+    cameras = dict(ALOHA_CAMERAS) | {"top": "observation.images.cam_nowhere"}
     with pytest.raises(MissingFeatureError, match="cam_nowhere"):
-        _trainer(dataset_root, run_dir, overwrite=True, cameras={"top": "observation.images.cam_nowhere",
-                 "left_wrist": "observation.images.cam_left_wrist", "right_wrist": "observation.images.cam_right_wrist"})  # fmt: skip
+        _trainer(dataset_root, run_dir, overwrite=True, cameras=cameras)
     assert _steps(run_dir) == ["step-000000002", "step-000000004"]
 
 
