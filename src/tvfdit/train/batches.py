@@ -8,7 +8,7 @@ at step ``k`` therefore continues with exactly the batches an uninterrupted run 
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from tvfdit.config import ConfigError
 from tvfdit.data.feature_cache import CachedSamples, FeatureCache, default_cache_root
 from tvfdit.data.windows import SampleConfig, TrainingSamples, split_episodes
 
@@ -30,7 +31,7 @@ class ResumableBatchSampler:
         self.rank, self.world, self.start = rank, world, start
         self.global_batch = batch_size * world
         if n < self.global_batch:
-            raise ValueError(
+            raise ConfigError(
                 f"the training split has {n} samples, fewer than one micro-batch of {batch_size} x {world} "
                 "processes; use a smaller --batch-size or more episodes"
             )
@@ -83,11 +84,13 @@ def build_split(
     prompt: str | Mapping[str, str] | None = None,
     cache: str | Path | None = "auto",
     log: Any = print,
+    cameras: Mapping[str, str] | Sequence[tuple[str, str]] | None = None,
 ) -> DataSplit:
-    """Train/val samples by episode; with ``cache`` ("auto": next to the dataset, a path, or None)."""
+    """Train/val samples by episode; with ``cache`` ("auto": next to the dataset, a path, or None).
+    ``cameras``: policy camera -> dataset key (None: the ALOHA keys)."""
     cfg = policy.config
     train_eps, val_eps = split_episodes(dataset.episode_indices, val_fraction, seed)
-    scfg = SampleConfig.from_policy(cfg, prompt=prompt)
+    scfg = SampleConfig.from_policy(cfg, prompt=prompt, **({"cameras": cameras} if cameras else {}))
     train = TrainingSamples(dataset, scfg, train_eps, load_images=True)
     val = TrainingSamples(dataset, scfg, val_eps, load_images=True) if val_eps else None
     feature_cache = _open_cache(
@@ -106,7 +109,7 @@ def _open_cache(dataset: Any, policy: Any, cache: str | Path | None, samples: Tr
     cfg = policy.config
     if cfg.encoder.is_smolvlm:
         if cache != "auto":
-            raise ValueError(
+            raise ConfigError(
                 "the SmolVLM2 baseline encodes images and prompt jointly, so it cannot train on a feature "
                 "cache; drop --cache (it trains online)"
             )
