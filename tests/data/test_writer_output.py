@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import h5py
@@ -36,14 +37,16 @@ def _write(root: Path, n_episodes: int, **kw) -> Path:
     return root
 
 
-def test_convert_into_its_own_input_keeps_the_input(tmp_path):
+def test_convert_into_its_own_input_keeps_the_input(tmp_path, capsys):
     raw = tmp_path / "D"
     raw.mkdir()
     for i in range(2):
         write_episode(raw / f"episode_{i}.hdf5", 3)
     before = _snapshot(raw)
-    with pytest.raises(UnsafeOutputError, match=r"the output .*D is the input .*D.*outside the inputs"):
-        main(["convert", "--hdf5", str(raw), "--out", str(raw), "--overwrite", "--task", "t"])
+    assert main(["convert", "--hdf5", str(raw), "--out", str(raw), "--overwrite", "--task", "t"]) == 2
+    err = capsys.readouterr().err  # one line naming the problem and the fix, no traceback
+    assert re.search(r"tvfdit convert: error: the output .*D is the input .*D.*outside the inputs", err)
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert _snapshot(raw) == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["D"]  # no partial folder left beside it
     # one episode file of D as input, D as output: the output contains the input
