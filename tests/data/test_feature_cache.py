@@ -230,7 +230,7 @@ def test_a_cache_signed_without_the_files_is_refused(tiny, tmp_path):
     ds, policy, samples = tiny
     cache = _build(samples, policy, tmp_path / "cache")
     path = cache.dir / "dataset.json"
-    old = {k: v for k, v in json.loads(path.read_text()).items() if k != "files"}  # an older cache
-    path.write_text(json.dumps(old))
-    with pytest.raises(CacheMismatchError, match="cannot tell whether they changed"):
+    damaged = {k: v for k, v in json.loads(path.read_text()).items() if k != "files"}
+    path.write_text(json.dumps(damaged))
+    with pytest.raises(CacheMismatchError, match=r"dataset\.json is not a dataset signature.*Rebuild it"):
         _reopen(ds, policy, tmp_path / "cache")

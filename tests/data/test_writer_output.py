@@ -105,6 +105,6 @@ def test_an_empty_folder_or_a_mount_point_is_written_in_place(tmp_path, monkeypa
     import tvfdit.data.lerobot_v3_write as write
 
     monkeypatch.setattr(write.os.path, "ismount", lambda p: Path(p) == root)
-    monkeypatch.setattr(write, "_move_into_place", lambda *a: pytest.fail("a mount point was renamed"))
+    monkeypatch.setattr(write, "replace_dir", lambda *a: pytest.fail("a mount point was renamed"))
     _write(root, 1, overwrite=True)
     assert LeRobotV3Dataset(root).num_episodes == 1 and sorted(p.name for p in tmp_path.iterdir()) == ["out"]

@@ -75,11 +75,11 @@ def test_the_grid_is_checked_stored_and_recovered(tmp_path) -> None:
             bad()
     config = RecordConfig(task="transfer_cube", episodes=1, out=tmp_path / "ds", image_size=32)
     assert config.manifest()["visual_mesh_mm"] == 2.0
-    # a recording staged before the setting existed drew the scene's own meshes: no silent mix
+    # a staging folder without the setting is not resumed with it: no silent mix
     config.staging.mkdir(parents=True)
-    old = {k: v for k, v in config.manifest().items() if k != "visual_mesh_mm"}
-    (config.staging / "manifest.json").write_text(json.dumps(old))
-    with pytest.raises(ValueError, match=r"visual_mesh_mm.*\(0\.0, 2\.0\)"):
+    other = {k: v for k, v in config.manifest().items() if k != "visual_mesh_mm"}
+    (config.staging / "manifest.json").write_text(json.dumps(other))
+    with pytest.raises(ValueError, match=r"visual_mesh_mm.*\(None, 2\.0\)"):
         record_dataset(config, resume=True, progress=False)
 
     def checkpoint(name: str, meta: dict) -> str:
@@ -88,7 +88,7 @@ def test_the_grid_is_checked_stored_and_recovered(tmp_path) -> None:
         return str(tmp_path / name)
 
     assert recorded_scene(checkpoint("real", {})) == {"fovy": (), "visual_mesh_mm": 2.0}  # not sim data
-    old = {"recorded_with": {"task": "transfer_cube"}}  # recorded before the setting existed
-    assert recorded_scene(checkpoint("old", old))["visual_mesh_mm"] == 0.0
+    unset = {"recorded_with": {"task": "transfer_cube"}}  # a recording that does not say: the default
+    assert recorded_scene(checkpoint("unset", unset))["visual_mesh_mm"] == 2.0
     new = {"recorded_with": {"visual_mesh_mm": 3.0, "fovy": [["top", 45]]}}
     assert recorded_scene(checkpoint("new", new)) == {"fovy": (("top", 45.0),), "visual_mesh_mm": 3.0}

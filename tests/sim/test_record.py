@@ -88,12 +88,12 @@ def test_overwrite_refuses_an_out_that_is_not_a_dataset_before_recording(tmp_pat
     assert not config.staging.exists()  # refused before a seed was recorded
 
 
-def test_resume_refuses_episodes_of_an_older_expert(tmp_path) -> None:
+def test_resume_refuses_a_staging_folder_without_the_expert_version(tmp_path) -> None:
     config = RecordConfig(task="transfer_cube", episodes=1, out=tmp_path / "ds", image_size=SIZE)
     config.staging.mkdir(parents=True)
-    old = {k: v for k, v in config.manifest().items() if k != "expert_version"}  # staged before it existed
-    (config.staging / "manifest.json").write_text(json.dumps(old))
-    with pytest.raises(ValueError, match=r"expert_version.*\(1, 2\)"):
+    other = {k: v for k, v in config.manifest().items() if k != "expert_version"}
+    (config.staging / "manifest.json").write_text(json.dumps(other))
+    with pytest.raises(ValueError, match=r"expert_version.*\(None, 2\)"):
         record_dataset(config, resume=True, progress=False)
 
 
@@ -155,4 +155,4 @@ def test_staged_episode_round_trips_exactly(tmp_path) -> None:
     for key, want in (("action", ep.actions), ("state", ep.states), ("reward", ep.rewards)):
         assert back[key].dtype == want.dtype and np.array_equal(back[key], want)
     assert np.array_equal(back["image.top"], ep.images["top"]) and back["image.top"].dtype == np.uint8
-    assert not list(tmp_path.glob(".*.tmp"))  # written atomically: no temporary file left
+    assert not list(tmp_path.glob(".*.tmp*"))  # written atomically: no temporary file left

@@ -86,23 +86,26 @@ def test_rng_state_round_trip():
 
 
 def test_commit_fsyncs_every_file_and_directory_around_the_rename(tmp_path, monkeypatch):
+    import tvfdit.fsio as fsio
+
     events = []
-    monkeypatch.setattr(ckpt, "fsync_file", lambda p: events.append(("file", p.name)))
+    monkeypatch.setattr(fsio, "fsync_file", lambda p: events.append(("file", p.name)))
+    monkeypatch.setattr(fsio, "fsync_dir", lambda p: events.append(("dir", p.name)))
     monkeypatch.setattr(ckpt, "fsync_dir", lambda p: events.append(("dir", p.name)))
-    real_replace = ckpt.os.replace
+    real_replace = fsio.os.replace
 
     def replace(src, dst):
-        events.append(("rename", f"{ckpt.Path(src).name}->{ckpt.Path(dst).name}"))
+        events.append(("rename", f"{fsio.Path(src).name}->{fsio.Path(dst).name}"))
         real_replace(src, dst)
 
-    monkeypatch.setattr(ckpt.os, "replace", replace)
+    monkeypatch.setattr(fsio.os, "replace", replace)
     _write(tmp_path / "checkpoints", 100, 1.0)
     commit = events.index(("rename", ".tmp-step-000000100->step-000000100"))
     before, after = events[:commit], events[commit + 1 :]
-    for name in ("trainable.safetensors", "ema.safetensors"):
+    for name in ("trainable.safetensors", "ema.safetensors", "state.json"):
         assert ("file", name) in before
     assert ("dir", ".tmp-step-000000100") in before  # the new directory's entries
-    assert ("rename", ".state.json.tmp-" + str(ckpt.os.getpid()) + "->state.json") in before
+    assert ("rename", ".state.json.tmp-" + str(fsio.os.getpid()) + "->state.json") in before
     assert ("dir", "checkpoints") in after  # the rename itself
 
 

@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from tvfdit.data.windows import TrainingSamples, resize_images
+from tvfdit.fsio import atomic_file, atomic_write, write_json
 
 CACHE_FORMAT = "tvfdit-feature-cache"
 CACHE_VERSION = 1
@@ -152,22 +153,6 @@ def _text_path(dir: Path, prompt: str) -> Path:
     return dir / "text" / f"{hashlib.sha1(prompt.encode()).hexdigest()}.npy"
 
 
-def _write_json_atomic(path: Path, data: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=2))
-    os.replace(tmp, path)
-
-
-def _save_npy_atomic(path: Path, array: np.ndarray) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        np.save(f, array)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def used_prompts(samples: TrainingSamples) -> list[str]:
     """The distinct prompts (after overrides) of the samples' episodes, in first-use order."""
     out: dict[str, None] = {}
@@ -274,10 +259,9 @@ def _build_unit(
     samples: TrainingSamples, encoders: Any, unit: Unit, path: Path, batch: int, bar: Any
 ) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     shape = (unit.length, encoders.num_patches, encoders.vision_dim)
-    out = np.lib.format.open_memmap(tmp, mode="w+", dtype=CACHE_DTYPE, shape=shape)
-    try:
+    with atomic_file(path) as tmp:  # the unit exists only once it is complete
+        out = np.lib.format.open_memmap(tmp, mode="w+", dtype=CACHE_DTYPE, shape=shape)
         start = 0
         for x in _frame_batches(samples, unit, batch):
             feats = encoders.encode_images(x)  # (N, P, Dv)
@@ -288,10 +272,6 @@ def _build_unit(
             raise RuntimeError(f"decoded {start} frames of episode {unit.episode}, expected {unit.length}")
         out.flush()
         del out
-        os.replace(tmp, path)  # the unit exists only once it is complete
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def _build_text(encoders: Any, dir: Path, prompts: Sequence[str], batch: int = 32) -> None:
@@ -299,7 +279,9 @@ def _build_text(encoders: Any, dir: Path, prompts: Sequence[str], batch: int = 3
         chunk = list(prompts[i : i + batch])
         feats = encoders.encode_text(chunk).to("cpu", torch.float32).numpy()  # (b, L, Dt)
         for prompt, f in zip(chunk, feats):
-            _save_npy_atomic(_text_path(dir, prompt), f.astype(CACHE_DTYPE))
+            path = _text_path(dir, prompt)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write(path, lambda file: np.save(file, f.astype(CACHE_DTYPE)))  # noqa: B023 (called now)
 
 
 def build_cache(
@@ -335,7 +317,7 @@ def build_cache(
             _build_unit(
                 samples, encoders, unit, _unit_path(plan.dir, unit.camera_key, unit.episode), batch_size, bar
             )
-    _write_json_atomic(plan.dir / "prompts.json", sorted(set(_read_prompts(plan.dir)) | set(plan.prompts)))
+    write_json(plan.dir / "prompts.json", sorted(set(_read_prompts(plan.dir)) | set(plan.prompts)))
     return FeatureCache(plan.dir)
 
 
@@ -357,7 +339,7 @@ def _check_or_write_meta(dir: Path, fp: dict[str, Any], signature: dict[str, Any
                     f"{path} does not match ({'; '.join(diff[:4])}); delete {dir} and run tvfdit cache again"
                 )
         else:
-            _write_json_atomic(path, want)
+            write_json(path, want)
 
 
 def _dataset_changed(dir: Path, now: dict[str, Any], then: dict[str, Any]) -> CacheMismatchError:
@@ -365,11 +347,10 @@ def _dataset_changed(dir: Path, now: dict[str, Any], then: dict[str, Any]) -> Ca
     (and which of size, content, modification time) or which metadata changed, and how to rebuild."""
     resign = f"delete {dir / 'dataset.json'} and it is signed anew on next use"
     rebuild = f"Rebuild it: delete {dir} and run `tvfdit cache` again with the same options"
-    if "files" not in then:
+    if set(then) != set(now):  # a damaged or hand-edited signature: nothing to compare
         return CacheMismatchError(
-            f"the feature cache {dir} was built before caches recorded their dataset's video and data "
-            f"files, so it cannot tell whether they changed since. {rebuild}; if you are sure they did "
-            f"not, {resign}."
+            f"{dir / 'dataset.json'} is not a dataset signature (keys {sorted(then)}, not {sorted(now)}). "
+            f"{rebuild}."
         )
     changed = _changed_files(now["files"], then["files"])
     changed += _diff(*({k: v for k, v in d.items() if k != "files"} for d in (now, then)))

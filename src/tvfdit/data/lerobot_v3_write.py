@@ -42,6 +42,7 @@ from tvfdit.data.errors import (
 )
 from tvfdit.data.stats import FeatureStats, ImageStats, stats_to_json
 from tvfdit.data.video import VideoEncoding, VideoWriter
+from tvfdit.fsio import replace_dir
 
 _FRAME_BATCH = 64  # frames read at a time from an array-like (e.g. an h5py dataset)
 _DATASET_ENTRIES = frozenset({"meta", "data", "videos"})  # the top level of a dataset the writer leaves
@@ -105,22 +106,6 @@ def _empty(folder: Path) -> None:
             shutil.rmtree(p)
         else:
             p.unlink()
-
-
-def _move_into_place(new: Path, target: Path) -> None:
-    """Rename the finished dataset ``new`` to ``target``. An old ``target`` is renamed aside first and
-    deleted only once ``new`` is in place, so an interruption leaves one of the two whole."""
-    if not target.exists():
-        os.replace(new, target)
-        return
-    old = target.with_name(f".{target.name}.replaced-{uuid.uuid4().hex[:8]}")
-    os.replace(target, old)
-    try:
-        os.replace(new, target)
-    except BaseException:
-        os.replace(old, target)
-        raise
-    shutil.rmtree(old)
 
 
 def video_feature(height: int, width: int) -> dict[str, Any]:
@@ -364,7 +349,7 @@ class LeRobotV3Writer:
             check_output(self._target, overwrite=self._overwrite, inputs=self._inputs)
         except UnsafeOutputError as e:
             raise UnsafeOutputError(f"{e} The finished dataset is kept in {self._dir}.") from e
-        _move_into_place(self._dir, self._target)
+        replace_dir(self._dir, self._target)  # an interruption leaves the old dataset or the new one
         return self.root
 
     def _close_files(self) -> None:

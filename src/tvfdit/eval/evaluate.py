@@ -46,15 +46,14 @@ def checkpoint_config(checkpoint: str | Path) -> dict[str, Any]:
 def recorded_scene(checkpoint: str | Path) -> dict[str, Any]:
     """How a checkpoint's training data was drawn, as :class:`EvalConfig` / ``SimConfig`` fields, from
     one read of its ``config.json``: ``fovy`` (``()``: the scene's own, also for data that ``tvfdit sim
-    record`` did not write) and ``visual_mesh_mm`` (the value ``tvfdit sim record`` stored; 0, the
-    scene's own meshes, for data it recorded before it had the setting; the default
+    record`` did not write) and ``visual_mesh_mm`` (the value ``tvfdit sim record`` stored; the default
     :data:`~tvfdit.sim.meshes.VISUAL_MESH_MM` for data it did not record)."""
     from tvfdit.sim.aloha import normalize_fovy
 
     recorded = checkpoint_config(checkpoint).get("recorded_with") or {}
     return {
         "fovy": normalize_fovy(recorded.get("fovy") or ()),
-        "visual_mesh_mm": float(recorded.get("visual_mesh_mm", 0.0)) if recorded else VISUAL_MESH_MM,
+        "visual_mesh_mm": float(recorded.get("visual_mesh_mm", VISUAL_MESH_MM)),
     }
 
 

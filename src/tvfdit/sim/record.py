@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from tvfdit.fsio import atomic_write, write_json
 from tvfdit.sim import prompts, scenes
 from tvfdit.sim.aloha import CAMERAS
 from tvfdit.sim.expert import EXPERT_VERSION, ScriptedExpert
@@ -46,8 +47,6 @@ JOINT_NAMES = tuple(
     for j in ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper")
 )
 FPS = 50
-# manifest keys added after the first recordings, with the value those recordings had
-_STAGED_BEFORE = {"approach_noise": 0.0, "expert_version": 1, "fovy": [], "visual_mesh_mm": 0.0}
 
 
 @dataclass(frozen=True)
@@ -127,15 +126,6 @@ class RecordResult:
 # ---------------------------------------------------------------------------------- staging
 
 
-def _atomic_write(path: Path, write: Callable[[Any], None]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        write(f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def _stage_path(staging: Path, seed: int, ok: bool) -> Path:
     return staging / (f"seed_{seed:08d}.npz" if ok else f"seed_{seed:08d}.failed")
 
@@ -158,8 +148,6 @@ def _open_staging(config: RecordConfig, resume: bool, overwrite: bool) -> dict[i
     path = staging / "manifest.json"
     if path.exists():
         old = json.loads(path.read_text())
-        for key, value in _STAGED_BEFORE.items():  # a manifest staged before the key existed
-            old.setdefault(key, value)
         if old != manifest:
             diff = {k: (old.get(k), v) for k, v in manifest.items() if old.get(k) != v}
             raise ValueError(
@@ -167,7 +155,7 @@ def _open_staging(config: RecordConfig, resume: bool, overwrite: bool) -> dict[i
                 "use the same options or --overwrite"
             )
     else:
-        _atomic_write(path, lambda f: f.write(json.dumps(manifest, indent=2).encode()))
+        write_json(path, manifest)
     done: dict[int, bool] = {}
     for p in staging.iterdir():
         if p.name.startswith("seed_") and p.suffix in (".npz", ".failed"):
@@ -187,7 +175,7 @@ def _savez_fast(f: Any, arrays: dict[str, np.ndarray]) -> None:
 def _stage_episode(staging: Path, ep: Any) -> None:
     arrays = {"action": ep.actions, "state": ep.states, "reward": ep.rewards}
     arrays.update({f"image.{c}": v for c, v in ep.images.items()})
-    _atomic_write(_stage_path(staging, ep.seed, True), lambda f: _savez_fast(f, arrays))
+    atomic_write(_stage_path(staging, ep.seed, True), lambda f: _savez_fast(f, arrays))
 
 
 def _load_staged(staging: Path, seed: int) -> dict[str, np.ndarray]:
@@ -225,7 +213,7 @@ class _SeedRecorder:
         if ep.success:
             _stage_episode(self.config.staging, ep)
         else:
-            _atomic_write(_stage_path(self.config.staging, seed, False), lambda f: f.write(b""))
+            atomic_write(_stage_path(self.config.staging, seed, False), b"")
         return bool(ep.success)
 
     def close(self) -> None:
@@ -405,4 +393,4 @@ def _write_dataset(config: RecordConfig, result: RecordResult, progress: bool) -
         "prompts": prompts.prompts_json(config.task)["variants"],
         "prompts_file": prompts.PROMPTS_FILE,
     }
-    (meta / "info.json").write_text(json.dumps(info, indent=4))
+    write_json(meta / "info.json", info, indent=4)  # rewritten in place: whole or not at all

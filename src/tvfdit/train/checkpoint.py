@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import random
 import shutil
 import warnings
@@ -34,6 +33,8 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
+
+from tvfdit.fsio import fsync_dir, replace_dir, write_json
 
 STEP_PREFIX = "step-"
 STATE_FILE = "state.json"
@@ -48,45 +49,6 @@ class DamagedCheckpointWarning(UserWarning):
 
 
 # ---------------------------------------------------------------------------------------------- files
-def fsync_file(path: Path) -> None:
-    with open(path, "rb") as f:
-        os.fsync(f.fileno())
-
-
-def fsync_dir(path: Path) -> None:
-    """Make a directory's entries (a rename, a new file) durable; a no-op where the OS cannot."""
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:  # e.g. Windows: directories cannot be opened
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def fsync_tree(root: Path) -> None:
-    """fsync every file and directory under ``root`` (files first, then their directories)."""
-    for dirpath, _, filenames in os.walk(root):
-        for name in filenames:
-            fsync_file(Path(dirpath) / name)
-    for dirpath, _, _ in os.walk(root, topdown=False):
-        fsync_dir(Path(dirpath))
-
-
-def write_json(path: Path, data: Any) -> None:
-    """Write ``data`` as JSON durably: a temporary file, fsynced, renamed over ``path``."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w") as f:
-        f.write(json.dumps(data, indent=2))
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    fsync_dir(path.parent)
-
-
 def file_sha256(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -211,20 +173,12 @@ def begin_checkpoint(root: Path, step: int) -> Path:
 
 
 def commit_checkpoint(tmp: Path, state: dict[str, Any], keep: int) -> Path:
-    """Record every file's SHA-256 in ``state.json`` (written last), fsync the lot, rename ``tmp`` into
-    place, fsync the parent, drop all but the newest ``keep``."""
-    fsync_tree(tmp)
+    """Record every file's SHA-256 in ``state.json`` (written last), move ``tmp`` into place durably
+    (:func:`~tvfdit.fsio.replace_dir`: fsynced before the rename, the parent after it), drop all but
+    the newest ``keep``."""
     write_json(tmp / STATE_FILE, {**state, "files": file_manifest(tmp)})
     final = tmp.parent / tmp.name.removeprefix(".tmp-")
-    if final.exists():  # re-saving the same step: move the old one aside only once the new one is complete
-        old = final.with_name(f".old-{final.name}")
-        os.replace(final, old)
-        os.replace(tmp, final)
-        fsync_dir(final.parent)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(tmp, final)
-        fsync_dir(final.parent)
+    replace_dir(tmp, final)  # re-saving the same step: the old one goes only once the new one is in place
     for old in list_checkpoints(final.parent)[:-keep]:
         shutil.rmtree(old, ignore_errors=True)
     fsync_dir(final.parent)

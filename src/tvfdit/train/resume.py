@@ -19,7 +19,7 @@ from tvfdit.config import ConfigError
 
 # what a training run writes into its directory
 RUN_OUTPUTS = ("checkpoints", "metrics.jsonl", "tensorboard", "policy")
-_CHECKPOINT_ENTRIES = ("step-", ".tmp-step-", ".old-step-")
+_CHECKPOINT_ENTRIES = ("step-", ".tmp-step-", ".step-")  # .step-N.old-X: one being replaced
 _VIDEO_PROBE = 64 * 1024  # bytes hashed at each end of a video file (container headers, moov atom)
 _FRESH = (
     "Resume with the run's options (only --steps may change), or start afresh: --overwrite (deletes the "

@@ -9,9 +9,8 @@ exact resume needs (weights, EMA, optimizer, schedule position, every RNG, the d
 from __future__ import annotations
 
 import functools
-import json
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from contextlib import nullcontext
 from pathlib import Path
 from typing import Any
@@ -25,11 +24,14 @@ from tvfdit.data.windows import SampleConfig
 from tvfdit.models import TVFDiTPolicy
 from tvfdit.models.inference import cpu_has_bf16_matmul
 from tvfdit.train import checkpoint as ckpt
+from tvfdit.train import trainer_state
 from tvfdit.train.batches import ResumableBatchSampler, build_split, to_device, val_subset
 from tvfdit.train.config import TrainConfig, lr_at
 from tvfdit.train.ema import EMA
 from tvfdit.train.flat import FlatParameters
 from tvfdit.train.resume import check_resumable, check_run_dir, clear_run_dir, dataset_signature
+from tvfdit.train.run_log import RunLog
+from tvfdit.train.validation import validation_loss
 
 
 class PolicyLoss(nn.Module):
@@ -61,6 +63,37 @@ def resolve_precision(precision: str, device: torch.device) -> torch.dtype | Non
     return torch.bfloat16
 
 
+def autocast_context(device: torch.device, amp_dtype: torch.dtype | None) -> Callable[[], Any]:
+    """``with autocast(): ...`` in ``amp_dtype`` on ``device`` (None: a no-op, fp32)."""
+    return functools.partial(
+        torch.autocast, device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None
+    )
+
+
+def split_stats(dataset: Any, data: Any) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """The policy's normalisation statistics of the actions (and states, if any) of the training
+    split's episodes, exact (validation episodes excluded)."""
+    sc, episodes = data.sample_config, data.train_episodes
+    stats = dataset_stats(dataset, sc.action_key, episodes)
+    state_stats = None
+    if sc.state_key is not None:
+        state_stats = policy_stats(dataset_stats(dataset, sc.state_key, episodes), sc.state_key)
+    return policy_stats(stats), state_stats
+
+
+def build_optimizer(
+    policy: TVFDiTPolicy, cfg: TrainConfig, device: torch.device
+) -> tuple[FlatParameters, torch.optim.Optimizer, EMA]:
+    """One buffer for all trainable weights (the update, clipping and EMA are one kernel each),
+    AdamW over it and the EMA of it."""
+    flat = FlatParameters([p for p in policy.parameters() if p.requires_grad])
+    optimizer = torch.optim.AdamW(
+        [flat.param], lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay,
+        fused=device.type in ("cpu", "cuda"),
+    )  # fmt: skip
+    return flat, optimizer, EMA(policy, cfg.ema_decay, flat)
+
+
 class Trainer:
     """Train ``policy_config`` on ``dataset`` into ``run_dir`` (see :meth:`fit`).
 
@@ -86,55 +119,27 @@ class Trainer:
         progress: bool = True,
         log: Any = print,
     ) -> None:
-        from accelerate import Accelerator
-
         self.cfg, self.dataset, self.prompt = cfg, dataset, prompt
         self.run_dir = Path(run_dir)
-        # no CUDA: CPU processes (gloo) under `accelerate launch --multi_gpu` / torchrun
-        self.acc = accelerator or Accelerator(cpu=not torch.cuda.is_available())
-        self.log = log if self.acc.is_main_process else (lambda *a, **k: None)
-        self.progress = progress and self.acc.is_main_process
-        self.device = self.acc.device
-        self.amp_dtype = resolve_precision(cfg.precision, self.device)
-        self.autocast = functools.partial(
-            torch.autocast,
-            self.device.type,
-            dtype=self.amp_dtype or torch.float32,
-            enabled=self.amp_dtype is not None,
-        )
+        self._set_up_processes(accelerator, log, progress)
         old_run = check_run_dir(self.run_dir, resume=resume, overwrite=overwrite)
         picked = SampleConfig.from_policy(policy_config, **({"cameras": cameras} if cameras else {}))
         self.cameras = picked.cameras
         self.dataset_signature = dataset_signature(dataset)
-        start = ckpt.resume_checkpoint(self.checkpoint_root) if resume else None
-        if resume and start is None:
-            self.log(f"--resume: no checkpoint under {self.checkpoint_root}, starting a new run")
-        if start is not None:
-            check_resumable(self.run_dir, start, ckpt.read_json(start / ckpt.STATE_FILE),
-                            self._settings(policy_config))  # fmt: skip
+        start = self._resume_point(resume, policy_config)
         self.policy = self._build_policy(policy_config, start)
         self.data = build_split(
             dataset, self.policy, cfg.val_fraction, cfg.seed, prompt, cache, self.log, self.cameras
         )
         self.policy.trained_prompts = self.data.prompts
         if start is None:
-            sc, episodes = self.data.sample_config, self.data.train_episodes
-            stats = dataset_stats(dataset, sc.action_key, episodes)  # exact statistics of the training split
-            state_stats = None
-            if sc.state_key is not None:
-                state_stats = policy_stats(dataset_stats(dataset, sc.state_key, episodes), sc.state_key)
-            self.policy.set_normalization(policy_stats(stats), state_stats)
+            self.policy.set_normalization(*split_stats(dataset, self.data))
         self.policy.to(self.device).train()
-        # one buffer for all trainable weights: the update, clipping and EMA are one kernel each
-        self.flat = FlatParameters([p for p in self.policy.parameters() if p.requires_grad])
-        self.optimizer = torch.optim.AdamW(
-            [self.flat.param], lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay,
-            fused=self.device.type in ("cpu", "cuda"),
-        )  # fmt: skip
-        self.ema = EMA(self.policy, cfg.ema_decay, self.flat)
+        self.flat, self.optimizer, self.ema = build_optimizer(self.policy, cfg, self.device)
         self.noise = torch.Generator().manual_seed(cfg.seed * 1_000_003 + self.acc.process_index)
         self.step, self.update = 0, 0
-        self.history: list[dict[str, Any]] = []
+        self.grad_norm: float | None = None
+        self.run_log = RunLog(self.run_dir, self.acc.is_main_process)
         if start is not None:
             self._load(start)
         # the policy is on the device already, in the flat buffer: a second .to() (which copies even
@@ -151,6 +156,33 @@ class Trainer:
     @property
     def checkpoint_root(self) -> Path:
         return self.run_dir / "checkpoints"
+
+    @property
+    def history(self) -> list[dict[str, Any]]:
+        """Every record logged by this process (train and val), oldest first."""
+        return self.run_log.history
+
+    def _set_up_processes(self, accelerator: Any, log: Any, progress: bool) -> None:
+        """The accelerator, the device, the autocast context; logging and progress on the main process."""
+        from accelerate import Accelerator
+
+        # no CUDA: CPU processes (gloo) under `accelerate launch --multi_gpu` / torchrun
+        self.acc = accelerator or Accelerator(cpu=not torch.cuda.is_available())
+        self.log = log if self.acc.is_main_process else (lambda *a, **k: None)
+        self.progress = progress and self.acc.is_main_process
+        self.device = self.acc.device
+        self.amp_dtype = resolve_precision(self.cfg.precision, self.device)
+        self.autocast = autocast_context(self.device, self.amp_dtype)
+
+    def _resume_point(self, resume: bool, policy_config: PolicyConfig) -> Path | None:
+        """The checkpoint to continue from (None: a new run), once its settings match this run's."""
+        start = ckpt.resume_checkpoint(self.checkpoint_root) if resume else None
+        if resume and start is None:
+            self.log(f"--resume: no checkpoint under {self.checkpoint_root}, starting a new run")
+        if start is not None:
+            check_resumable(self.run_dir, start, ckpt.read_json(start / ckpt.STATE_FILE),
+                            self._settings(policy_config))  # fmt: skip
+        return start
 
     def _build_policy(self, config: PolicyConfig, start: Path | None) -> TVFDiTPolicy:
         if start is None:
@@ -179,18 +211,25 @@ class Trainer:
     # ------------------------------------------------------------------------------------------ loop
     def fit(self, stop_at: int | None = None) -> list[dict[str, Any]]:
         """Train until ``cfg.steps`` micro-batches (or ``stop_at``, to simulate a stop); returns the log."""
-        from torch.utils.tensorboard import SummaryWriter
         from tqdm.auto import tqdm
 
         end = min(self.cfg.steps, stop_at) if stop_at is not None else self.cfg.steps
-        self.writer = SummaryWriter(str(self.run_dir / "tensorboard")) if self.acc.is_main_process else None
-        self._trim_metrics()
+        self.run_log.open(self.step)
         self.log(self._summary())
         if self.step == 0 and self._val_enabled:
             self._validate()
         bar = tqdm(
             total=self.cfg.steps, initial=self.step, desc="train", unit="it", disable=not self.progress
         )
+        self._run_until(end, bar)
+        bar.close()
+        if self.step == self.cfg.steps:
+            self._finish()
+        self.run_log.close()
+        return self.history
+
+    def _run_until(self, end: int, bar: Any) -> None:
+        """Micro-steps until ``end``, logging the mean loss every ``log_every`` (and at ``end``)."""
         window: list[torch.Tensor] = []
         t0 = time.perf_counter()
         for batch in self._loader():
@@ -203,12 +242,6 @@ class Trainer:
                 self._log_train(window, time.perf_counter() - t0, bar)
                 window, t0 = [], time.perf_counter()
             self._after_step()
-        bar.close()
-        if self.step == self.cfg.steps:
-            self._finish()
-        if self.writer is not None:
-            self.writer.close()
-        return self.history
 
     def _micro_step(self, batch: Mapping[str, Any]) -> torch.Tensor:
         """Forward + backward of one micro-batch; an optimizer update on every ``grad_accum``-th."""
@@ -267,34 +300,10 @@ class Trainer:
         rate = len(window) * self.cfg.batch_size * self.acc.num_processes / max(seconds, 1e-9)
         rec = {"step": self.step, "loss": float(loss), "lr": lr_at(max(self.update - 1, 0), self.cfg),
                "samples_per_s": rate}  # fmt: skip
-        if hasattr(self, "grad_norm"):
+        if self.grad_norm is not None:
             rec["grad_norm"] = self.grad_norm
         bar.set_postfix(loss=f"{rec['loss']:.4f}", lr=f"{rec['lr']:.2e}")
-        self._record("train", rec)
-
-    def _record(self, kind: str, rec: dict[str, Any]) -> None:
-        rec = {"kind": kind, **rec}
-        self.history.append(rec)
-        if not self.acc.is_main_process:
-            return
-        for k, v in rec.items():
-            if k not in ("kind", "step"):
-                self.writer.add_scalar(f"{kind}/{k}", v, rec["step"])
-        with open(self.run_dir / "metrics.jsonl", "a") as f:
-            f.write(json.dumps(rec) + "\n")
-
-    def _trim_metrics(self) -> None:
-        """On resume, drop logged lines past the checkpoint (they are about to be recomputed)."""
-        path = self.run_dir / "metrics.jsonl"
-        if not self.acc.is_main_process:
-            return
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        if path.exists():
-            lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
-            keep = [ln for ln in lines if json.loads(ln)["step"] <= self.step]
-            if self.step == 0:
-                keep = [ln for ln in keep if json.loads(ln)["step"] == -1]
-            path.write_text("".join(ln + "\n" for ln in keep))
+        self.run_log.record("train", rec)
 
     # ------------------------------------------------------------------------------------------ validation
     @property
@@ -303,24 +312,17 @@ class Trainer:
 
     @torch.no_grad()
     def evaluate(self, use_ema: bool) -> float:
-        """Mean loss over the fixed validation subset, with a fixed noise generator (comparable over time)."""
-        subset = torch.utils.data.Subset(self.data.val, val_subset(len(self.data.val), self.cfg.val_samples))
-        loader = torch.utils.data.DataLoader(subset, batch_size=self.cfg.batch_size, shuffle=False)
-        gen = torch.Generator().manual_seed(12_345)
-        self.policy.eval()
-        total, count = 0.0, 0
-        with self.ema.applied(self.policy) if use_ema else nullcontext():
-            for batch in loader:
-                with self.autocast():
-                    loss, _ = self.policy.compute_loss(to_device(batch, self.device), gen)
-                n = len(batch["actions"])
-                total, count = total + float(loss) * n, count + n
-        self.policy.train()
-        return total / max(count, 1)
+        """Mean loss over the fixed validation subset (:func:`~tvfdit.train.validation.validation_loss`)."""
+        subset = val_subset(len(self.data.val), self.cfg.val_samples)
+        weights = self.ema.applied(self.policy) if use_ema else nullcontext()
+        with weights:
+            return validation_loss(
+                self.policy, self.data.val, subset, self.cfg.batch_size, self.device, self.autocast
+            )
 
     def _validate(self) -> None:
         if self.acc.is_main_process:  # one replica is enough: they are identical
-            self._record(
+            self.run_log.record(
                 "val", {"step": self.step, "loss": self.evaluate(False), "loss_ema": self.evaluate(True)}
             )
         self.acc.wait_for_everyone()
@@ -333,45 +335,20 @@ class Trainer:
         if self.acc.is_main_process:
             ckpt.begin_checkpoint(root, self.step)
         self.acc.wait_for_everyone()
-        tensors, meta = ckpt.rng_state(self.noise)
-        meta["weights_sha256"] = ckpt.weights_sha256(self.policy)
-        ckpt.save_tensors(tmp / f"rng_rank{rank}.safetensors", tensors)
-        ckpt.write_json(tmp / f"rng_rank{rank}.json", meta)
+        trainer_state.write_rng_files(tmp, rank, self.noise, self.policy)
         self.acc.wait_for_everyone()
         final = root / ckpt.step_dir_name(self.step)
         if self.acc.is_main_process:
-            self._write_main(tmp)
+            trainer_state.check_replicas(tmp, self.acc.num_processes, self.step)
+            trainer_state.write_main_files(tmp, self.policy, self.ema, self.flat, self.optimizer)
             final = ckpt.commit_checkpoint(tmp, self._state(), self.cfg.keep_checkpoints)
         self.acc.wait_for_everyone()
         return final
 
-    def _write_main(self, tmp: Path) -> None:
-        self._check_replicas(tmp)
-        with self.ema.applied(self.policy):
-            self.policy.save_pretrained(tmp / "policy")
-        ckpt.save_tensors(tmp / "trainable.safetensors", ckpt.trainable_state(self.policy))
-        ckpt.save_tensors(tmp / "ema.safetensors", self.ema.state_dict())
-        tensors, meta = ckpt.optimizer_to_files(self.flat.per_param_state(self.optimizer.state_dict()))
-        ckpt.save_tensors(tmp / "optimizer.safetensors", tensors)
-        ckpt.write_json(tmp / "optimizer.json", meta)
-
-    def _check_replicas(self, tmp: Path) -> None:
-        digests = {json.loads((tmp / f"rng_rank{r}.json").read_text())["weights_sha256"]
-                   for r in range(self.acc.num_processes)}  # fmt: skip
-        if len(digests) != 1:
-            raise RuntimeError(
-                f"data-parallel replicas diverged at step {self.step}: weight digests {digests}"
-            )
-
     def _settings(self, policy_config: PolicyConfig) -> dict[str, Any]:
-        """What a resume must find unchanged in ``state.json`` (``train_config.steps`` excepted)."""
-        return {
-            "train_config": self.cfg.to_dict(),
-            "policy_config": policy_config.to_dict(),
-            "prompt": self.prompt,
-            "cameras": [list(pair) for pair in self.cameras],
-            "dataset_signature": self.dataset_signature,
-        }
+        return trainer_state.run_settings(
+            self.cfg, policy_config, self.prompt, self.cameras, self.dataset_signature
+        )
 
     def _state(self) -> dict[str, Any]:
         return {
@@ -387,27 +364,10 @@ class Trainer:
         }
 
     def _load(self, path: Path) -> None:
-        state = ckpt.read_json(path / ckpt.STATE_FILE)
-        self._check_resumable(state)
-        self.step, self.update = int(state["step"]), int(state["update"])
-        self.ema.load_state_dict(ckpt.load_tensors(path / "ema.safetensors"))
-        meta = ckpt.read_json(path / "optimizer.json")
-        sd = ckpt.optimizer_from_files(ckpt.load_tensors(path / "optimizer.safetensors"), meta)
-        self.optimizer.load_state_dict(self.flat.flat_state(sd))
-        rank = self.acc.process_index
-        rng_meta = ckpt.read_json(path / f"rng_rank{rank}.json")
-        ckpt.set_rng_state(self.noise, ckpt.load_tensors(path / f"rng_rank{rank}.safetensors"), rng_meta)
+        saved = ckpt.read_json(path / ckpt.STATE_FILE)
+        trainer_state.check_counts(saved, self.acc.num_processes, len(self.data.train))
+        self.step, self.update = int(saved["step"]), int(saved["update"])
+        trainer_state.read_files(
+            path, self.acc.process_index, self.ema, self.flat, self.optimizer, self.noise
+        )
         self.log(f"resumed from {path} (step {self.step}, update {self.update})")
-
-    def _check_resumable(self, state: dict[str, Any]) -> None:
-        """What the settings check cannot see before the data is split: processes and sample count."""
-        if state["world_size"] != self.acc.num_processes:
-            raise ConfigError(
-                f"--resume: the checkpoint was written by {state['world_size']} processes, this run has "
-                f"{self.acc.num_processes}; the data order would change. Launch the same number of processes"
-            )
-        if state["sampler"]["n"] != len(self.data.train):
-            raise ConfigError(
-                f"--resume: the training split had {state['sampler']['n']} samples, now {len(self.data.train)}; "
-                "the dataset changed"
-            )
