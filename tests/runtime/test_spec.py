@@ -97,3 +97,17 @@ def test_model_input_errors_share_the_runtime_class():
     from tvfdit.models.inputs import ObservationError as ModelObservationError
 
     assert issubclass(ModelObservationError, ObservationError)
+
+
+def test_one_observation_error_for_the_runtime_and_the_model_and_no_torch_to_raise_it():
+    import subprocess
+    import sys
+
+    from tvfdit.models.inputs import ObservationError as ModelObservationError
+
+    assert ModelObservationError is ObservationError and issubclass(ObservationError, ValueError)
+    code = (
+        "import sys; sys.modules['torch'] = None; import tvfdit.runtime.spec as s; print(s.ObservationError)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert "tvfdit.errors.ObservationError" in out

@@ -11,7 +11,7 @@ from tvfdit.sim import scenes
 from tvfdit.sim.expert import (
     PUSHED,
     ScriptedExpert,
-    interpolate,
+    interpolate_waypoints,
     min_jerk,
     plan_waypoints,
     quat_axis_angle,
@@ -28,7 +28,7 @@ def test_interpolation_hits_waypoints_smoothly() -> None:
 
     q0, q1 = quat_axis_angle((0, 0, 1), 0), quat_axis_angle((0, 0, 1), 90)
     wps = [Waypoint(0, (0, 0, 0), tuple(q0), 0.0), Waypoint(10, (1, 0, 0), tuple(q1), 1.0)]
-    out = interpolate(wps, 10)
+    out = interpolate_waypoints(wps, 10)
     np.testing.assert_allclose(out[-1, :3], (1, 0, 0))
     np.testing.assert_allclose(out[-1, 3:7], q1, atol=1e-12)
     assert np.all(np.diff(out[:, 0]) > 0) and out[0, 0] < 0.01  # starts slowly (minimum jerk)

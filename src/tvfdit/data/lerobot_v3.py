@@ -44,7 +44,7 @@ class VideoSpan:
 
 
 @dataclass(frozen=True)
-class Episode:
+class EpisodeMeta:
     """One row of ``meta/episodes``: ``length`` frames, rows ``from_index:to_index`` of the data."""
 
     index: int
@@ -116,7 +116,7 @@ class LeRobotV3Dataset:
         self.features: dict[str, dict[str, Any]] = self.info["features"]
         self.camera_keys: list[str] = [k for k, f in self.features.items() if fmt.is_video(f)]
         self.tasks: list[str] = self._read_tasks()
-        self.episodes: dict[int, Episode] = self._read_episodes()
+        self.episodes: dict[int, EpisodeMeta] = self._read_episodes()
         self.episode_indices: list[int] = sorted(self.episodes)
         self._pos = {ep: i for i, ep in enumerate(self.episode_indices)}
         self._columns, self._starts = self._read_data()
@@ -136,7 +136,7 @@ class LeRobotV3Dataset:
     def num_frames(self) -> int:
         return sum(e.length for e in self.episodes.values())
 
-    def episode(self, ep: int) -> Episode:
+    def episode(self, ep: int) -> EpisodeMeta:
         if ep not in self.episodes:
             raise IndexError(f"episode {ep} is not in {self.root} (episodes {self.episode_indices[:5]}...)")
         return self.episodes[ep]
@@ -308,7 +308,7 @@ class LeRobotV3Dataset:
             )
         return [task for _, task in pairs]
 
-    def _read_episodes(self) -> dict[int, Episode]:
+    def _read_episodes(self) -> dict[int, EpisodeMeta]:
         files = sorted((self.root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
         if not files:
             raise DatasetFormatError(f"no episodes metadata under {self.root / 'meta' / 'episodes'}")
@@ -316,7 +316,7 @@ class LeRobotV3Dataset:
         base += ["data/chunk_index", "data/file_index"]
         vid = [f"videos/{k}/{c}" for k in self.camera_keys for c in ("chunk_index", "file_index")]
         vid += [f"videos/{k}/{c}" for k in self.camera_keys for c in ("from_timestamp", "to_timestamp")]
-        episodes: dict[int, Episode] = {}
+        episodes: dict[int, EpisodeMeta] = {}
         for path in files:
             names = fmt.read_parquet_schema(path).names
             missing = [c for c in base + vid if c not in names]
@@ -328,7 +328,7 @@ class LeRobotV3Dataset:
                 episodes[int(r["episode_index"])] = self._episode(r)
         return episodes
 
-    def _episode(self, r: dict[str, Any]) -> Episode:
+    def _episode(self, r: dict[str, Any]) -> EpisodeMeta:
         """One row of ``meta/episodes``; its files' paths from the templates, kept inside the root."""
         data_file = fmt.path_in_root(
             self.root,
@@ -347,7 +347,7 @@ class LeRobotV3Dataset:
             )
             for k in self.camera_keys
         }  # fmt: skip
-        return Episode(
+        return EpisodeMeta(
             int(r["episode_index"]), int(r["length"]), tuple(r["tasks"] or ()), int(r["dataset_from_index"]),
             int(r["dataset_to_index"]), data_file, videos,
         )  # fmt: skip

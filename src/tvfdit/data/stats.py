@@ -9,7 +9,7 @@ like lerobot's. Quantiles follow ``numpy.quantile`` (linear interpolation).
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -130,14 +130,6 @@ def array_stats(x: np.ndarray) -> dict[str, np.ndarray]:
     acc = FeatureStats()
     acc.update(x)
     return acc.result()
-
-
-def aggregate_stats(parts: Iterable[FeatureStats]) -> dict[str, np.ndarray]:
-    """Merge partial :class:`FeatureStats` (e.g. one per episode) into one result."""
-    total = FeatureStats()
-    for p in parts:
-        total.merge(p)
-    return total.result()
 
 
 def policy_stats(stats: Mapping[str, object], feature: str = "action") -> dict[str, np.ndarray]:

@@ -20,15 +20,7 @@ from typing import Any
 import torch
 
 from tvfdit.config import PolicyConfig
-from tvfdit.runtime import spec as _runtime_spec
-
-
-class ObservationError(_runtime_spec.ObservationError):
-    """An observation or batch does not match what the policy was configured for.
-
-    A kind of the runtime's (numpy-only) ObservationError: the policy server answers both with
-    ``bad_request``, the sender's fault, not with ``inference_failed``.
-    """
+from tvfdit.errors import ObservationError
 
 
 def batch_size_of(obs: Mapping[str, Any], cfg: PolicyConfig) -> int:

@@ -20,14 +20,7 @@ from typing import Any
 
 import numpy as np
 
-
-class ObservationError(ValueError):
-    """An observation does not match the policy; the message names the field and the fix.
-
-    The model's own input errors (:class:`tvfdit.models.inputs.ObservationError`) derive from it, so a
-    caller such as the policy server tells the sender's mistakes from the model's failures by this class.
-    """
-
+from tvfdit.errors import ObservationError  # the runtime's and the model's: one class
 
 # Bounds of a model input that no real observation comes near. A state is in robot units (rad, m, N):
 # beyond 1e6 it is a wrong unit or a corrupted reading, and the model's float arithmetic would

@@ -47,7 +47,7 @@ _EXPORTS = {
     "ScriptedExpert": "expert",
     "ExpertEpisode": "expert",
     "plan_waypoints": "expert",
-    "interpolate": "expert",
+    "interpolate_waypoints": "expert",
     "PROMPTS": "prompts",
     "prompt_variants": "prompts",
     "RecordConfig": "record",

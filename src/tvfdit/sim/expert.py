@@ -269,7 +269,7 @@ def plan_waypoints(
     return plan(poses, start, seen, approach)
 
 
-def interpolate(waypoints: list[Waypoint], n_steps: int) -> np.ndarray:
+def interpolate_waypoints(waypoints: list[Waypoint], n_steps: int) -> np.ndarray:
     """(n_steps, 8): per control step t, the pose (xyz, quat) and opening to reach at its end (time t+1)."""
     out = np.empty((n_steps, 8))
     times = [w.t for w in waypoints]
@@ -366,7 +366,10 @@ class ScriptedExpert:
         n = self.spec.episode_len
         approach = self.approach_offsets(seed)
         plan = plan_waypoints(self.task, poses, start, approach=approach)
-        left, right = interpolate(plan["left"], n), interpolate(plan["right"], n)  # (N, 8) each
+        left, right = (
+            interpolate_waypoints(plan["left"], n),
+            interpolate_waypoints(plan["right"], n),
+        )  # (N, 8) each
         joints = np.empty((n, 14), dtype=np.float32)
         best = 0
         previous = self._mocap.task.get_qpos(self._mocap.physics)  # (14,) the mocap scene's joints
@@ -374,7 +377,7 @@ class ScriptedExpert:
         for t in range(n):
             if t == CHECK[self.task]:  # look where the objects and hands are; re-aim the rest of the plan
                 plan = plan_waypoints(self.task, poses, start, self._look(self._twin.physics), approach)
-                left, right = interpolate(plan["left"], n), interpolate(plan["right"], n)
+                left, right = interpolate_waypoints(plan["left"], n), interpolate_waypoints(plan["right"], n)
             step = self._mocap.step(np.concatenate([left[t], right[t]]))  # (16,)
             best = max(best, int(step.reward))
             joints[t] = step.observation["qpos"]

@@ -120,7 +120,9 @@ def verify_checkpoint(path: Path) -> dict[str, Any]:
     state = read_json(path / STATE_FILE)
     if not isinstance(state, dict) or "step" not in state:
         raise CheckpointError(f"{path / STATE_FILE} holds no training state")
-    for rel, want in (state.get("files") or {}).items():  # older checkpoints have no manifest
+    if not isinstance(state.get("files"), dict):
+        raise CheckpointError(f"{path / STATE_FILE} holds no file manifest (files)")
+    for rel, want in state["files"].items():
         file = path / rel
         if not file.is_file():
             raise CheckpointError(f"{file} is missing")

@@ -145,10 +145,11 @@ def _dataset_changes(saved: dict[str, Any], now: dict[str, Any]) -> list[str]:
 
 def resume_differences(state: dict[str, Any], now: dict[str, Any]) -> list[str]:
     """The fields of ``now`` (train_config, policy_config, prompt, cameras, dataset_signature) that differ
-    from the checkpoint's ``state``. ``steps`` may change; a field an older checkpoint lacks is skipped."""
+    from the checkpoint's ``state`` (one it does not record differs too). ``steps`` may change."""
     out: list[str] = []
     for key, value in now.items():
         if key not in state:
+            out.append(f"{key}: the run's checkpoint does not record it")
             continue
         saved, value = _jsonable(state[key]), _jsonable(value)
         if key == "train_config":
