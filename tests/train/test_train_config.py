@@ -54,3 +54,23 @@ def test_precision_defaults_to_bf16_on_cuda_and_fp32_on_cpu():
     else:
         with pytest.raises(ConfigError, match="native bf16"):
             resolve_precision("bf16", torch.device("cpu"))
+
+
+def test_from_dict_is_the_configs_one_mechanism_and_names_a_typo():
+    with pytest.raises(ConfigError, match=r"unknown field 'stpes' in TrainConfig\. Did you mean 'steps'\?"):
+        TrainConfig.from_dict({"stpes": 3})
+
+
+def test_every_config_raises_a_config_error_that_is_a_value_error():
+    from tvfdit.eval.evaluate import EvalConfig
+    from tvfdit.runtime.control_loop import ControlConfig
+    from tvfdit.runtime.server import ServerConfig
+
+    assert issubclass(ConfigError, ValueError)
+    for bad in (
+        lambda: EvalConfig(episodes=0),
+        lambda: ControlConfig(rate_hz=0),
+        lambda: ServerConfig(port=-1),
+    ):
+        with pytest.raises(ConfigError):
+            bad()

@@ -17,6 +17,7 @@ from pathlib import Path
 import av
 import numpy as np
 
+from tvfdit.config import ConfigError
 from tvfdit.data.errors import VideoDecodeError
 
 # Keep decoding instead of seeking when the next wanted frame is at most this many frames ahead.
@@ -145,9 +146,9 @@ class VideoEncoding:
 
     def __post_init__(self) -> None:
         if not 0 <= self.crf <= 51:
-            raise ValueError(f"VideoEncoding.crf={self.crf} must be in [0, 51]")
+            raise ConfigError(f"VideoEncoding.crf={self.crf} must be in [0, 51]")
         if self.gop < 1:
-            raise ValueError(f"VideoEncoding.gop={self.gop} must be >= 1")
+            raise ConfigError(f"VideoEncoding.gop={self.gop} must be >= 1")
 
     @property
     def encoder(self) -> str:

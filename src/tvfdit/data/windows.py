@@ -23,6 +23,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from tvfdit.config import ConfigError
 from tvfdit.data.errors import MissingFeatureError
 from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
 
@@ -59,17 +60,19 @@ class SampleConfig:
         if isinstance(self.prompt, Mapping):
             object.__setattr__(self, "prompt", tuple(self.prompt.items()))
         if not self.cameras:
-            raise ValueError("SampleConfig.cameras is empty; map at least one policy camera to a dataset key")
+            raise ConfigError(
+                "SampleConfig.cameras is empty; map at least one policy camera to a dataset key"
+            )
         names = [c for c, _ in self.cameras]
         if len(set(names)) != len(names):
-            raise ValueError(f"SampleConfig.cameras has duplicate policy cameras: {names}")
+            raise ConfigError(f"SampleConfig.cameras has duplicate policy cameras: {names}")
         if self.n_frames < 1 or self.frame_stride < 1 or self.chunk_size < 1:
-            raise ValueError(
+            raise ConfigError(
                 f"SampleConfig: n_frames={self.n_frames}, frame_stride={self.frame_stride} and "
                 f"chunk_size={self.chunk_size} must all be >= 1"
             )
         if self.image_size is not None and (len(self.image_size) != 2 or min(self.image_size) < 1):
-            raise ValueError(f"SampleConfig.image_size={self.image_size} must be (H, W) or None")
+            raise ConfigError(f"SampleConfig.image_size={self.image_size} must be (H, W) or None")
 
     @classmethod
     def from_policy(cls, policy_config: Any, **overrides: Any) -> SampleConfig:

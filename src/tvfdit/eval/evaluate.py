@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from tvfdit.config import ConfigError
 from tvfdit.eval.metrics import stage_distribution, wilson_interval
 from tvfdit.eval.plots import plot_ee_paths, plot_joint_trajectories
 from tvfdit.eval.rollout import EpisodeResult, InferFn, RolloutConfig, rollout
@@ -33,9 +34,9 @@ class EvalConfig:
         object.__setattr__(self, "fovy", normalize_fovy(self.fovy))
         check_visual_mesh_mm(self.visual_mesh_mm, "EvalConfig.")
         if self.episodes < 1:
-            raise ValueError(f"EvalConfig.episodes={self.episodes} must be >= 1")
+            raise ConfigError(f"EvalConfig.episodes={self.episodes} must be >= 1")
         if self.videos < 0:
-            raise ValueError(f"EvalConfig.videos={self.videos} must be >= 0")
+            raise ConfigError(f"EvalConfig.videos={self.videos} must be >= 0")
 
 
 def checkpoint_config(checkpoint: str | Path) -> dict[str, Any]:

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from tvfdit.config import ConfigError
 from tvfdit.runtime.ensemble import ChunkBuffer, EnsembleConfig
 from tvfdit.runtime.safety import clamp_to_limits, limit_rate
 from tvfdit.runtime.spec import FrameHistory, PolicySpec
@@ -35,7 +36,7 @@ class Disturbance:
 
     def __post_init__(self) -> None:
         if self.step < 0:
-            raise ValueError(f"Disturbance.step={self.step} must be >= 0")
+            raise ConfigError(f"Disturbance.step={self.step} must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -54,9 +55,9 @@ class RolloutConfig:
 
     def __post_init__(self) -> None:
         if self.query_every < 1:
-            raise ValueError(f"RolloutConfig.query_every={self.query_every} must be >= 1 tick")
+            raise ConfigError(f"RolloutConfig.query_every={self.query_every} must be >= 1 tick")
         if self.latency_ticks < 0:
-            raise ValueError(f"RolloutConfig.latency_ticks={self.latency_ticks} must be >= 0")
+            raise ConfigError(f"RolloutConfig.latency_ticks={self.latency_ticks} must be >= 0")
 
 
 @dataclass

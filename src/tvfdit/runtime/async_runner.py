@@ -28,6 +28,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from tvfdit.config import ConfigError
 from tvfdit.runtime.ensemble import BadChunkError, ChunkBuffer, EnsembleConfig
 from tvfdit.runtime.spec import FrameHistory, PolicySpec
 
@@ -51,15 +52,15 @@ class RunnerConfig:
 
     def __post_init__(self) -> None:
         if not isinstance(self.ensemble, EnsembleConfig):
-            raise ValueError(
+            raise ConfigError(
                 f"RunnerConfig.ensemble must be an EnsembleConfig, got {type(self.ensemble).__name__}"
             )
         if not isinstance(self.prompt, str):
-            raise ValueError(f"RunnerConfig.prompt must be a str, got {type(self.prompt).__name__}")
+            raise ConfigError(f"RunnerConfig.prompt must be a str, got {type(self.prompt).__name__}")
         if not self.stop_timeout_s > 0:
-            raise ValueError(f"RunnerConfig.stop_timeout_s={self.stop_timeout_s} must be > 0 seconds")
+            raise ConfigError(f"RunnerConfig.stop_timeout_s={self.stop_timeout_s} must be > 0 seconds")
         if not (isinstance(self.max_consecutive_failures, int) and self.max_consecutive_failures >= 1):
-            raise ValueError(
+            raise ConfigError(
                 f"RunnerConfig.max_consecutive_failures={self.max_consecutive_failures!r} must be an int >= 1"
             )
 

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from tvfdit.config import ConfigError
 from tvfdit.runtime.async_runner import AsyncPolicyRunner, RunnerStats
 from tvfdit.runtime.robot import Robot
 from tvfdit.runtime.safety import SafetyLayer, SafetyStats
@@ -50,21 +51,21 @@ class ControlConfig:
 
     def __post_init__(self) -> None:
         if self.rate_hz is not None and not (np.isfinite(self.rate_hz) and self.rate_hz > 0):
-            raise ValueError(
+            raise ConfigError(
                 f"ControlConfig.rate_hz={self.rate_hz!r} must be > 0 (or None for the robot's rate)"
             )
         if not 0 <= self.spin_s < 0.01:
-            raise ValueError(f"ControlConfig.spin_s={self.spin_s} must be in [0, 0.01) seconds")
+            raise ConfigError(f"ControlConfig.spin_s={self.spin_s} must be in [0, 0.01) seconds")
         if self.gil_switch_interval_s is not None and not 0 < self.gil_switch_interval_s <= 0.005:
-            raise ValueError(
+            raise ConfigError(
                 f"ControlConfig.gil_switch_interval_s={self.gil_switch_interval_s} must be in (0, 0.005] or None"
             )
         if self.realtime_priority is not None and not 1 <= self.realtime_priority <= 99:
-            raise ValueError(
+            raise ConfigError(
                 f"ControlConfig.realtime_priority={self.realtime_priority} must be in 1..99 or None"
             )
         if self.keep_samples < 1:
-            raise ValueError(f"ControlConfig.keep_samples={self.keep_samples} must be >= 1")
+            raise ConfigError(f"ControlConfig.keep_samples={self.keep_samples} must be >= 1")
 
 
 @dataclass(frozen=True)

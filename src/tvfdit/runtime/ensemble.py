@@ -19,6 +19,8 @@ from typing import Literal
 
 import numpy as np
 
+from tvfdit.config import ConfigError
+
 EnsembleMode = Literal["temporal", "newest"]
 _MODES = ("temporal", "newest")
 
@@ -40,9 +42,9 @@ class EnsembleConfig:
 
     def __post_init__(self) -> None:
         if self.mode not in _MODES:
-            raise ValueError(f"EnsembleConfig.mode={self.mode!r} is not one of {list(_MODES)}")
+            raise ConfigError(f"EnsembleConfig.mode={self.mode!r} is not one of {list(_MODES)}")
         if not np.isfinite(self.m) or self.m < 0:
-            raise ValueError(
+            raise ConfigError(
                 f"EnsembleConfig.m={self.m!r} must be a finite number >= 0 (the paper uses 0.01)"
             )
 

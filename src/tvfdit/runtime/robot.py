@@ -24,6 +24,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from tvfdit.config import ConfigError
+
 # ViperX 300 6DOF joint ranges in rad (Interbotix / ALOHA MuJoCo models), per arm; gripper 0 closed .. 1 open.
 _ARM_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper")
 _ARM_LOW = (-3.14158, -1.85005, -1.76278, -3.14158, -1.8675, -3.14158, 0.0)
@@ -56,23 +58,23 @@ class RobotDescription:
         n = len(self.joint_names)
         for name in ("joint_low", "joint_high", "max_velocity", "home"):
             if len(getattr(self, name)) != n:
-                raise ValueError(
+                raise ConfigError(
                     f"RobotDescription.{name} has {len(getattr(self, name))} values for {n} joints"
                 )
         bad = [j for j, lo, hi in zip(self.joint_names, self.joint_low, self.joint_high) if not lo < hi]
         if bad:
-            raise ValueError(f"RobotDescription: joint_low must be < joint_high, not for {bad}")
+            raise ConfigError(f"RobotDescription: joint_low must be < joint_high, not for {bad}")
         if any(not v > 0 for v in self.max_velocity):
-            raise ValueError(f"RobotDescription.max_velocity={self.max_velocity} must all be > 0")
+            raise ConfigError(f"RobotDescription.max_velocity={self.max_velocity} must all be > 0")
         outside = [
             j
             for j, h, lo, hi in zip(self.joint_names, self.home, self.joint_low, self.joint_high)
             if not lo <= h <= hi
         ]
         if outside:
-            raise ValueError(f"RobotDescription.home is outside the joint limits for {outside}")
+            raise ConfigError(f"RobotDescription.home is outside the joint limits for {outside}")
         if not self.control_hz > 0:
-            raise ValueError(f"RobotDescription.control_hz={self.control_hz} must be > 0")
+            raise ConfigError(f"RobotDescription.control_hz={self.control_hz} must be > 0")
 
     @property
     def action_dim(self) -> int:

@@ -32,6 +32,7 @@ from typing import Literal
 
 import numpy as np
 
+from tvfdit.config import ConfigError
 from tvfdit.runtime.robot import RobotDescription
 
 CommandKind = Literal["action", "hold", "watchdog", "rejected", "none"]
@@ -83,9 +84,9 @@ class SafetyConfig:
         for name in ("observation_timeout_s", "action_timeout_s", "startup_timeout_s"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"SafetyConfig.{name}={value!r} must be a positive number of seconds")
+                raise ConfigError(f"SafetyConfig.{name}={value!r} must be a positive number of seconds")
         if not (np.isfinite(self.measurement_margin) and self.measurement_margin >= 0):
-            raise ValueError(
+            raise ConfigError(
                 f"SafetyConfig.measurement_margin={self.measurement_margin!r} must be a share >= 0 of "
                 "each joint's range (0.5 trusts readings up to half the range outside the limits)"
             )

@@ -53,6 +53,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 from websockets.protocol import State
 
+from tvfdit.config import ConfigError
 from tvfdit.runtime.async_runner import InferFn
 from tvfdit.runtime.model_worker import ModelWorker
 from tvfdit.runtime.spec import ObservationError, PolicySpec, request_bytes, validate_model_input
@@ -89,29 +90,29 @@ class ServerConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "allowed_origins", tuple(self.allowed_origins))
         if not 0 <= self.port <= 65535:
-            raise ValueError(f"ServerConfig.port={self.port} must be in 0..65535 (0 = any free port)")
+            raise ConfigError(f"ServerConfig.port={self.port} must be in 0..65535 (0 = any free port)")
         for name in ("token", "priority_token"):
             if getattr(self, name) is not None and not getattr(self, name):
-                raise ValueError(
+                raise ConfigError(
                     f"ServerConfig.{name} is empty; pass None for no {name} or a non-empty secret"
                 )
         if self.max_message_bytes is not None and self.max_message_bytes < 1024:
-            raise ValueError(
+            raise ConfigError(
                 f"ServerConfig.max_message_bytes={self.max_message_bytes} is below 1 KiB; observations will "
                 "not fit (None sizes it to the policy's observations)"
             )
         if not self.control_hz > 0:
-            raise ValueError(f"ServerConfig.control_hz={self.control_hz} must be > 0")
+            raise ConfigError(f"ServerConfig.control_hz={self.control_hz} must be > 0")
         if self.max_connections < 1:
-            raise ValueError(f"ServerConfig.max_connections={self.max_connections} must be >= 1")
+            raise ConfigError(f"ServerConfig.max_connections={self.max_connections} must be >= 1")
         if self.max_priority_connections < 0:
-            raise ValueError(
+            raise ConfigError(
                 f"ServerConfig.max_priority_connections={self.max_priority_connections} must be >= 0 "
                 "(0: no client may claim priority)"
             )
         bad = [o for o in self.allowed_origins if not isinstance(o, str) or "://" not in o]
         if bad:
-            raise ValueError(
+            raise ConfigError(
                 f"ServerConfig.allowed_origins has {bad}; give exact origins like 'http://localhost:3000'"
             )
 

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from tvfdit.config import ConfigError
 from tvfdit.errors import ObservationError  # the runtime's and the model's: one class
 
 # Bounds of a model input that no real observation comes near. A state is in robot units (rad, m, N):
@@ -60,7 +61,7 @@ class PolicySpec:
         ]
         for ok, msg in checks:
             if not ok:
-                raise ValueError(msg)
+                raise ConfigError(msg)
 
     @property
     def history_len(self) -> int:

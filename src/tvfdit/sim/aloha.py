@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from tvfdit.config import ConfigError
 from tvfdit.runtime.robot import RobotDescription, aloha_description
 from tvfdit.sim import scenes
 from tvfdit.sim.meshes import VISUAL_MESH_MM, check_visual_mesh_mm
@@ -60,9 +61,9 @@ class SimConfig:
         object.__setattr__(self, "cameras", tuple(self.cameras))
         object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
         if len(self.image_size) != 2 or min(self.image_size) < 1:
-            raise ValueError(f"SimConfig.image_size={self.image_size} must be (H, W) with H, W >= 1")
+            raise ConfigError(f"SimConfig.image_size={self.image_size} must be (H, W) with H, W >= 1")
         if len(set(self.cameras)) != len(self.cameras):
-            raise ValueError(f"SimConfig.cameras={self.cameras} names a camera twice")
+            raise ConfigError(f"SimConfig.cameras={self.cameras} names a camera twice")
         object.__setattr__(self, "fovy", normalize_fovy(self.fovy))
 
     @property

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from tvfdit.config import ConfigError
 from tvfdit.fsio import atomic_write, write_json
 from tvfdit.sim import prompts, scenes
 from tvfdit.sim.aloha import CAMERAS
@@ -73,17 +74,17 @@ class RecordConfig:
         object.__setattr__(self, "out", Path(self.out))
         object.__setattr__(self, "cameras", tuple(self.cameras))
         if self.episodes < 1:
-            raise ValueError(f"RecordConfig.episodes={self.episodes} must be >= 1")
+            raise ConfigError(f"RecordConfig.episodes={self.episodes} must be >= 1")
         if self.image_size < 8 or self.image_size % 2:
-            raise ValueError(f"RecordConfig.image_size={self.image_size} must be even and >= 8 (H.264)")
+            raise ConfigError(f"RecordConfig.image_size={self.image_size} must be even and >= 8 (H.264)")
         if not 0 <= self.seed < 2**31:
-            raise ValueError(f"RecordConfig.seed={self.seed} must be in [0, 2**31)")
+            raise ConfigError(f"RecordConfig.seed={self.seed} must be in [0, 2**31)")
         if self.approach_noise < 0:
-            raise ValueError(f"RecordConfig.approach_noise={self.approach_noise} must be >= 0 (metres)")
+            raise ConfigError(f"RecordConfig.approach_noise={self.approach_noise} must be >= 0 (metres)")
         check_visual_mesh_mm(self.visual_mesh_mm, "RecordConfig.")
         unknown = [c for c in self.cameras if c not in CAMERA_KEYS]
         if unknown:
-            raise ValueError(f"RecordConfig.cameras: {unknown} have no dataset key; use {list(CAMERA_KEYS)}")
+            raise ConfigError(f"RecordConfig.cameras: {unknown} have no dataset key; use {list(CAMERA_KEYS)}")
 
     @property
     def attempts(self) -> int:

@@ -11,7 +11,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from tvfdit.config import ConfigError, check, check_choice, did_you_mean
+from tvfdit.config import ConfigError, _from_dict, check, check_choice, did_you_mean
 
 Schedule = Literal["constant", "cosine"]
 Precision = Literal["auto", "fp32", "bf16"]
@@ -84,11 +84,8 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ConfigError(f"unknown TrainConfig fields {unknown}")
-        return cls(**data)
+        """The inverse of :meth:`to_dict` (the one mechanism of every config: unknown keys are errors)."""
+        return _from_dict(cls, data)
 
 
 def _paper() -> TrainConfig:
