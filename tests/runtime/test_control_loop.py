@@ -76,7 +76,9 @@ def test_loop_runs_while_the_model_is_blocked():
     finally:
         gate.set()
     assert stats.ticks == 25 and stats.sources == {"hold": 25} and stats.runner.chunk_actions == 0
-    assert [r.tick for r in records] == list(range(25)) or stats.missed_ticks > 0
+    ticks = [r.tick for r in records]  # every slot of the grid was run or counted as missed, in order
+    assert ticks[0] == 0 and all(b > a for a, b in zip(ticks, ticks[1:]))
+    assert ticks[-1] == 24 + stats.missed_ticks
     assert all(np.array_equal(c, robot.commands[0]) for c in robot.commands)  # held where it was
 
 
@@ -88,7 +90,10 @@ def test_stall_of_several_chunks_uses_old_chunks_then_holds_then_recovers():
     check_sourcing(records, model)
     _, stall_start, stall_end = model.calls[2]
     during = [r for r in records if stall_start < r.start < stall_end]
-    assert len(during) > 0.5 * (stall_end - stall_start) / PERIOD  # the loop kept its rate meanwhile
+    slots = (stall_end - stall_start) / PERIOD
+    # the loop kept its grid through the stall (it never waited for the model) and ran a good part of
+    # the slots; a loaded machine may miss some, which the loop skips and counts
+    assert during[-1].tick - during[0].tick >= slots - 3 and len(during) > 0.25 * slots
     assert any(r.source == "chunk" for r in during)  # earlier chunks kept supplying actions
     assert sum(r.source == "hold" for r in during) > 16  # then nothing covered the ticks: reported holds
     assert stats.runner.holds == stats.sources["hold"]

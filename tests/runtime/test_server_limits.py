@@ -270,12 +270,13 @@ def test_input_errors_raised_inside_the_model_are_bad_requests():
 
 def test_client_discards_the_late_reply_after_a_timeout():
     spec = small_spec()
-    slow_first = FakeModel(spec, latency_s=lambda index, tick: 0.4 if index == 0 else 0.0)
-    with serve(slow_first, spec) as server, PolicyClient(server.uri, timeout_s=0.15) as client:
-        with pytest.raises(ServerError, match=r"no reply .* within 0.15 s") as info:
+    # margins for a loaded machine: an ordinary reply well within the timeout, the late one well after
+    slow_first = FakeModel(spec, latency_s=lambda index, tick: 1.2 if index == 0 else 0.0)
+    with serve(slow_first, spec) as server, PolicyClient(server.uri, timeout_s=0.6) as client:
+        with pytest.raises(ServerError, match=r"no reply .* within 0.6 s") as info:
             client.infer(model_input(spec, tick=1))
         assert info.value.code == "timeout"
-        time.sleep(0.3)  # the late reply to tick 1 is on its way
+        time.sleep(0.9)  # the late reply to tick 1 is on its way
         assert client.infer(model_input(spec, tick=2))["tick"] == 2  # not tick 1's chunk
         assert client.infer(model_input(spec, tick=3))["tick"] == 3
         assert client.late_replies == 1
