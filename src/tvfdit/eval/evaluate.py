@@ -88,15 +88,40 @@ def evaluate(
     progress: bool = True,
 ) -> dict[str, Any]:
     """Run the episodes, write everything under ``out`` and return the report (also ``out/report.json``)."""
+    out = Path(out)
+    (out / "videos").mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    results, videos = run_episodes(infer, spec, rollout_config, config, out, progress)
+    wall = time.perf_counter() - start
+    plots = write_plots(results, out)
+    report = {
+        **(meta or {}),
+        **build_report(results, rollout_config, config),
+        "wall_seconds": wall,
+        "videos": videos,
+        "plots": plots,
+    }
+    (out / "report.json").write_text(json.dumps(report, indent=2))
+    (out / "report.md").write_text(render_markdown(report))
+    return report
+
+
+def run_episodes(
+    infer: InferFn,
+    spec: PolicySpec,
+    rollout_config: RolloutConfig,
+    config: EvalConfig,
+    out: Path,
+    progress: bool = True,
+) -> tuple[list[EpisodeResult], list[str]]:
+    """The episodes' results (seeds ``config.seed + i``) and the videos written under ``out/videos``
+    (paths relative to ``out``) of the first ``config.videos``."""
     from tqdm import tqdm
 
     from tvfdit.sim import make_sim
 
-    out = Path(out)
-    (out / "videos").mkdir(parents=True, exist_ok=True)
     results: list[EpisodeResult] = []
     videos: list[str] = []
-    start = time.perf_counter()
     with make_sim(
         config.task,
         seed=config.seed,
@@ -114,11 +139,13 @@ def evaluate(
                 videos.append(str(write_video(r.frames, out / name).relative_to(out)))
                 r.frames = None
             bar.set_postfix(success=f"{sum(x.success for x in results)}/{len(results)}")
-    wall = time.perf_counter() - start
-    successes = sum(r.success for r in results)
-    lo, hi = wilson_interval(successes, len(results))
+    return results, videos
+
+
+def write_plots(results: list[EpisodeResult], out: Path) -> list[str]:
+    """The joint-trajectory and end-effector plots under ``out`` (paths relative to it)."""
     ok = [r.success for r in results]
-    plots = [
+    return [
         str(
             plot_joint_trajectories(
                 [r.qpos for r in results], out / "joint_trajectories.png", ok
@@ -126,8 +153,16 @@ def evaluate(
         ),
         str(plot_ee_paths([r.ee for r in results], out / "ee_paths.png", ok).relative_to(out)),
     ]
-    report = {
-        **(meta or {}),
+
+
+def build_report(
+    results: list[EpisodeResult], rollout_config: RolloutConfig, config: EvalConfig
+) -> dict[str, Any]:
+    """The report's figures: success rate with its 95% Wilson interval, reward stages, the settings,
+    the episodes."""
+    successes = sum(r.success for r in results)
+    lo, hi = wilson_interval(successes, len(results))
+    return {
         "task": config.task,
         "episodes": len(results),
         "seeds": [r.seed for r in results],
@@ -145,13 +180,7 @@ def evaluate(
             "disturbance": asdict(rollout_config.disturbance) if rollout_config.disturbance else None,
         },
         "per_episode": [r.summary() for r in results],
-        "wall_seconds": wall,
-        "videos": videos,
-        "plots": plots,
     }
-    (out / "report.json").write_text(json.dumps(report, indent=2))
-    (out / "report.md").write_text(render_markdown(report))
-    return report
 
 
 def render_markdown(r: dict[str, Any]) -> str:

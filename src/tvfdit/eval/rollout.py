@@ -94,71 +94,128 @@ def _video_frame(images: dict[str, np.ndarray], camera: str | None) -> np.ndarra
     return np.concatenate([images[c] for c in images], axis=1)  # (H, C*W, 3)
 
 
+class _DelayedChunks:
+    """Chunks requested at tick k become usable at ``k + latency_ticks``; then the buffer ensembles them."""
+
+    def __init__(self, buffer: ChunkBuffer, latency_ticks: int) -> None:
+        self.buffer, self.latency_ticks = buffer, latency_ticks
+        self.pending: list[tuple[int, int, np.ndarray]] = []  # (usable at tick, stamp, chunk)
+
+    def request(self, tick: int, chunk: np.ndarray) -> None:
+        self.pending.append((tick + self.latency_ticks, tick, chunk))
+
+    def action(self, tick: int) -> Any:
+        """The buffer's action for ``tick`` (None: nothing covers it) once the chunks due are in."""
+        for item in [p for p in self.pending if p[0] <= tick]:
+            self.buffer.add(item[1], item[2])
+            self.pending.remove(item)
+        return self.buffer.action(tick)
+
+
+@dataclass(frozen=True)
+class _Limits:
+    """The robot description's joint limits and largest change per tick, applied as the safety layer does."""
+
+    low: np.ndarray
+    high: np.ndarray
+    max_delta: np.ndarray
+
+    @classmethod
+    def of(cls, description: Any) -> _Limits:
+        as32 = lambda v: np.asarray(v, dtype=np.float32)  # noqa: E731
+        return cls(as32(description.joint_low), as32(description.joint_high), as32(description.max_delta))
+
+    def apply(self, action: Any, previous: np.ndarray) -> tuple[np.ndarray, int, int]:
+        """``action`` clamped to the limits and rate-limited from ``previous``; the joints each changed."""
+        action, n_clamped = clamp_to_limits(np.asarray(action, dtype=np.float32), self.low, self.high)
+        action, n_limited = limit_rate(action, previous, self.max_delta)
+        return action, n_clamped, n_limited
+
+
+@dataclass
+class _Trace:
+    """What a rollout records tick by tick; :meth:`result` makes the :class:`EpisodeResult`."""
+
+    qpos: list[np.ndarray] = field(default_factory=list)
+    actions: list[np.ndarray] = field(default_factory=list)
+    ee: dict[str, list[np.ndarray]] = field(default_factory=dict)
+    frames: list[np.ndarray] = field(default_factory=list)
+    holds: int = 0
+    limited: int = 0
+    clamped: int = 0
+    rate_limited: int = 0
+
+    def add(self, sim: Any, qpos: np.ndarray, action: np.ndarray, n_clamped: int, n_limited: int) -> None:
+        self.limited += int(n_clamped + n_limited > 0)
+        self.clamped += int(n_clamped > 0)
+        self.rate_limited += int(n_limited > 0)
+        self.qpos.append(qpos)
+        self.actions.append(action)
+        for arm, pos in sim.end_effector_positions().items():
+            self.ee.setdefault(arm, []).append(pos)
+
+    def result(self, sim: Any, seed: int, video: bool) -> EpisodeResult:
+        return EpisodeResult(
+            seed=seed,
+            success=bool(sim.success),
+            max_reward=int(sim.max_reward),
+            steps=len(self.actions),
+            holds=self.holds,
+            limited=self.limited,
+            clamped=self.clamped,
+            rate_limited=self.rate_limited,
+            qpos=np.stack(self.qpos),
+            actions=np.stack(self.actions),
+            ee={arm: np.stack(v) for arm, v in self.ee.items()},
+            frames=self.frames if video else None,
+        )
+
+
+def _disturb(sim: Any, d: Disturbance) -> None:
+    name = d.name or sim.object_names[0]
+    pose = sim.object_pose(name)
+    pose[:3] += np.asarray(d.offset)
+    sim.set_object_pose(name, pose)
+
+
+def _model_input(
+    history: FrameHistory, obs: dict[str, Any], spec: PolicySpec, prompt: str, tick: int
+) -> dict:
+    model_input = {"images": history.stack(history.snapshot()), "prompt": prompt, "tick": tick}
+    if spec.state_dim > 0:  # as the runtime does: the state token reads the measured joints
+        model_input["state"] = np.asarray(obs["qpos"][: spec.state_dim], dtype=np.float32)
+    return model_input
+
+
 def rollout(
     sim: Any, infer: InferFn, spec: PolicySpec, config: RolloutConfig, seed: int, video: bool = False
 ) -> EpisodeResult:
     """One episode of ``sim`` (an :class:`~tvfdit.sim.AlohaSim`) from ``seed`` under the policy ``infer``."""
     sim.reset(seed)
     history = FrameHistory(spec)
-    buffer = ChunkBuffer(spec.chunk_size, spec.action_dim, config.ensemble)
-    pending: list[tuple[int, int, np.ndarray]] = []  # (usable at tick, stamp, chunk)
-    steps = config.max_steps or sim.config.episode_len
-    qpos, actions, frames = [], [], []
-    ee: dict[str, list[np.ndarray]] = {}
-    holds = limited = clamped = rate_limited = 0
+    chunks = _DelayedChunks(
+        ChunkBuffer(spec.chunk_size, spec.action_dim, config.ensemble), config.latency_ticks
+    )
+    limits = _Limits.of(sim.description)
+    trace = _Trace()
     last = None
-    low = np.asarray(sim.description.joint_low, dtype=np.float32)
-    high = np.asarray(sim.description.joint_high, dtype=np.float32)
-    max_delta = np.asarray(sim.description.max_delta, dtype=np.float32)
-    for k in range(steps):
-        d = config.disturbance
-        if d is not None and k == d.step:
-            name = d.name or sim.object_names[0]
-            pose = sim.object_pose(name)
-            pose[:3] += np.asarray(d.offset)
-            sim.set_object_pose(name, pose)
+    for k in range(config.max_steps or sim.config.episode_len):
+        if config.disturbance is not None and k == config.disturbance.step:
+            _disturb(sim, config.disturbance)
         obs = sim.observe()
         history.push(obs["images"])
         if video:
-            frames.append(_video_frame(obs["images"], config.video_camera))
+            trace.frames.append(_video_frame(obs["images"], config.video_camera))
         if k % config.query_every == 0:
-            model_input = {"images": history.stack(history.snapshot()), "prompt": config.prompt, "tick": k}
-            if spec.state_dim > 0:  # as the runtime does: the state token reads the measured joints
-                model_input["state"] = np.asarray(obs["qpos"][: spec.state_dim], dtype=np.float32)
-            pending.append((k + config.latency_ticks, k, infer(model_input)))
-        for item in [p for p in pending if p[0] <= k]:
-            buffer.add(item[1], item[2])
-            pending.remove(item)
-        got = buffer.action(k)
+            chunks.request(k, infer(_model_input(history, obs, spec, config.prompt, k)))
+        got = chunks.action(k)
+        previous = last if last is not None else obs["qpos"]
         if got is None:  # nothing covers tick k: hold the last command (or where the robot is)
-            holds += 1
-            action = last if last is not None else obs["qpos"]
-        else:
-            action = got.action
-        action, n_clamped = clamp_to_limits(np.asarray(action, dtype=np.float32), low, high)
-        action, n_limited = limit_rate(action, last if last is not None else obs["qpos"], max_delta)
-        limited += int(n_clamped + n_limited > 0)
-        clamped += int(n_clamped > 0)
-        rate_limited += int(n_limited > 0)
+            trace.holds += 1
+        action, n_clamped, n_limited = limits.apply(previous if got is None else got.action, previous)
         sim.act(action)
         last = np.asarray(action, dtype=np.float32)
-        qpos.append(obs["qpos"])
-        actions.append(last)
-        for arm, pos in sim.end_effector_positions().items():
-            ee.setdefault(arm, []).append(pos)
+        trace.add(sim, obs["qpos"], last, n_clamped, n_limited)
         if config.stop_on_success and sim.success:
             break
-    return EpisodeResult(
-        seed=seed,
-        success=bool(sim.success),
-        max_reward=int(sim.max_reward),
-        steps=len(actions),
-        holds=holds,
-        limited=limited,
-        clamped=clamped,
-        rate_limited=rate_limited,
-        qpos=np.stack(qpos),
-        actions=np.stack(actions),
-        ee={arm: np.stack(v) for arm, v in ee.items()},
-        frames=frames if video else None,
-    )
+    return trace.result(sim, seed, video)
