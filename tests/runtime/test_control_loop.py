@@ -77,7 +77,7 @@ def test_loop_runs_while_the_model_is_blocked():
         gate.set()
     assert stats.ticks == 25 and stats.sources == {"hold": 25} and stats.runner.chunk_actions == 0
     ticks = [r.tick for r in records]  # every slot of the grid was run or counted as missed, in order
-    assert ticks[0] == 0 and all(b > a for a, b in zip(ticks, ticks[1:]))
+    assert ticks[0] == 0 and ticks == sorted(set(ticks))
     assert ticks[-1] == 24 + stats.missed_ticks
     assert all(np.array_equal(c, robot.commands[0]) for c in robot.commands)  # held where it was
 

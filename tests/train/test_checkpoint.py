@@ -118,3 +118,14 @@ def test_a_damaged_file_is_a_checkpoint_error_naming_it(tmp_path):
     with pytest.raises(ckpt.CheckpointError, match=r"ema\.safetensors does not match its SHA-256"):
         ckpt.verify_checkpoint(path)  # state.json records every file's hash
     assert ckpt.resume_checkpoint(tmp_path / "nothing-yet") is None
+
+
+def test_a_checkpoint_without_its_file_manifest_is_damaged(tmp_path):
+    import json
+
+    path = _write(tmp_path / "checkpoints", 100, 1.0)
+    state = json.loads((path / "state.json").read_text())
+    del state["files"]
+    (path / "state.json").write_text(json.dumps(state))
+    with pytest.raises(ckpt.CheckpointError, match=r"state\.json holds no file manifest"):
+        ckpt.verify_checkpoint(path)

@@ -14,6 +14,7 @@ from tvfdit.config import ConfigError, get_preset
 from tvfdit.data.errors import MissingFeatureError
 from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
 from tvfdit.data.windows import ALOHA_CAMERAS
+from tvfdit.train import checkpoint as ckpt
 from tvfdit.train.checkpoint import CheckpointError, DamagedCheckpointWarning
 from tvfdit.train.config import get_train_preset
 from tvfdit.train.trainer import Trainer
@@ -143,13 +144,14 @@ def test_resume_skips_a_damaged_newest_checkpoint_with_a_warning(dataset_root, r
     assert trainer.step == 2
 
 
-def test_weights_digest_catches_a_flipped_byte_without_a_file_manifest(dataset_root, run_dir):
-    """A checkpoint of before the manifest still has the trainable weights' digest, and it is checked."""
-    for ck in (run_dir / "checkpoints").iterdir():
-        state = json.loads((ck / "state.json").read_text())
-        del state["files"]
-        (ck / "state.json").write_text(json.dumps(state))
-    _flip_byte(run_dir / "checkpoints" / "step-000000004" / "trainable.safetensors")
+def test_weights_digest_catches_a_flipped_byte_the_file_manifest_misses(dataset_root, run_dir):
+    """The trainable weights' digest is checked on its own: a flipped byte whose file hash was
+    re-recorded in the manifest is still a damaged checkpoint."""
+    newest = run_dir / "checkpoints" / "step-000000004"
+    _flip_byte(newest / "trainable.safetensors")
+    state = json.loads((newest / "state.json").read_text())
+    state["files"]["trainable.safetensors"] = ckpt.file_sha256(newest / "trainable.safetensors")
+    (newest / "state.json").write_text(json.dumps(state))
     with pytest.warns(DamagedCheckpointWarning, match="does not match its weights_sha256"):
         assert _trainer(dataset_root, run_dir, resume=True).step == 2
 
