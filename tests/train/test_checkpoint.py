@@ -86,23 +86,26 @@ def test_rng_state_round_trip():
 
 
 def test_commit_fsyncs_every_file_and_directory_around_the_rename(tmp_path, monkeypatch):
+    import tvfdit.fsio as fsio
+
     events = []
-    monkeypatch.setattr(ckpt, "fsync_file", lambda p: events.append(("file", p.name)))
+    monkeypatch.setattr(fsio, "fsync_file", lambda p: events.append(("file", p.name)))
+    monkeypatch.setattr(fsio, "fsync_dir", lambda p: events.append(("dir", p.name)))
     monkeypatch.setattr(ckpt, "fsync_dir", lambda p: events.append(("dir", p.name)))
-    real_replace = ckpt.os.replace
+    real_replace = fsio.os.replace
 
     def replace(src, dst):
-        events.append(("rename", f"{ckpt.Path(src).name}->{ckpt.Path(dst).name}"))
+        events.append(("rename", f"{fsio.Path(src).name}->{fsio.Path(dst).name}"))
         real_replace(src, dst)
 
-    monkeypatch.setattr(ckpt.os, "replace", replace)
+    monkeypatch.setattr(fsio.os, "replace", replace)
     _write(tmp_path / "checkpoints", 100, 1.0)
     commit = events.index(("rename", ".tmp-step-000000100->step-000000100"))
     before, after = events[:commit], events[commit + 1 :]
-    for name in ("trainable.safetensors", "ema.safetensors"):
+    for name in ("trainable.safetensors", "ema.safetensors", "state.json"):
         assert ("file", name) in before
     assert ("dir", ".tmp-step-000000100") in before  # the new directory's entries
-    assert ("rename", ".state.json.tmp-" + str(ckpt.os.getpid()) + "->state.json") in before
+    assert ("rename", ".state.json.tmp-" + str(fsio.os.getpid()) + "->state.json") in before
     assert ("dir", "checkpoints") in after  # the rename itself
 
 
@@ -115,3 +118,14 @@ def test_a_damaged_file_is_a_checkpoint_error_naming_it(tmp_path):
     with pytest.raises(ckpt.CheckpointError, match=r"ema\.safetensors does not match its SHA-256"):
         ckpt.verify_checkpoint(path)  # state.json records every file's hash
     assert ckpt.resume_checkpoint(tmp_path / "nothing-yet") is None
+
+
+def test_a_checkpoint_without_its_file_manifest_is_damaged(tmp_path):
+    import json
+
+    path = _write(tmp_path / "checkpoints", 100, 1.0)
+    state = json.loads((path / "state.json").read_text())
+    del state["files"]
+    (path / "state.json").write_text(json.dumps(state))
+    with pytest.raises(ckpt.CheckpointError, match=r"state\.json holds no file manifest"):
+        ckpt.verify_checkpoint(path)

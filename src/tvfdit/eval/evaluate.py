@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from tvfdit.config import ConfigError
 from tvfdit.eval.metrics import stage_distribution, wilson_interval
 from tvfdit.eval.plots import plot_ee_paths, plot_joint_trajectories
 from tvfdit.eval.rollout import EpisodeResult, InferFn, RolloutConfig, rollout
@@ -33,9 +34,9 @@ class EvalConfig:
         object.__setattr__(self, "fovy", normalize_fovy(self.fovy))
         check_visual_mesh_mm(self.visual_mesh_mm, "EvalConfig.")
         if self.episodes < 1:
-            raise ValueError(f"EvalConfig.episodes={self.episodes} must be >= 1")
+            raise ConfigError(f"EvalConfig.episodes={self.episodes} must be >= 1")
         if self.videos < 0:
-            raise ValueError(f"EvalConfig.videos={self.videos} must be >= 0")
+            raise ConfigError(f"EvalConfig.videos={self.videos} must be >= 0")
 
 
 def checkpoint_config(checkpoint: str | Path) -> dict[str, Any]:
@@ -46,15 +47,14 @@ def checkpoint_config(checkpoint: str | Path) -> dict[str, Any]:
 def recorded_scene(checkpoint: str | Path) -> dict[str, Any]:
     """How a checkpoint's training data was drawn, as :class:`EvalConfig` / ``SimConfig`` fields, from
     one read of its ``config.json``: ``fovy`` (``()``: the scene's own, also for data that ``tvfdit sim
-    record`` did not write) and ``visual_mesh_mm`` (the value ``tvfdit sim record`` stored; 0, the
-    scene's own meshes, for data it recorded before it had the setting; the default
+    record`` did not write) and ``visual_mesh_mm`` (the value ``tvfdit sim record`` stored; the default
     :data:`~tvfdit.sim.meshes.VISUAL_MESH_MM` for data it did not record)."""
     from tvfdit.sim.aloha import normalize_fovy
 
     recorded = checkpoint_config(checkpoint).get("recorded_with") or {}
     return {
         "fovy": normalize_fovy(recorded.get("fovy") or ()),
-        "visual_mesh_mm": float(recorded.get("visual_mesh_mm", 0.0)) if recorded else VISUAL_MESH_MM,
+        "visual_mesh_mm": float(recorded.get("visual_mesh_mm", VISUAL_MESH_MM)),
     }
 
 
@@ -88,15 +88,40 @@ def evaluate(
     progress: bool = True,
 ) -> dict[str, Any]:
     """Run the episodes, write everything under ``out`` and return the report (also ``out/report.json``)."""
+    out = Path(out)
+    (out / "videos").mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    results, videos = run_episodes(infer, spec, rollout_config, config, out, progress)
+    wall = time.perf_counter() - start
+    plots = write_plots(results, out)
+    report = {
+        **(meta or {}),
+        **build_report(results, rollout_config, config),
+        "wall_seconds": wall,
+        "videos": videos,
+        "plots": plots,
+    }
+    (out / "report.json").write_text(json.dumps(report, indent=2))
+    (out / "report.md").write_text(render_markdown(report))
+    return report
+
+
+def run_episodes(
+    infer: InferFn,
+    spec: PolicySpec,
+    rollout_config: RolloutConfig,
+    config: EvalConfig,
+    out: Path,
+    progress: bool = True,
+) -> tuple[list[EpisodeResult], list[str]]:
+    """The episodes' results (seeds ``config.seed + i``) and the videos written under ``out/videos``
+    (paths relative to ``out``) of the first ``config.videos``."""
     from tqdm import tqdm
 
     from tvfdit.sim import make_sim
 
-    out = Path(out)
-    (out / "videos").mkdir(parents=True, exist_ok=True)
     results: list[EpisodeResult] = []
     videos: list[str] = []
-    start = time.perf_counter()
     with make_sim(
         config.task,
         seed=config.seed,
@@ -114,11 +139,13 @@ def evaluate(
                 videos.append(str(write_video(r.frames, out / name).relative_to(out)))
                 r.frames = None
             bar.set_postfix(success=f"{sum(x.success for x in results)}/{len(results)}")
-    wall = time.perf_counter() - start
-    successes = sum(r.success for r in results)
-    lo, hi = wilson_interval(successes, len(results))
+    return results, videos
+
+
+def write_plots(results: list[EpisodeResult], out: Path) -> list[str]:
+    """The joint-trajectory and end-effector plots under ``out`` (paths relative to it)."""
     ok = [r.success for r in results]
-    plots = [
+    return [
         str(
             plot_joint_trajectories(
                 [r.qpos for r in results], out / "joint_trajectories.png", ok
@@ -126,8 +153,16 @@ def evaluate(
         ),
         str(plot_ee_paths([r.ee for r in results], out / "ee_paths.png", ok).relative_to(out)),
     ]
-    report = {
-        **(meta or {}),
+
+
+def build_report(
+    results: list[EpisodeResult], rollout_config: RolloutConfig, config: EvalConfig
+) -> dict[str, Any]:
+    """The report's figures: success rate with its 95% Wilson interval, reward stages, the settings,
+    the episodes."""
+    successes = sum(r.success for r in results)
+    lo, hi = wilson_interval(successes, len(results))
+    return {
         "task": config.task,
         "episodes": len(results),
         "seeds": [r.seed for r in results],
@@ -145,13 +180,7 @@ def evaluate(
             "disturbance": asdict(rollout_config.disturbance) if rollout_config.disturbance else None,
         },
         "per_episode": [r.summary() for r in results],
-        "wall_seconds": wall,
-        "videos": videos,
-        "plots": plots,
     }
-    (out / "report.json").write_text(json.dumps(report, indent=2))
-    (out / "report.md").write_text(render_markdown(report))
-    return report
 
 
 def render_markdown(r: dict[str, Any]) -> str:
