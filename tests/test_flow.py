@@ -50,7 +50,7 @@ def test_euler_lands_on_target_with_exact_velocity():
     target = torch.randn(3, 32, 14, generator=torch.Generator().manual_seed(0))
     noise = torch.randn(3, 32, 14, generator=torch.Generator().manual_seed(1))
 
-    def exact(x, tau):  # point mass at target: eps - A = (x - A) / tau
+    def exact(x, tau, step):  # point mass at target: eps - A = (x - A) / tau
         return (x - target) / tau[:, None, None]
 
     out = flow.euler_sample(exact, noise, num_steps=10)
@@ -58,14 +58,16 @@ def test_euler_lands_on_target_with_exact_velocity():
 
 
 def test_euler_step_sizes():
-    seen = []
+    seen, steps = [], []
 
-    def record(x, tau):
+    def record(x, tau, step):
         seen.append(tau[0].item())
+        steps.append(step)
         return torch.ones_like(x)
 
     out = flow.euler_sample(record, torch.zeros(1, 2, 1), num_steps=10)
     assert seen == pytest.approx([1.0 - 0.1 * i for i in range(10)])
+    assert steps == list(range(10))  # the step index each call is for
     assert torch.allclose(out, torch.full((1, 2, 1), -1.0))  # 10 steps of dt = -0.1 with v = 1
 
 

@@ -199,8 +199,10 @@ class EncoderConfig:
             )
 
     @property
-    def is_smolvlm(self) -> bool:
-        return self.smolvlm2 is not None
+    def per_frame_features(self) -> bool:
+        """Whether the encoders turn each image into its own tokens (DINOv3 / SigLIP2: an adapter family
+        whose features can be cached per frame), rather than images and prompt jointly (SmolVLM2)."""
+        return self.smolvlm2 is None
 
     @property
     def text_length(self) -> int:
@@ -231,21 +233,31 @@ class AdapterConfig:
     # add a fixed 2-D sine-cosine embedding of each patch's row and column to the image tokens: for
     # encoders whose tokens carry no usable absolute position (random weights; DINOv3's RoPE)
     patch_position: bool = False
-    # per camera, this many extra condition tokens read out of the current frame by a position-specific
-    # linear map: each projected patch token reduced to ``readout_rank`` channels, then one Linear over
-    # all patches. It knows where each patch is, so it can read where an object lies, which the
-    # content-based cross-attention over random-weight features did not learn (README: demo status).
-    # 0: none (the paper's adapter)
-    readout_tokens: int = 0
-    readout_rank: int = 32
 
     def __post_init__(self) -> None:
         _check_heads("AdapterConfig", self.width, self.heads)
         check(self.layers >= 0, f"AdapterConfig.layers={self.layers} must be >= 0")
-        check(self.readout_tokens >= 0, f"AdapterConfig.readout_tokens={self.readout_tokens} must be >= 0")
-        check(self.readout_rank >= 1, f"AdapterConfig.readout_rank={self.readout_rank} must be >= 1")
         check_choice("AdapterConfig.activation", self.activation, _ACTIVATIONS)
         check(0.0 <= self.dropout < 1.0, f"AdapterConfig.dropout={self.dropout} must be in [0, 1)")
+
+
+@dataclass(frozen=True)
+class ReadoutConfig:
+    """Per camera, ``tokens`` extra condition tokens read out of the current frame by a position-specific
+    linear map: each projected patch token reduced to ``rank`` channels, then one Linear over all patches.
+
+    Not in the paper: the random-weight demo's (``tiny-demo``) fix for content-based cross-attention
+    over random-weight features, which does not learn where an object lies.
+    """
+
+    tokens: int = 4
+    rank: int = 32
+
+    def __post_init__(self) -> None:
+        check(
+            self.tokens >= 1, f"ReadoutConfig.tokens={self.tokens} must be >= 1 (no read-out: readout=None)"
+        )
+        check(self.rank >= 1, f"ReadoutConfig.rank={self.rank} must be >= 1")
 
 
 @dataclass(frozen=True)
@@ -317,6 +329,7 @@ class PolicyConfig:
     norm_margin: float = 0.01
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     adapter: AdapterConfig = field(default_factory=AdapterConfig)
+    readout: ReadoutConfig | None = None  # the adapter's optional read-out tokens (not in the paper)
     expert: ActionExpertConfig = field(default_factory=ActionExpertConfig)
     flow: FlowConfig = field(default_factory=FlowConfig)
 
@@ -343,16 +356,23 @@ class PolicyConfig:
         )
         check_choice("PolicyConfig.normalization", self.normalization, ("soft_minmax", "quantile"))
         check(0 <= self.norm_margin < 0.5, f"PolicyConfig.norm_margin={self.norm_margin} must be in [0, 0.5)")
-        if not self.encoder.is_smolvlm:
+        if self.encoder.per_frame_features:  # the adapter's family
             check(
                 self.adapter.width == self.expert.width,
                 f"adapter.width={self.adapter.width} must equal expert.width={self.expert.width} "
                 "(the adapter's tokens are the expert's cross-attention keys/values)",
             )
+        else:
+            check(
+                self.readout is None,
+                "PolicyConfig.readout: the read-out tokens read the adapter's image tokens; the SmolVLM2 "
+                "baseline has no adapter (set readout=None)",
+            )
 
     @property
     def cond_width(self) -> int:
-        return self.adapter.width if not self.encoder.is_smolvlm else self.expert.width
+        """Width D of the condition tokens: the expert's (the adapter's equals it)."""
+        return self.expert.width
 
     def replace(self, **changes: Any) -> PolicyConfig:
         """A copy with some top-level fields changed (``encoder=...``, ``chunk_size=...``)."""
@@ -370,28 +390,49 @@ class PolicyConfig:
 
     def with_overrides(self, items: Sequence[str]) -> PolicyConfig:
         """A copy with fields set from ``KEY=VALUE`` strings, nested keys dotted
-        (``adapter.readout_tokens=4``, ``chunk_size=100``, ``cameras=["top"]``); a value is read as JSON,
-        else as a string, and must have the type of the field's current value."""
+        (``readout.tokens=4``, ``chunk_size=100``, ``cameras=["top"]``); a value is read as JSON,
+        else as a string, and must have the type of the field's current value. An optional group that
+        is None gets its defaults when one of its fields is set (``readout.tokens=2``), and is removed
+        by ``readout=null``."""
         data = self.to_dict()
         for item in items:
             key, sep, text = item.partition("=")
             if not sep or not key:
-                raise ConfigError(f"policy override {item!r}: write KEY=VALUE, e.g. adapter.readout_tokens=4")
+                raise ConfigError(f"policy override {item!r}: write KEY=VALUE, e.g. readout.tokens=4")
             parts = key.strip().split(".")
-            node, where = data, "PolicyConfig"
+            node, where, tp = data, "PolicyConfig", PolicyConfig
             for i, part in enumerate(parts):
                 if not isinstance(node, dict) or part not in node:
                     extra = did_you_mean(part, list(node) if isinstance(node, dict) else [])
                     raise ConfigError(f"policy override {item!r}: {where} has no field {part!r}.{extra}")
                 if i < len(parts) - 1:  # descend into a group; the last part is the field to set
-                    node, where = node[part], f"{where}.{part}"
+                    group = _dataclass_of(typing.get_type_hints(tp)[part])
+                    if node[part] is None and group is not None:  # an absent optional group: its defaults
+                        node[part] = dataclasses.asdict(group())
+                    node, where, tp = node[part], f"{where}.{part}", group
             name = parts[-1]
             try:
                 value = json.loads(text)
             except json.JSONDecodeError:
                 value = text
-            node[name] = _checked_override(item, node[name], value)
+            optional = _is_optional(typing.get_type_hints(tp)[name]) if tp is not None else False
+            if value is None and optional:
+                node[name] = None
+            else:
+                node[name] = _checked_override(item, node[name], value)
         return PolicyConfig.from_dict(data)
+
+
+def _dataclass_of(tp: Any) -> type | None:
+    """The dataclass in the type ``tp`` (``X`` or ``X | None``), or None."""
+    for arg in (tp, *typing.get_args(tp)):
+        if dataclasses.is_dataclass(arg):
+            return arg
+    return None
+
+
+def _is_optional(tp: Any) -> bool:
+    return typing.get_origin(tp) in (typing.Union, types.UnionType) and type(None) in typing.get_args(tp)
 
 
 def _checked_override(item: str, old: Any, value: Any) -> Any:
@@ -488,6 +529,26 @@ def _tiny() -> PolicyConfig:
     )
 
 
+def _tiny_demo() -> PolicyConfig:
+    """``tiny`` as ``tvfdit demo`` trains it with random encoder weights, offline on a CPU.
+
+    Each change from ``tiny`` makes up for random-weight features (measured on ``transfer_cube``):
+    100-action chunks (ACT's for this task; with 32, 15-18 of 20 evaluation episodes never touched the
+    cube), one frame per camera, 4 actions per expert token (25 tokens), fixed 2-D patch positions in
+    the adapter (random encoders carry none) and 4 read-out tokens per camera (where the cube is, which
+    attention over random features misses).
+    """
+    cfg = _tiny()
+    return cfg.replace(
+        name="tiny-demo",
+        n_frames=1,
+        chunk_size=100,
+        adapter=dataclasses.replace(cfg.adapter, patch_position=True),
+        readout=ReadoutConfig(tokens=4, rank=32),
+        expert=dataclasses.replace(cfg.expert, action_patch=4),
+    )
+
+
 def _smolvlm2() -> PolicyConfig:
     """Baseline (i): SmolVLM2-256M replaces DINOv3, SigLIP2 and the adapter."""
     return PolicyConfig(
@@ -507,13 +568,14 @@ def _dinov3_smollm2() -> PolicyConfig:
 PRESETS: dict[str, typing.Callable[[], PolicyConfig]] = {
     "paper": _paper,
     "tiny": _tiny,
+    "tiny-demo": _tiny_demo,
     "smolvlm2": _smolvlm2,
     "dinov3-smollm2": _dinov3_smollm2,
 }
 
 
 def get_preset(name: str, weights: str | None = None) -> PolicyConfig:
-    """The preset ``name`` (``paper``, ``tiny``, ``smolvlm2``, ``dinov3-smollm2``)."""
+    """The preset ``name`` (``paper``, ``tiny``, ``tiny-demo``, ``smolvlm2``, ``dinov3-smollm2``)."""
     if name not in PRESETS:
         raise ConfigError(
             f"unknown preset {name!r}; known presets: {list(PRESETS)}.{did_you_mean(name, PRESETS)}"

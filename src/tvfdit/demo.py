@@ -21,13 +21,20 @@ from typing import Any
 
 @dataclass(frozen=True)
 class DemoConfig:
+    """The demo's stages: what to record, how long to train, how to evaluate, where to write.
+
+    The policy is the preset ``preset`` (``tiny-demo``: ``tiny`` as it learns from random encoder
+    weights) with ``policy_overrides`` (``KEY=VALUE``, as ``tvfdit train --set``).
+    """
+
     out: Path = Path("runs/demo")
     task: str = "transfer_cube"
-    preset: str = "tiny"
+    preset: str = "tiny-demo"
     weights: str = "random"
+    policy_overrides: tuple[str, ...] = ()
     episodes: int = 75  # recorded demonstrations
-    # training micro-batches (with 100-action chunks and read-out tokens, 1500: val loss 0.0165 and
-    # 2 of 20 successes; 3000: 0.0091 and 9 of 20, on the same demonstrations)
+    # training micro-batches (with tiny-demo: 1500, val loss 0.0165 and 2 of 20 successes; 3000, 0.0091
+    # and 9 of 20, on the same demonstrations)
     steps: int = 3000
     batch_size: int = 32
     lr: float = 3e-4
@@ -38,23 +45,6 @@ class DemoConfig:
     query_every: int = 4
     videos: int = 2
     seed: int = 0
-    # actions per chunk (H); None: 100 with random encoder weights (ACT's for this task: with the
-    # preset's 32, 15-18 of 20 eval episodes never touched the cube), the preset's with pretrained ones
-    chunk_size: int | None = None
-    state_dim: int = 0  # the paper's inputs (images, prompt); 14: a state token over the measured joints
-    # fixed 2-D sine-cosine patch positions in the adapter (random encoders do not carry them)
-    patch_position: bool = True
-    # per camera, condition tokens read out of the current frame by a position-specific linear map
-    # (AdapterConfig.readout_tokens): where the cube is, which attention over random features misses.
-    # None: 4 with random encoder weights, 0 (the paper's adapter) with pretrained ones
-    readout_tokens: int | None = None
-    # observation frames per camera (PolicyConfig.n_frames). None: 1 with random encoder weights, the
-    # preset's (3, the paper's) with pretrained ones
-    n_frames: int | None = None
-    # consecutive actions per action-expert token (ActionExpertConfig.action_patch). None: 4 with random
-    # encoder weights (25 tokens for the 100-action chunk), 1 (the paper's token per action) with
-    # pretrained ones
-    action_patch: int | None = None
     compile: bool = True  # torch.compile the training step (about 1.5x faster on the CPU)
     record_workers: int = 0  # processes recording demonstrations at once; 0 = one per CPU core, up to 4
     approach_noise: float = 0.05  # metres: the expert's first waypoint above the cube is off by up to this
@@ -66,22 +56,19 @@ class DemoConfig:
 
         object.__setattr__(self, "out", Path(self.out))
         object.__setattr__(self, "fovy", normalize_fovy(self.fovy))
+        object.__setattr__(self, "policy_overrides", tuple(self.policy_overrides))
         if self.record_workers < 0:
             raise ValueError(
                 f"DemoConfig.record_workers={self.record_workers} must be >= 0 (0: one per core)"
             )
-        for name in (
-            "episodes", "steps", "batch_size", "eval_episodes", "query_every", "chunk_size", "action_patch",
-            "n_frames",
-        ):  # fmt: skip
-            if getattr(self, name) is not None and getattr(self, name) < 1:  # chunk_size None: by the weights
+        for name in ("episodes", "steps", "batch_size", "eval_episodes", "query_every"):
+            if getattr(self, name) < 1:
                 raise ValueError(f"DemoConfig.{name}={getattr(self, name)} must be >= 1")
-        if self.readout_tokens is not None and self.readout_tokens < 0:
-            raise ValueError(f"DemoConfig.readout_tokens={self.readout_tokens} must be >= 0 (0: none)")
         if self.prompt_variant not in ("irrelevant", "concise", "detailed"):
             raise ValueError(
                 f"DemoConfig.prompt_variant={self.prompt_variant!r}: use irrelevant, concise or detailed"
             )
+        demo_policy_config(self)  # a bad preset or override fails here, before anything is recorded
 
 
 @contextlib.contextmanager
@@ -94,27 +81,10 @@ def _stage(name: str, timings: dict[str, float], log: Any) -> Iterator[None]:
 
 
 def demo_policy_config(cfg: DemoConfig) -> Any:
-    """The policy config the demo trains: the preset with the demo's inputs, chunk, adapter and expert
-    options (``chunk_size`` / ``readout_tokens`` / ``n_frames`` / ``action_patch`` None resolved by the
-    encoder weights)."""
+    """The policy config the demo trains: the preset with the encoder weights and the overrides."""
     from tvfdit.config import get_preset
 
-    random_weights = cfg.weights == "random"
-    policy_cfg = get_preset(cfg.preset, weights=cfg.weights).replace(state_dim=cfg.state_dim)
-    frames = cfg.n_frames if cfg.n_frames is not None else (1 if random_weights else None)
-    if frames is not None:
-        policy_cfg = policy_cfg.replace(n_frames=frames)
-    chunk = cfg.chunk_size if cfg.chunk_size is not None else (100 if random_weights else None)
-    if chunk is not None:
-        policy_cfg = policy_cfg.replace(chunk_size=chunk)
-    readout = cfg.readout_tokens if cfg.readout_tokens is not None else (4 if random_weights else 0)
-    adapter = dataclasses.replace(
-        policy_cfg.adapter, patch_position=cfg.patch_position or policy_cfg.adapter.patch_position,
-        readout_tokens=readout,
-    )  # fmt: skip
-    patch = cfg.action_patch if cfg.action_patch is not None else (4 if random_weights else 1)
-    expert = dataclasses.replace(policy_cfg.expert, action_patch=patch)
-    return policy_cfg.replace(adapter=adapter, expert=expert)
+    return get_preset(cfg.preset, weights=cfg.weights).with_overrides(cfg.policy_overrides)
 
 
 def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[str, Any]:
@@ -163,7 +133,7 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
     dataset = LeRobotV3Dataset(data_dir)
 
     with _stage("feature cache", timings, log):
-        if not policy_cfg.encoder.is_smolvlm:
+        if policy_cfg.encoder.per_frame_features:  # SmolVLM2 trains online
             samples = TrainingSamples(
                 dataset, SampleConfig.from_policy(policy_cfg, prompt=prompt), load_images=False
             )
@@ -279,9 +249,9 @@ def _report(cfg, timings, wall, expert, episodes, history, evaluation, prompt, p
             "batch_size": cfg.batch_size,
             "lr": cfg.lr,
             "chunk_size": policy_cfg.chunk_size,
-            "state_dim": cfg.state_dim,
+            "state_dim": policy_cfg.state_dim,
             "patch_position": policy_cfg.adapter.patch_position,
-            "readout_tokens": policy_cfg.adapter.readout_tokens,
+            "readout_tokens": policy_cfg.readout.tokens if policy_cfg.readout is not None else 0,
             "action_patch": policy_cfg.expert.action_patch,
             "n_frames": policy_cfg.n_frames,
             "compile": cfg.compile,

@@ -97,18 +97,20 @@ def masked_mse(pred: torch.Tensor, target: torch.Tensor, pad: torch.Tensor | Non
 
 
 def euler_sample(
-    velocity: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    velocity: Callable[[torch.Tensor, torch.Tensor, int], torch.Tensor],
     noise: torch.Tensor,
     num_steps: int = 10,
 ) -> torch.Tensor:
-    """Integrate ``dx/dtau = velocity(x, tau)`` from tau = 1 (``noise``) to tau = 0 in ``num_steps`` steps.
+    """Integrate ``dx/dtau = velocity(x, tau, step)`` from tau = 1 (``noise``) to tau = 0 in
+    ``num_steps`` steps.
 
-    ``velocity(x (B, H, A), tau (B,)) -> (B, H, A)``.
+    ``velocity(x (B, H, A), tau (B,), step) -> (B, H, A)``, ``step`` = 0 .. num_steps - 1 the index of
+    the step (at tau = 1 - step / num_steps), for a velocity that precomputed per-step inputs.
     """
     dt = -1.0 / num_steps
     x = noise
     b = noise.shape[0]
     for i in range(num_steps):
         tau = torch.full((b,), 1.0 + i * dt, device=noise.device, dtype=torch.float32)
-        x = x + dt * velocity(x, tau).to(x.dtype)
+        x = x + dt * velocity(x, tau, i).to(x.dtype)
     return x

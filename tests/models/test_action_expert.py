@@ -23,7 +23,7 @@ def test_fresh_adaln_zero_block_is_identity():
     x, c, cond = torch.randn(2, 32, 64), torch.randn(2, 64), torch.randn(2, 10, 64)
     kv = e.precompute_kv(cond)
     for block, block_kv in zip(e.blocks, kv):
-        assert torch.equal(block(x, c, block_kv), x)
+        assert torch.equal(block(x, block.modulation(c), block_kv), x)
     # and a fresh expert predicts zero velocity
     assert torch.equal(e(torch.randn(2, 32, 14), torch.rand(2), cond=cond), torch.zeros(2, 32, 14))
 

@@ -3,11 +3,36 @@
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
+
+# demo flag -> (policy field, type, what it is): each is a shorthand for --set field=value
+_ALIASES: dict[str, tuple[str, type, str]] = {
+    "--chunk-size": ("chunk_size", int, "actions per predicted chunk"),
+    "--state-dim": ("state_dim", int, "state token over the measured joints (14 for ALOHA; 0 = none)"),
+    "--patch-position": ("adapter.patch_position", bool, "fixed 2-D patch positions on the adapter's image tokens"),
+    "--readout-tokens": ("readout.tokens", int, "per camera, read-out tokens of the current frame (0 = none)"),
+    "--action-patch": ("expert.action_patch", int, "consecutive actions per action-expert token"),
+    "--frames": ("n_frames", int, "observation frames per camera"),
+}
+
+
+def _alias_overrides(args: argparse.Namespace) -> list[str]:
+    out = []
+    for flag, (key, _, _) in _ALIASES.items():
+        value = getattr(args, flag[2:].replace("-", "_"))
+        if value is None:
+            continue
+        if key == "readout.tokens" and value == 0:
+            out.append("readout=null")
+        else:
+            out.append(f"{key}={json.dumps(value)}")
+    return out
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     from tvfdit.demo import DemoConfig
+    from tvfdit.train.commands import add_policy_overrides
 
     d = DemoConfig()
     p = sub.add_parser(
@@ -15,12 +40,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", type=Path, default=d.out)
     p.add_argument("--task", default=d.task, help="transfer_cube | insertion")
-    p.add_argument("--preset", default=d.preset, help="tiny (CPU, default) | paper (GPU)")
+    p.add_argument("--preset", default=d.preset, help="tiny-demo (CPU, default) | tiny | paper (GPU) | ...")
     p.add_argument(
         "--weights",
         default=None,
         choices=("random", "pretrained"),
-        help="default: random for tiny, pretrained otherwise",
+        help="default: random for tiny and tiny-demo, pretrained otherwise",
     )
     p.add_argument("--episodes", type=int, default=d.episodes, help="demonstrations to record")
     p.add_argument("--steps", type=int, default=d.steps, help="training micro-batches")
@@ -36,24 +61,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--videos", type=int, default=d.videos)
     p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--chunk-size", type=int, default=d.chunk_size,
-                   help="actions per predicted chunk (default: 100 with random encoder weights, the "
-                        "preset's with pretrained ones)")  # fmt: skip
-    p.add_argument("--state-dim", type=int, default=d.state_dim,
-                   help="state token over the measured joints (14 for ALOHA; 0 = images and prompt only)")  # fmt: skip
-    p.add_argument("--patch-position", action=argparse.BooleanOptionalAction, default=d.patch_position,
-                   help="fixed 2-D patch positions on the adapter's image tokens (default on)")  # fmt: skip
-    p.add_argument("--readout-tokens", type=int, default=d.readout_tokens,
-                   help="per camera, adapter tokens read out of the current frame by a position-specific "
-                        "linear map (default: 4 with random encoder weights, 0 = the paper's adapter "
-                        "with pretrained ones)")  # fmt: skip
-    p.add_argument("--action-patch", type=int, default=d.action_patch,
-                   help="consecutive actions per action-expert token, the chunk a multiple of it "
-                        "(default: 4 with random encoder weights, 1 = the paper's token per action with "
-                        "pretrained ones)")  # fmt: skip
-    p.add_argument("--frames", type=int, default=d.n_frames,
-                   help="observation frames per camera (default: 1 with random encoder weights, the "
-                        "preset's 3 as in the paper with pretrained ones)")  # fmt: skip
+    add_policy_overrides(p)
+    for flag, (key, tp, what) in _ALIASES.items():  # shorthands for --set KEY=VALUE
+        kind = argparse.BooleanOptionalAction if tp is bool else None
+        p.add_argument(flag, type=None if kind else tp, action=kind, default=None,
+                       help=f"{what} (--set {key}=...; default: the preset's)")  # fmt: skip
     p.add_argument("--no-compile", action="store_true", help="train without torch.compile")
     p.add_argument("--approach-noise", type=float, default=d.approach_noise,
                    help="metres: the expert's first waypoint above the cube is off by up to this, then "
@@ -82,10 +94,8 @@ def run(args: argparse.Namespace) -> int:
         out=args.out, task=args.task, preset=args.preset, weights=weights, episodes=args.episodes, steps=args.steps,
         batch_size=args.batch_size, lr=args.lr, prompt_variant=args.prompt_variant, eval_episodes=args.eval_episodes,
         eval_max_steps=args.eval_max_steps, query_every=args.query_every, videos=args.videos, seed=args.seed,
-        chunk_size=args.chunk_size, state_dim=args.state_dim, compile=not args.no_compile, record_workers=args.record_workers,
-        approach_noise=args.approach_noise, fovy=fovy, patch_position=args.patch_position,
-        readout_tokens=args.readout_tokens, action_patch=args.action_patch,
-        n_frames=args.frames,
+        compile=not args.no_compile, record_workers=args.record_workers, approach_noise=args.approach_noise, fovy=fovy,
+        policy_overrides=(*_alias_overrides(args), *args.policy_overrides),
     )  # fmt: skip
     report = run_demo(cfg, progress=not args.no_progress)
     e = report["evaluation"]

@@ -70,7 +70,7 @@ def resolve_compute_dtype(encoders: Any, compute_dtype: str = "auto") -> torch.d
 def encoder_fingerprint(encoders: Any, policy_config: Any, compute_dtype: str = "auto") -> dict[str, Any]:
     """Everything the cached tokens depend on: encoder config, weights, compute dtype, input resolution,
     format."""
-    if policy_config.encoder.is_smolvlm:
+    if not policy_config.encoder.per_frame_features:
         raise ValueError(
             "the SmolVLM2 baseline encodes images and prompt jointly, so its features cannot be cached "
             "per frame; train it online (tvfdit train without --cache)"

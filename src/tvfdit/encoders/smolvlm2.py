@@ -105,9 +105,6 @@ class SmolVLM2Encoder(FrozenModule):
         mask = torch.cat([torch.ones_like(prefix), text["attention_mask"]], dim=1)
         return ids, mask
 
-    def num_tokens(self, n_images: int) -> int:
-        return n_images * (self.tokens_per_image + 3) + self.cfg.text_length
-
     @torch.no_grad()
     def forward(self, images: torch.Tensor, prompts: list[str]) -> torch.Tensor:
         b, m = images.shape[:2]

@@ -24,13 +24,14 @@ class Attention(nn.Module):
         self.proj = nn.Linear(dim, dim)
         self.dropout = dropout
 
-    def _split(self, x: torch.Tensor) -> torch.Tensor:
+    def split_heads(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, N, D) -> (B, nh, N, hd)."""
         b, n, _ = x.shape
         return x.view(b, n, self.heads, self.head_dim).transpose(1, 2)  # (B, nh, N, hd)
 
     def kv(self, context: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Keys and values of ``context`` (B, N, Dc) -> two (B, nh, N, hd)."""
-        return self._split(self.k(context)), self._split(self.v(context))
+        return self.split_heads(self.k(context)), self.split_heads(self.v(context))
 
     def forward(
         self,
@@ -44,7 +45,7 @@ class Attention(nn.Module):
         ``key_padding_mask`` (B, N) is True where a key is padding (ignored).
         """
         b, q_len, d = x.shape
-        q = self._split(self.q(x))  # (B, nh, Q, hd)
+        q = self.split_heads(self.q(x))  # (B, nh, Q, hd)
         k, v = kv if kv is not None else self.kv(x if context is None else context)
         mask = None
         if key_padding_mask is not None:

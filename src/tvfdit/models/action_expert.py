@@ -33,12 +33,10 @@ class DiTBlock(nn.Module):
         self.cross_norm = nn.LayerNorm(d, eps=1e-6) if cross else None
         self.cross_attn = Attention(d, cfg.heads, dropout=cfg.dropout) if cross else None
 
-    def forward(
-        self, x: torch.Tensor, c: torch.Tensor | None, kv: KV | None = None, mod: torch.Tensor | None = None
-    ) -> torch.Tensor:
-        """``x`` (B, H, D), ``c`` (B, D) or its precomputed ``mod = modulation(c)`` (B, 6D), ``kv`` the
-        cross-attention keys/values (cross blocks only)."""
-        mod = self.modulation(c) if mod is None else mod
+    def forward(self, x: torch.Tensor, mod: torch.Tensor, kv: KV | None = None) -> torch.Tensor:
+        """``x`` (B, H, D), ``mod = modulation(c)`` (B, 6D) of the time conditioning c
+        (:meth:`ActionExpert.time_modulations`), ``kv`` the cross-attention keys/values (cross blocks
+        only)."""
         shift1, scale1, gate1, shift2, scale2, gate2 = mod.chunk(6, dim=-1)  # 6 x (B, D)
         x = x + gate1.unsqueeze(1) * self.attn(modulate(self.norm1(x), shift1, scale1))
         if self.cross_attn is not None:
@@ -53,10 +51,9 @@ class FinalLayer(nn.Module):
         self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(d, 2 * d))
         self.linear = nn.Linear(d, out_dim)
 
-    def forward(
-        self, x: torch.Tensor, c: torch.Tensor | None, mod: torch.Tensor | None = None
-    ) -> torch.Tensor:
-        shift, scale = (self.modulation(c) if mod is None else mod).chunk(2, dim=-1)
+    def forward(self, x: torch.Tensor, mod: torch.Tensor) -> torch.Tensor:
+        """``x`` (B, H, D), ``mod = modulation(c)`` (B, 2D) -> (B, H, out_dim)."""
+        shift, scale = mod.chunk(2, dim=-1)
         return self.linear(modulate(self.norm(x), shift, scale))
 
 
@@ -138,5 +135,5 @@ class ActionExpert(nn.Module):
         if mods is None:
             mods = self.time_modulations(tau)  # per block (B, 6D), final (B, 2D)
         for block, block_kv, mod in zip(self.blocks, kv, mods):
-            h = block(h, None, block_kv, mod)
-        return self.final(h, None, mods[-1]).reshape(b, steps, a)
+            h = block(h, mod, block_kv)
+        return self.final(h, mods[-1]).reshape(b, steps, a)

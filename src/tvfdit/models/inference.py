@@ -30,19 +30,16 @@ from __future__ import annotations
 import contextlib
 import time
 import warnings
-from collections.abc import Hashable, Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
 import torch
 
-from tvfdit import flow
-from tvfdit.models import inputs
+from tvfdit.models.conditioning import FrameHistory, FrameIds
 from tvfdit.models.policy import TVFDiTPolicy
-from tvfdit.normalize import unnormalize
 
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
-FrameIds = Sequence[Hashable] | Mapping[str, Sequence[Hashable]]
 
 
 @dataclass(frozen=True)
@@ -134,12 +131,8 @@ class InferenceEngine:
         if options.column_major and self.dtype == torch.float32 and policy.device.type == "cpu":
             for part in self._dense_parts():
                 self.column_major_weights += column_major_linears(part)
-        policy.cache_prompts = options.cache_prompts
-        # (camera, frame id) -> the frame's adapter keys/values per block, and its read-out tokens
-        # (Adapter.frame_kv)
-        self._frames: dict[
-            tuple[str, Hashable], tuple[list[tuple[torch.Tensor, torch.Tensor]], torch.Tensor | None]
-        ] = {}
+        policy.prompts.cache_enabled = options.cache_prompts
+        self.history = FrameHistory()  # per frame, its adapter keys/values while it stays in the history
         self.frames_encoded = 0  # images that went through the encoders (for tests and benchmarks)
         self.last_timings: dict[str, float] = {}
         self._velocity = policy.expert
@@ -156,9 +149,8 @@ class InferenceEngine:
         # then stay ``addmm`` on unpacked weights).
         self._freeze = self.device.type == "cpu"
         if options.compile:  # in place: the modules keep their names and state-dict keys
-            for module in (policy.encoders.dinov3, policy.encoders.siglip2_vision, policy.adapter):
-                if module is not None:
-                    module.compile(**kw)
+            for module in (*policy.encoders.vision_towers, *policy.conditioner.compiled_parts()):
+                module.compile(**kw)
         if options.cuda_graphs:
             kw = {"dynamic": False, "mode": "reduce-overhead"}
         self._velocity = torch.compile(policy.expert, **kw)
@@ -166,7 +158,7 @@ class InferenceEngine:
     def _dense_parts(self) -> list[torch.nn.Module]:
         """The modules a chunk runs through (the text tower is not: prompts are encoded once)."""
         p = self.policy
-        parts = (p.encoders.dinov3, p.encoders.siglip2_vision, p.adapter, p.cond_proj, p.state_proj, p.expert)
+        parts = (*p.encoders.vision_towers, *p.conditioner.parts().values(), p.state_proj, p.expert)
         return [m for m in parts if m is not None]
 
     @property
@@ -174,25 +166,6 @@ class InferenceEngine:
         return self.policy.device
 
     # -------------------------------------------------------------- condition
-    def _history(
-        self, images: Mapping[str, torch.Tensor], frame_ids: FrameIds
-    ) -> tuple[list[tuple[tuple[str, Hashable], torch.Tensor]], list[tuple[str, Hashable]]]:
-        """``(new, keys)``: the images of the frames not seen before, with their keys, and all the
-        observation's frame keys in token order (frame-major: slot, then camera)."""
-        cfg = self.policy.config
-        b = inputs.check_images(images, cfg)
-        ids = frame_ids if isinstance(frame_ids, Mapping) else {cam: frame_ids for cam in cfg.cameras}
-        if b != 1 or any(len(ids.get(cam, ())) != cfg.n_frames for cam in cfg.cameras):
-            raise inputs.ObservationError(
-                f"frame_ids must name the {cfg.n_frames} frames of each camera of a single observation "
-                f"(batch 1), got {frame_ids!r} for a batch of {b}"
-            )
-        keys = [(cam, ids[cam][t]) for t in range(cfg.n_frames) for cam in cfg.cameras]
-        new = [
-            (k, images[k[0]][0, i // len(cfg.cameras)]) for i, k in enumerate(keys) if k not in self._frames
-        ]
-        return new, keys
-
     def condition(self, observation: Mapping[str, Any], frame_ids: FrameIds | None = None) -> torch.Tensor:
         """Condition tokens (B, N, D), timing encoders and adapter separately.
 
@@ -200,47 +173,14 @@ class InferenceEngine:
         again: the engine keeps each frame's adapter keys/values (:meth:`Adapter.frame_kv`) while it
         stays in the history, and completes them for the slot it has moved to.
         """
-        policy, cfg = self.policy, self.policy.config
+        policy = self.policy
         t0 = time.perf_counter()
-        if cfg.encoder.is_smolvlm:  # joint VLM: nothing to reuse between frames
-            cond = policy.condition(observation)
-            _sync(self.device)
-            self.last_timings.update(encoders=time.perf_counter() - t0, adapter=0.0)
-            return cond
-        images = observation.get("images")
-        reuse = self.options.reuse_frames and frame_ids is not None
-        if reuse:
-            new, keys = self._history(images, frame_ids)
-            feats = policy.encoders.encode_images(torch.stack([img for _, img in new])) if new else None
-            self.frames_encoded += len(new)
-        else:
-            self.frames_encoded += inputs.check_images(images, cfg) * cfg.n_frames * len(cfg.cameras)
-            vision = policy.encode_images(images)
-        b = 1 if reuse else vision.shape[0]
-        text = policy.encode_prompts(inputs.check_prompts(observation.get("prompt"), b))
+        history = self.history if self.options.reuse_frames and frame_ids is not None else None
+        encoded = policy.conditioner.encode(observation, policy.encoders, policy.prompts, history, frame_ids)
+        self.frames_encoded += encoded.images
         _sync(self.device)
         t1 = time.perf_counter()
-        if reuse:
-            if new:
-                cams = [cfg.cameras.index(key[0]) for key, _ in new]
-                parts, readout = policy.adapter.frame_kv(feats, cams)  # per block two (F, P, D)
-                for i, (key, _) in enumerate(new):
-                    self._frames[key] = (
-                        [(k[i], v[i]) for k, v in parts],
-                        None if readout is None else readout[i],
-                    )
-            self._frames = {k: self._frames[k] for k in keys}  # forget frames that left the history
-            slots = [i // len(cfg.cameras) for i in range(len(keys))]
-            kv = policy.adapter.history_kv([self._frames[k][0] for k in keys], slots)
-            readout = None
-            if policy.adapter.readout is not None:  # the current frames' (the last slot's), camera order
-                readout = torch.cat([self._frames[k][1] for k in keys[-len(cfg.cameras) :]])[None]
-            cond = policy.adapter(None, text, kv=kv, readout=readout)
-        else:
-            cond = policy.adapter(vision, text)
-        state = inputs.check_state(observation, cfg, cond.shape[0])
-        if state is not None:
-            cond = torch.cat([cond, policy.state_token(state, cond.dtype)], dim=1)
+        cond = policy.with_state(policy.conditioner(encoded), observation)
         _sync(self.device)
         self.last_timings.update(encoders=t1 - t0, adapter=time.perf_counter() - t1)
         return cond
@@ -271,29 +211,22 @@ class InferenceEngine:
         frame_ids: FrameIds | None,
     ) -> torch.Tensor:
         policy, cfg = self.policy, self.policy.config
-        low, high = policy._bounds()
+        policy.action_bounds()  # fail before the encoders run
         start = time.perf_counter()
         cond = self.condition(observation, frame_ids)
         t_denoise = time.perf_counter()
-        noise = torch.randn(
-            (cond.shape[0], cfg.chunk_size, cfg.action_dim),
-            generator=generator,
-            device=generator.device if generator is not None else torch.device("cpu"),
-        ).to(self.device)
         if self.options.precompute_kv:
             b, n = cond.shape[0], cfg.flow.num_steps
             kv = policy.expert.precompute_kv(cond)
             taus = torch.tensor([1.0 - i / n for i in range(n)], device=self.device).repeat_interleave(b)
             mods = policy.expert.time_modulations(taus)  # all steps at once: (n*B, 6D) per block
-            step = iter(range(n))  # the Euler sampler calls the velocity once per step, in order
 
-            def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
-                i = next(step)
-                return self._velocity(x, tau, kv=kv, mods=[m[i * b : (i + 1) * b] for m in mods]).float()
+            def velocity(x: torch.Tensor, tau: torch.Tensor, step: int) -> torch.Tensor:
+                step_mods = [m[step * b : (step + 1) * b] for m in mods]
+                return self._velocity(x, tau, kv=kv, mods=step_mods).float()
         else:
-            velocity = lambda x, tau: self._velocity(x, tau, cond=cond).float()  # noqa: E731
-        x = flow.euler_sample(velocity, noise, cfg.flow.num_steps)
-        actions = unnormalize(x.float(), low, high)
+            velocity = lambda x, tau, step: self._velocity(x, tau, cond=cond).float()  # noqa: E731
+        actions = policy.denoise(velocity, cond.shape[0], generator)
         _sync(self.device)
         end = time.perf_counter()
         self.last_timings.update(denoise=end - t_denoise, total=end - start)
@@ -301,4 +234,4 @@ class InferenceEngine:
 
     def reset(self) -> None:
         """Forget the frame history (a new episode)."""
-        self._frames.clear()
+        self.history.reset()

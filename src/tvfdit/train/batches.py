@@ -107,7 +107,7 @@ def _open_cache(dataset: Any, policy: Any, cache: str | Path | None, samples: Tr
     if cache is None:
         return None
     cfg = policy.config
-    if cfg.encoder.is_smolvlm:
+    if not cfg.encoder.per_frame_features:
         if cache != "auto":
             raise ConfigError(
                 "the SmolVLM2 baseline encodes images and prompt jointly, so it cannot train on a feature "

@@ -34,12 +34,12 @@ def add_policy_overrides(p: argparse.ArgumentParser) -> None:
     :meth:`~tvfdit.config.PolicyConfig.with_overrides`."""
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="policy_overrides",
                    help="change a field of the preset's policy config, nested keys dotted (repeatable): "
-                        "--set chunk_size=100 --set adapter.readout_tokens=4")  # fmt: skip
+                        "--set chunk_size=100 --set readout.tokens=4")  # fmt: skip
 
 
 def default_weights(preset: str) -> str:
     """``tiny`` has no pretrained weights (its encoders are shrunk); every other preset uses them."""
-    return "random" if preset == "tiny" else "pretrained"
+    return "random" if preset in ("tiny", "tiny-demo") else "pretrained"
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -117,7 +117,7 @@ def _tiny() -> TrainConfig:
     )
 
 
-TRAIN_PRESETS: dict[str, Callable[[], TrainConfig]] = {"paper": _paper, "tiny": _tiny}
+TRAIN_PRESETS: dict[str, Callable[[], TrainConfig]] = {"paper": _paper, "tiny": _tiny, "tiny-demo": _tiny}
 
 
 def get_train_preset(name: str) -> TrainConfig:
