@@ -52,26 +52,29 @@ def test_unknown_field_in_saved_config():
 
 def test_policy_overrides_set_nested_fields_by_type():
     cfg = get_preset("tiny").with_overrides(
-        ["adapter.readout_tokens=4", "chunk_size=100", 'cameras=["top"]', "norm_margin=0", "flow.num_steps=5"]
+        ["readout.tokens=2", "chunk_size=100", 'cameras=["top"]', "norm_margin=0", "flow.num_steps=5"]
     )
-    assert cfg.adapter.readout_tokens == 4 and cfg.chunk_size == 100 and cfg.cameras == ("top",)
+    assert cfg.readout.tokens == 2 and cfg.chunk_size == 100 and cfg.cameras == ("top",)
+    assert cfg.readout.rank == 32  # an absent optional group gets its defaults when a field is set
     assert cfg.norm_margin == 0.0 and isinstance(cfg.norm_margin, float) and cfg.flow.num_steps == 5
     assert cfg.adapter.width == get_preset("tiny").adapter.width  # the rest is the preset's
+    assert cfg.with_overrides(["readout=null"]).readout is None  # and is removed by null
 
 
 @pytest.mark.parametrize(
     ("item", "message"),
     [
         (
-            "adapter.readout_tokns=4",
-            "PolicyConfig.adapter has no field 'readout_tokns'. Did you mean 'readout_tokens'",
+            "adapter.patch_positon=true",
+            "PolicyConfig.adapter has no field 'patch_positon'. Did you mean 'patch_position'",
         ),
         ("chunk_size=abc", r"the field takes type int \(now 32\), got str"),
         ("adapter.patch_position=1", "the field takes type bool"),
         ("chunk_size", "write KEY=VALUE"),
         ("adapter.adapter=1", "PolicyConfig.adapter has no field 'adapter'"),  # a leaf named like its group
         ("adapter=3", "a group of fields; set one of them: adapter.width="),
-        ("adapter.readout_tokens=-2", "readout_tokens=-2 must be >= 0"),  # the config's own checks run
+        ("readout.tokens=-2", "ReadoutConfig.tokens=-2 must be >= 1"),  # the config's own checks run
+        ("adapter=null", "a group of fields"),  # a group that is not optional cannot be removed
     ],
 )
 def test_policy_overrides_name_the_problem(item, message):
@@ -84,7 +87,7 @@ def test_train_cli_set_reaches_the_policy_config(tmp_path):
     from tvfdit.train.commands import _configs
 
     argv = ["train", "--dataset", "d", "--out", str(tmp_path), "--preset", "tiny",
-            "--set", "adapter.readout_tokens=4", "--set", "chunk_size=100"]  # fmt: skip
+            "--set", "readout.tokens=4", "--set", "chunk_size=100"]  # fmt: skip
     args = build_parser().parse_args(argv)
     _, policy_cfg, _ = _configs(args)
-    assert policy_cfg.adapter.readout_tokens == 4 and policy_cfg.chunk_size == 100
+    assert policy_cfg.readout.tokens == 4 and policy_cfg.chunk_size == 100

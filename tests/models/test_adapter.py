@@ -5,6 +5,11 @@ from tvfdit.config import AdapterConfig
 from tvfdit.models.adapter import Adapter
 
 
+def _plain(a, vision, text):
+    """The adapter's output over all the image tokens of ``vision`` (B, T, C, P, Dv)."""
+    return a(text, a.image_kv(a.project(vision)))
+
+
 def test_adapter_shapes_and_embeddings():
     torch.manual_seed(0)
     a = Adapter(
@@ -16,13 +21,13 @@ def test_adapter_shapes_and_embeddings():
     )
     vision = torch.randn(2, 3, 3, 5, 40)  # (B, T, C, P, Dv)
     text = torch.randn(2, 7, 24)  # (B, L, Dt)
-    out = a(vision, text)
+    out = _plain(a, vision, text)
     assert out.shape == (2, 7, 64)
-    img = a.image_tokens(vision)
+    img = a.image_tokens(a.project(vision))
     assert img.shape == (2, 3 * 3 * 5, 64)
     # the same patch features from two cameras differ only by their camera embedding
     same = torch.randn(1, 1, 1, 5, 40).expand(1, 1, 3, 5, 40)
-    tok = a.image_tokens(same).view(1, 3, 5, 64)
+    tok = a.image_tokens(a.project(same)).view(1, 3, 5, 64)
     assert torch.allclose(tok[0, 1] - tok[0, 0], (a.camera_emb[1] - a.camera_emb[0]).expand(5, 64), atol=1e-5)
 
 
@@ -30,8 +35,8 @@ def test_adapter_output_depends_on_images():
     torch.manual_seed(0)
     a = Adapter(AdapterConfig(width=64, heads=4, ffn=128, layers=2), 40, 24, 3, 3)
     text = torch.randn(1, 7, 24)
-    o1 = a(torch.randn(1, 3, 3, 5, 40), text)
-    o2 = a(torch.randn(1, 3, 3, 5, 40), text)
+    o1 = _plain(a, torch.randn(1, 3, 3, 5, 40), text)
+    o2 = _plain(a, torch.randn(1, 3, 3, 5, 40), text)
     assert not torch.allclose(o1, o2)
 
 
@@ -61,7 +66,7 @@ def test_patch_position_breaks_patch_permutation_invariance(patch_position):
     a = Adapter(cfg, 40, 24, n_cameras=3, n_frames=3, num_patches=9)
     vision, text = torch.randn(1, 3, 3, 9, 40), torch.randn(1, 7, 24)
     shuffled = vision[:, :, :, torch.randperm(9)]
-    same = torch.allclose(a(vision, text), a(shuffled, text), atol=1e-5)
+    same = torch.allclose(_plain(a, vision, text), _plain(a, shuffled, text), atol=1e-5)
     assert same is not patch_position
     assert "patch_pos" not in a.state_dict()  # rebuilt from the config: checkpoints keep their keys
 
@@ -83,15 +88,17 @@ def test_frame_kv_completed_for_their_slots_equal_the_image_tokens_kv(patch_posi
     frames = vision[0].reshape(9, 4, 40)  # frame-major: slot, then camera
     cams = [i % 3 for i in range(9)]
     # each frame's share computed in another batch than the one it is used in
-    shares = [[(k[0], v[0]) for k, v in a.frame_kv(frames[i : i + 1], [cams[i]])[0]] for i in range(9)]
+    shares = [
+        [(k[0], v[0]) for k, v in a.frame_kv(a.project(frames[i : i + 1]), [cams[i]])] for i in range(9)
+    ]
     kv = a.history_kv(shares, [i // 3 for i in range(9)])
-    ref = [block.cross_attn.kv(a.image_tokens(vision)) for block in a.blocks]
+    ref = [block.cross_attn.kv(a.image_tokens(a.project(vision))) for block in a.blocks]
     assert len(kv) == 3
     for (k, v), (rk, rv) in zip(kv, ref):
         assert k.shape == rk.shape == (1, 4, 36, 16)
         torch.testing.assert_close(k, rk, atol=1e-5, rtol=1e-5)
         torch.testing.assert_close(v, rv, atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(a(None, text, kv=kv), a(vision, text), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(a(text, kv), _plain(a, vision, text), atol=1e-5, rtol=1e-5)
     # the slot matters: the same shares placed one slot later give other keys
     moved = a.history_kv(shares, [min(i // 3 + 1, 2) for i in range(9)])
     assert not torch.allclose(moved[0][0], kv[0][0])
@@ -100,64 +107,4 @@ def test_frame_kv_completed_for_their_slots_equal_the_image_tokens_kv(patch_posi
 def test_frame_kv_checks_the_patch_grid():
     a = Adapter(AdapterConfig(width=64, heads=4, ffn=128, layers=1, patch_position=True), 40, 24, 3, 3, 4)
     with pytest.raises(ValueError, match="patch positions are for 4 patches, got 9"):
-        a.frame_kv(torch.randn(2, 9, 40), [0, 1])
-
-
-def _readout_adapter(**kw):
-    torch.manual_seed(0)
-    cfg = AdapterConfig(width=16, heads=2, ffn=32, layers=2, readout_tokens=2, readout_rank=3, **kw)
-    a = Adapter(cfg, vision_dim=8, text_dim=6, n_cameras=3, n_frames=3, num_patches=4)
-    with torch.no_grad():
-        for p in [*a.readout_reduce.parameters(), *a.readout.parameters()]:
-            p.normal_()
-    return a
-
-
-def test_readout_tokens_are_a_position_specific_linear_map_of_the_current_frame():
-    a = _readout_adapter()
-    vision = torch.randn(2, 3, 3, 4, 8)  # (B, T, C, P, Dv)
-    text = torch.randn(2, 5, 6)
-    out = a(vision, text)
-    assert out.shape == (2, 5 + 3 * 2, 16)  # text tokens, then K=2 read-out tokens per camera
-    proj = a.img_norm(a.img_proj(vision[:, -1]))  # (B, C, P, D) the current frames
-    red = torch.einsum("bcpd,rd->bcpr", proj, a.readout_reduce.weight) + a.readout_reduce.bias
-    for c in range(3):
-        w = a.readout[c].weight.view(2, 16, 4, 3)  # (K, D, P, rank): one weight per patch position
-        want = torch.einsum("bpr,kdpr->bkd", red[:, c], w) + a.readout[c].bias.view(2, 16)
-        torch.testing.assert_close(out[:, 5 + 2 * c : 7 + 2 * c], want, atol=1e-5, rtol=1e-5)
-    # older frames reach only the text tokens; moving the patches of a current frame moves its tokens
-    older = vision.clone()
-    older[:, :2] = torch.randn_like(older[:, :2])
-    torch.testing.assert_close(a(older, text)[:, 5:], out[:, 5:])
-    moved = vision.clone()
-    moved[:, -1, 1] = vision[:, -1, 1].flip(1)
-    got = a(moved, text)
-    torch.testing.assert_close(got[:, 5:7], out[:, 5:7])  # camera 0's tokens are camera 0's
-    assert not torch.allclose(got[:, 7:9], out[:, 7:9])
-
-
-def test_readout_tokens_from_frame_kv_equal_forward():
-    a = _readout_adapter(patch_position=True)
-    vision = torch.randn(1, 3, 3, 4, 8)
-    text = torch.randn(1, 5, 6)
-    frames = vision[0].reshape(9, 4, 8)  # frame-major: slot, then camera
-    parts = [a.frame_kv(frames[i : i + 1], [i % 3]) for i in range(9)]
-    kv = a.history_kv([[(k[0], v[0]) for k, v in kv] for kv, _ in parts], [i // 3 for i in range(9)])
-    readout = torch.cat([ro[0] for _, ro in parts[6:]])[None]  # the current frames', camera order
-    assert readout.shape == (1, 3 * 2, 16)
-    torch.testing.assert_close(a(None, text, kv=kv, readout=readout), a(vision, text), atol=1e-5, rtol=1e-5)
-    with pytest.raises(ValueError, match="pass the current frames' readout with kv"):
-        a(None, text, kv=kv)
-    with pytest.raises(ValueError, match="read-out is for 4 patches per frame, got 9"):
-        a.readout_tokens(torch.randn(1, 9, 16), [0])
-
-
-def test_readout_config_is_checked():
-    from tvfdit.config import ConfigError
-
-    with pytest.raises(ConfigError, match="readout_tokens=-1 must be >= 0"):
-        AdapterConfig(readout_tokens=-1)
-    with pytest.raises(ConfigError, match="readout_rank=0 must be >= 1"):
-        AdapterConfig(readout_tokens=2, readout_rank=0)
-    with pytest.raises(ValueError, match="need the encoder's patch count"):
-        Adapter(AdapterConfig(width=16, heads=2, ffn=32, layers=1, readout_tokens=1), 8, 6, 3, 3)
+        a.frame_kv(a.project(torch.randn(2, 9, 40)), [0, 1])

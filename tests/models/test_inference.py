@@ -2,6 +2,7 @@ import pytest
 import torch
 
 from helpers import make_observation
+from tvfdit.config import ReadoutConfig
 from tvfdit.models import ObservationError, TVFDiTPolicy
 from tvfdit.models.inference import PLAIN, InferenceEngine, InferenceOptions
 
@@ -26,7 +27,7 @@ def _fresh_policy(cfg):
 def _readout_policy(cfg):
     policy = _fresh_policy(cfg)
     with torch.no_grad():  # read-out tokens large enough to move the actions
-        for p in policy.adapter.readout.parameters():
+        for p in policy.conditioner.readout.parameters():
             p.normal_(0.0, 0.05)
     return policy
 
@@ -48,7 +49,7 @@ def test_optimised_path_equals_plain_path(tiny_cfg, tiny_policy, variant):
     if (
         variant == "readout"
     ):  # the adapter's read-out tokens: kept per frame by the engine like its keys/values
-        tiny_cfg = tiny_cfg.replace(adapter=dataclasses.replace(tiny_cfg.adapter, readout_tokens=2))
+        tiny_cfg = tiny_cfg.replace(readout=ReadoutConfig(tokens=2))
         tiny_policy = _readout_policy(tiny_cfg)
     elif variant == "action_patch":  # 4 actions per expert token: 8 tokens for the 32-action chunk
         tiny_cfg = tiny_cfg.replace(expert=dataclasses.replace(tiny_cfg.expert, action_patch=4))
@@ -162,15 +163,15 @@ def test_prompt_cache_keeps_the_most_recently_used_within_its_bound(tiny_policy,
     calls = []
     real = tiny_policy.encoders.encode_text
     monkeypatch.setattr(tiny_policy.encoders, "encode_text", lambda p: calls.append(list(p)) or real(p))
-    tiny_policy.prompt_cache_size = 2
+    tiny_policy.prompts.cache_size = 2
     first = tiny_policy.encode_prompts(["a"])
     tiny_policy.encode_prompts(["b"])
     tiny_policy.encode_prompts(["a"])  # a is now the most recently used
     tiny_policy.encode_prompts(["c"])  # evicts b, not a
-    assert [key[0] for key in tiny_policy._prompt_cache] == ["a", "c"]
+    assert [key[0] for key in tiny_policy.prompts._cache] == ["a", "c"]
     for i in range(10):  # a server fed ever new prompts keeps only the bound
         tiny_policy.encode_prompts([f"prompt {i}"])
-    assert len(tiny_policy._prompt_cache) == 2
+    assert len(tiny_policy.prompts._cache) == 2
     assert torch.equal(tiny_policy.encode_prompts(["a", "x", "y", "a"])[0], first[0])  # more than the bound
     assert calls[:4] == [["a"], ["b"], ["c"], ["prompt 0"]]
 
@@ -241,7 +242,7 @@ def test_a_control_step_projects_only_its_new_frames(tiny_cfg, tiny_policy, monk
     for k, (obs, ids) in enumerate(_stream(tiny_cfg, 3)):
         engine.sample_actions(obs, torch.Generator().manual_seed(k), frame_ids=ids)
     assert projected == [[0, 1, 2] * 3, [0, 1, 2], [0, 1, 2]]
-    assert len(engine._frames) == 9  # frames that left the history are forgotten
+    assert len(engine.history.frames) == 9  # frames that left the history are forgotten
     engine.reset()
     obs, ids = next(_stream(tiny_cfg, 1))
     engine.sample_actions(obs, torch.Generator().manual_seed(0), frame_ids=ids)

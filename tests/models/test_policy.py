@@ -35,7 +35,7 @@ def test_paper_shapes():
     vision = policy.encode_images(obs["images"])
     assert vision.shape == (1, 3, 3, 196, 384 + 768)
     assert policy.encode_prompts(obs["prompt"]).shape == (1, 64, 768)
-    cond = policy.adapter(vision, policy.encode_prompts(obs["prompt"]))
+    cond = policy.condition(obs)
     assert cond.shape == (1, 64, 512)
     assert policy.sample_actions(obs, num_steps=2).shape == (1, 32, 14)
 
@@ -225,7 +225,7 @@ def test_weights_in_one_training_buffer_save_and_load(tiny_cfg, tmp_path):
 def test_tied_weights_are_stored_once_and_restored(tmp_path):
     from safetensors.torch import load_file, load_model, save_file
 
-    from tvfdit.models.policy import _untied
+    from tvfdit.models.pretrained import _untied
 
     def tied() -> torch.nn.Module:
         m = torch.nn.Sequential(torch.nn.Embedding(5, 3), torch.nn.Linear(3, 5, bias=False))

@@ -10,8 +10,8 @@ from pathlib import Path
 _ALIASES: dict[str, tuple[str, type, str]] = {
     "--chunk-size": ("chunk_size", int, "actions per predicted chunk"),
     "--state-dim": ("state_dim", int, "state token over the measured joints (14 for ALOHA; 0 = none)"),
-    "--patch-position": ("adapter.patch_position", bool, "fixed 2-D patch positions on the adapter's image tokens"),
-    "--readout-tokens": ("readout.tokens", int, "per camera, read-out tokens of the current frame (0 = none)"),
+    "--patch-position": ("adapter.patch_position", bool, "fixed 2-D patch positions in the adapter"),
+    "--readout-tokens": ("readout.tokens", int, "read-out tokens per camera (0 = none)"),
     "--action-patch": ("expert.action_patch", int, "consecutive actions per action-expert token"),
     "--frames": ("n_frames", int, "observation frames per camera"),
 }

@@ -1,5 +1,7 @@
-"""``TVFDiTPolicy``: frozen encoders + adapter + DiT action expert, trained by flow matching.
+"""``TVFDiTPolicy``: frozen encoders + a conditioner + DiT action expert, trained by flow matching.
 
+The conditioner (:mod:`tvfdit.models.conditioning`) makes the condition tokens of images and prompt: the
+adapter (and the optional read-out) or, for the SmolVLM2 baseline, a projection of its hidden states.
 The observation and batch dictionaries are documented in :mod:`tvfdit.models.inputs`. The policy owns
 its action normalisation (soft min-max bounds as buffers): ``compute_loss`` takes actions in robot
 units and ``sample_actions`` returns them in robot units.
