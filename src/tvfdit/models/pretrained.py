@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 import torch
 
 from tvfdit.config import PolicyConfig
+from tvfdit.fsio import replace_dir
 from tvfdit.models.prompts import load_prompt_table, save_prompt_table
 
 if TYPE_CHECKING:
@@ -51,7 +52,7 @@ def save_policy(
         tensors, tied = _untied({k: v.detach() for k, v in state.items()})
         save_file(tensors, str(tmp / "model.safetensors"), metadata=tied or None)
         policy.encoders.save_extras(tmp / "encoders")
-        _replace_dir(tmp, path)
+        replace_dir(tmp, path)  # fsynced; an old checkpoint is replaced only once this one is whole
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
@@ -132,14 +133,3 @@ def _untied(state: Mapping[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor],
         first.setdefault(key, name)
         tensors[name] = t.contiguous()
     return tensors, tied
-
-
-def _replace_dir(src: Path, dst: Path) -> None:
-    """Move the finished directory ``src`` to ``dst``, replacing an old ``dst`` only after ``src`` is complete."""
-    if not dst.exists():
-        os.replace(src, dst)
-        return
-    old = dst.with_name(f".{dst.name}.old-{os.getpid()}")
-    os.replace(dst, old)
-    os.replace(src, dst)
-    shutil.rmtree(old, ignore_errors=True)
