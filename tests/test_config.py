@@ -88,3 +88,10 @@ def test_train_cli_set_reaches_the_policy_config(tmp_path):
     args = build_parser().parse_args(argv)
     _, policy_cfg, _ = _configs(args)
     assert policy_cfg.adapter.readout_tokens == 4 and policy_cfg.chunk_size == 100
+
+
+def test_default_weights_are_random_only_for_tiny():
+    from tvfdit.config import default_weights
+
+    assert default_weights("tiny") == "random"
+    assert {default_weights(p) for p in ("paper", "smolvlm2", "dinov3-smollm2")} == {"pretrained"}

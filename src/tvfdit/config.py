@@ -520,3 +520,9 @@ def get_preset(name: str, weights: str | None = None) -> PolicyConfig:
         )
     cfg = PRESETS[name]()
     return cfg.with_weights(weights) if weights is not None else cfg
+
+
+def default_weights(preset: str) -> str:
+    """The encoder weights a preset is built with when none are named: ``tiny`` has no pretrained
+    weights (its encoders are shrunk), every other preset uses them."""
+    return "random" if preset == "tiny" else "pretrained"

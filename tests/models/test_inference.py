@@ -99,9 +99,6 @@ def test_bf16_on_a_cpu_without_bf16_units_warns(tiny_cfg, monkeypatch):
     monkeypatch.setattr(inference, "cpu_has_bf16_matmul", lambda: False)
     with pytest.warns(UserWarning, match="without bf16 matrix units"):
         InferenceEngine(TVFDiTPolicy(tiny_cfg), InferenceOptions(dtype="bf16"))
-    assert inference.resolve_dtype("auto", torch.device("cpu")) == torch.float32
-    monkeypatch.setattr(inference, "cpu_has_bf16_matmul", lambda: True)
-    assert inference.resolve_dtype("auto", torch.device("cpu")) == torch.bfloat16
 
 
 def test_fp32_path_keeps_the_tanh_gelu(tiny_cfg):

@@ -39,18 +39,3 @@ def test_warmup_then_cosine():
     assert lr_at(110, c) == pytest.approx(0.1)
     assert lr_at(50, TrainConfig(lr=3e-4)) == 3e-4  # constant, no warm-up
 
-
-def test_precision_defaults_to_bf16_on_cuda_and_fp32_on_cpu():
-    import torch
-
-    from tvfdit.models.inference import cpu_has_bf16_matmul
-    from tvfdit.train.trainer import resolve_precision
-
-    assert resolve_precision("auto", torch.device("cpu")) is None
-    assert resolve_precision("auto", torch.device("cuda")) is torch.bfloat16
-    assert resolve_precision("fp32", torch.device("cuda")) is None
-    if cpu_has_bf16_matmul():
-        assert resolve_precision("bf16", torch.device("cpu")) is torch.bfloat16
-    else:
-        with pytest.raises(ConfigError, match="native bf16"):
-            resolve_precision("bf16", torch.device("cpu"))

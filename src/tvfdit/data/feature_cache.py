@@ -62,7 +62,7 @@ def resolve_compute_dtype(encoders: Any, compute_dtype: str = "auto") -> torch.d
     """The dtype the encoders run in while caching: ``auto`` is the deployment rule of the
     :class:`~tvfdit.models.inference.InferenceEngine` (bf16 on CUDA and on CPUs with bf16 matrix
     units, else fp32), so the policy trains on features computed as they are at deployment."""
-    from tvfdit.models.inference import resolve_dtype
+    from tvfdit.hardware import resolve_dtype
 
     return resolve_dtype(compute_dtype, next(encoders.parameters()).device)
 

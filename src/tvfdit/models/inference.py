@@ -37,11 +37,11 @@ from typing import Any, Literal
 import torch
 
 from tvfdit import flow
+from tvfdit.hardware import DTYPES, cpu_has_bf16_matmul, resolve_dtype
 from tvfdit.models import inputs
 from tvfdit.models.policy import TVFDiTPolicy
 from tvfdit.normalize import unnormalize
 
-DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 FrameIds = Sequence[Hashable] | Mapping[str, Sequence[Hashable]]
 
 
@@ -63,21 +63,6 @@ class InferenceOptions:
 PLAIN = InferenceOptions(
     reuse_frames=False, cache_prompts=False, precompute_kv=False, dtype="fp32", column_major=False
 )
-
-
-def cpu_has_bf16_matmul() -> bool:
-    """True when this CPU multiplies bf16 matrices in hardware (AMX or AVX512-BF16)."""
-    cpu = torch.cpu
-    checks = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")
-    return any(getattr(cpu, name, lambda: False)() for name in checks)
-
-
-def resolve_dtype(name: str, device: torch.device) -> torch.dtype:
-    if name != "auto":
-        return DTYPES[name]
-    if device.type == "cuda" or (device.type == "cpu" and cpu_has_bf16_matmul()):
-        return torch.bfloat16
-    return torch.float32
 
 
 def column_major_linears(module: torch.nn.Module) -> int:

@@ -22,8 +22,8 @@ from torch import nn
 from tvfdit.config import ConfigError, PolicyConfig
 from tvfdit.data.stats import dataset_stats, policy_stats
 from tvfdit.data.windows import SampleConfig
+from tvfdit.hardware import resolve_dtype
 from tvfdit.models import TVFDiTPolicy
-from tvfdit.models.inference import cpu_has_bf16_matmul
 from tvfdit.train import checkpoint as ckpt
 from tvfdit.train.batches import ResumableBatchSampler, build_split, to_device, val_subset
 from tvfdit.train.config import TrainConfig, lr_at
@@ -47,18 +47,6 @@ def seeded_policy(config: PolicyConfig, seed: int) -> TVFDiTPolicy:
     """A fresh policy; random encoder weights come from ``seed`` (as in ``tvfdit cache --seed``)."""
     torch.manual_seed(seed)
     return TVFDiTPolicy(config)
-
-
-def resolve_precision(precision: str, device: torch.device) -> torch.dtype | None:
-    """The autocast dtype (None: fp32). ``auto`` = bf16 on CUDA, fp32 on CPU."""
-    if precision == "fp32" or (precision == "auto" and device.type != "cuda"):
-        return None
-    if device.type == "cpu" and not cpu_has_bf16_matmul():
-        raise ConfigError(
-            "precision=bf16 on a CPU without native bf16 (AMX / AVX512-BF16) would be slower than fp32; "
-            "use --precision fp32"
-        )
-    return torch.bfloat16
 
 
 class Trainer:
@@ -95,7 +83,8 @@ class Trainer:
         self.log = log if self.acc.is_main_process else (lambda *a, **k: None)
         self.progress = progress and self.acc.is_main_process
         self.device = self.acc.device
-        self.amp_dtype = resolve_precision(cfg.precision, self.device)
+        amp_dtype = resolve_dtype(cfg.precision, self.device, training=True)  # fp32: no autocast
+        self.amp_dtype = None if amp_dtype == torch.float32 else amp_dtype
         self.autocast = functools.partial(
             torch.autocast,
             self.device.type,
