@@ -125,6 +125,7 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
     from tvfdit.data.windows import SampleConfig, TrainingSamples
     from tvfdit.eval.evaluate import EvalConfig, evaluate, recorded_scene
     from tvfdit.eval.rollout import RolloutConfig
+    from tvfdit.models.checkpoint_meta import read_checkpoint_meta
     from tvfdit.runtime.policy_io import load_inference
     from tvfdit.sim import RecordConfig, prompt_variants, record_dataset
     from tvfdit.sim.aloha import normalize_fovy
@@ -213,7 +214,7 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
             task=cfg.task, episodes=cfg.eval_episodes, seed=cfg.eval_seed, videos=cfg.videos,
             **recorded_scene(train_dir / "policy"),
         )  # fmt: skip
-        meta = {"checkpoint": str(train_dir / "policy"), "preset": cfg.preset, "encoder_weights": cfg.weights}
+        meta = read_checkpoint_meta(train_dir / "policy").summary()
         evaluation = evaluate(infer, infer.spec, rcfg, ecfg, eval_dir, meta=meta, progress=progress)
 
     report = _report(
@@ -233,15 +234,6 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
     return report
 
 
-def _cpu_name() -> str:
-    """The CPU's model name (``/proc/cpuinfo`` on Linux, else what :mod:`platform` knows)."""
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    return platform.processor() or platform.machine()
-
-
 def _losses(history: list[dict], kind: str) -> dict[str, Any] | None:
     recs = [r for r in history if r.get("kind") == kind]
     if not recs:
@@ -256,6 +248,8 @@ def _losses(history: list[dict], kind: str) -> dict[str, Any] | None:
 
 def _report(cfg, timings, wall, expert, episodes, history, evaluation, prompt, policy_cfg) -> dict[str, Any]:
     import torch
+
+    from tvfdit.hardware import cpu_name
 
     tried = len(expert.kept_seeds) + len(expert.failed_seeds)
     return {
@@ -304,7 +298,7 @@ def _report(cfg, timings, wall, expert, episodes, history, evaluation, prompt, p
         "wall_seconds": wall,
         "machine": {
             "platform": platform.platform(),
-            "cpu": _cpu_name(),
+            "cpu": cpu_name(),
             "cpu_threads": torch.get_num_threads(),
             "cuda": torch.cuda.is_available(),
         },

@@ -38,20 +38,16 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.videos={self.videos} must be >= 0")
 
 
-def checkpoint_config(checkpoint: str | Path) -> dict[str, Any]:
-    """A policy checkpoint's ``config.json`` (``TVFDiTPolicy.save_pretrained``)."""
-    return json.loads((Path(checkpoint) / "config.json").read_text())
-
-
 def recorded_scene(checkpoint: str | Path) -> dict[str, Any]:
     """How a checkpoint's training data was drawn, as :class:`EvalConfig` / ``SimConfig`` fields, from
     one read of its ``config.json``: ``fovy`` (``()``: the scene's own, also for data that ``tvfdit sim
     record`` did not write) and ``visual_mesh_mm`` (the value ``tvfdit sim record`` stored; 0, the
     scene's own meshes, for data it recorded before it had the setting; the default
     :data:`~tvfdit.sim.meshes.VISUAL_MESH_MM` for data it did not record)."""
+    from tvfdit.models.checkpoint_meta import read_checkpoint_meta
     from tvfdit.sim.aloha import normalize_fovy
 
-    recorded = checkpoint_config(checkpoint).get("recorded_with") or {}
+    recorded = read_checkpoint_meta(checkpoint).recorded_with
     return {
         "fovy": normalize_fovy(recorded.get("fovy") or ()),
         "visual_mesh_mm": float(recorded.get("visual_mesh_mm", 0.0)) if recorded else VISUAL_MESH_MM,
@@ -61,9 +57,10 @@ def recorded_scene(checkpoint: str | Path) -> dict[str, Any]:
 def default_prompt(checkpoint: str | Path, task: str) -> str:
     """The prompt to evaluate a checkpoint with when none is given: the one it was trained on if it
     was trained on one (``trained_prompts`` in its ``config.json``), else the task's concise prompt."""
+    from tvfdit.models.checkpoint_meta import read_checkpoint_meta
     from tvfdit.sim import prompt_variants
 
-    trained = checkpoint_config(checkpoint).get("trained_prompts") or []
+    trained = read_checkpoint_meta(checkpoint).trained_prompts
     return trained[0] if len(trained) == 1 else prompt_variants(task)["concise"]
 
 

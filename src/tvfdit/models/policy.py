@@ -27,10 +27,8 @@ from tvfdit.layers import GatedRMSNorm
 from tvfdit.models import inputs
 from tvfdit.models.action_expert import ActionExpert
 from tvfdit.models.adapter import Adapter
+from tvfdit.models.checkpoint_meta import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, read_checkpoint_meta
 from tvfdit.normalize import MissingStatisticError, bounds_from_stats, normalize, unnormalize
-
-CHECKPOINT_FORMAT = "tvfdit-policy"
-CHECKPOINT_VERSION = 1
 
 
 class TVFDiTPolicy(nn.Module):
@@ -347,18 +345,8 @@ class TVFDiTPolicy(nn.Module):
         from safetensors.torch import load_model
 
         path = Path(path)
-        cfg_file = path / "config.json"
-        if not cfg_file.is_file():
-            raise FileNotFoundError(f"{path} is not a tvfdit checkpoint: {cfg_file.name} is missing")
-        meta = json.loads(cfg_file.read_text())
-        if meta.get("format") != CHECKPOINT_FORMAT:
-            raise ValueError(f"{cfg_file}: not a tvfdit policy checkpoint (format={meta.get('format')!r})")
-        if int(meta.get("version", 0)) > CHECKPOINT_VERSION:
-            raise ValueError(
-                f"{cfg_file}: checkpoint version {meta['version']} is newer than this tvfdit; upgrade"
-            )
-        config = PolicyConfig.from_dict(meta["policy"])
-        text_tower = bool(meta.get("text_tower", True))
+        meta = read_checkpoint_meta(path)
+        config, text_tower = meta.policy_config, meta.text_tower
         policy = cls(config, _saved_encoders=path / "encoders", _text_tower=text_tower)
         weights = path / "model.safetensors"
         if not weights.is_file():
@@ -371,8 +359,7 @@ class TVFDiTPolicy(nn.Module):
             )
         if not text_tower:
             policy.prompt_table = _load_prompt_table(path / "prompts.safetensors")
-        policy.recorded_with = dict(meta.get("recorded_with") or {})
-        policy.trained_prompts = list(meta.get("trained_prompts") or [])
+        policy.recorded_with, policy.trained_prompts = meta.recorded_with, meta.trained_prompts
         norm_file = path / "normalization.json"
         if norm_file.is_file():
             norm = json.loads(norm_file.read_text())

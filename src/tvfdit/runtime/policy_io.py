@@ -33,11 +33,19 @@ class PolicyInference:
     """``infer(model_input) -> float32 (H, A)`` around a policy, for the runner and the server.
 
     ``seed`` seeds one ``torch.Generator`` for the flow-matching noise, so two adapters built with the
-    same seed give the same sequence of chunks (None: torch's global RNG).
+    same seed give the same sequence of chunks (None: torch's global RNG). ``default_prompt``: the one
+    :meth:`warm_up` uses when given none (:func:`load_inference`: the checkpoint's).
     """
 
-    def __init__(self, policy: Any, device: str | torch.device | None = None, seed: int | None = 0) -> None:
+    def __init__(
+        self,
+        policy: Any,
+        device: str | torch.device | None = None,
+        seed: int | None = 0,
+        default_prompt: str = "",
+    ) -> None:
         self.policy = policy
+        self._default_prompt = default_prompt
         self.spec = PolicySpec.from_policy(policy)
         self.device = torch.device(device) if device is not None else _policy_device(policy)
         if hasattr(policy, "eval"):
@@ -73,12 +81,9 @@ class PolicyInference:
         return actions[0].float().cpu().numpy()  # (H, A)
 
     def default_prompt(self) -> str:
-        """The first prompt the checkpoint was exported (deployment) or trained with, else ``""``."""
-        model = getattr(self.policy, "policy", self.policy)  # an InferenceEngine wraps the policy
-        known = sorted(getattr(model, "prompt_table", None) or ()) or list(
-            getattr(model, "trained_prompts", None) or ()
-        )
-        return known[0] if known else ""
+        """The prompt sent when none is given (:func:`load_inference`: the first the checkpoint was
+        exported (deployment) or trained with, else ``""``)."""
+        return self._default_prompt
 
     def warm_up(self, prompt: str | None = None) -> float:
         """Run the model twice on blank frames before a robot depends on it; returns the seconds taken.
@@ -143,8 +148,11 @@ def load_inference(
     checkpoint: Any, device: str | None = None, seed: int | None = 0, dtype: str = "auto"
 ) -> PolicyInference:
     """A checkpoint behind the optimised inference path (frame and prompt reuse, bf16 where it pays)."""
+    from tvfdit.models.checkpoint_meta import read_checkpoint_meta
     from tvfdit.models.inference import InferenceEngine, InferenceOptions
     from tvfdit.models.policy import TVFDiTPolicy
 
+    prompt = read_checkpoint_meta(checkpoint).default_prompt
     policy = TVFDiTPolicy.from_pretrained(checkpoint, device=device)
-    return PolicyInference(InferenceEngine(policy, InferenceOptions(dtype=dtype)), seed=seed)
+    engine = InferenceEngine(policy, InferenceOptions(dtype=dtype))
+    return PolicyInference(engine, seed=seed, default_prompt=prompt)
