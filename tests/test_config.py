@@ -79,17 +79,6 @@ def test_policy_overrides_name_the_problem(item, message):
         get_preset("tiny").with_overrides([item])
 
 
-def test_train_cli_set_reaches_the_policy_config(tmp_path):
-    from tvfdit.cli import build_parser
-    from tvfdit.train.commands import _configs
-
-    argv = ["train", "--dataset", "d", "--out", str(tmp_path), "--preset", "tiny",
-            "--set", "adapter.readout_tokens=4", "--set", "chunk_size=100"]  # fmt: skip
-    args = build_parser().parse_args(argv)
-    _, policy_cfg, _ = _configs(args)
-    assert policy_cfg.adapter.readout_tokens == 4 and policy_cfg.chunk_size == 100
-
-
 def test_default_weights_are_random_only_for_tiny():
     from tvfdit.config import default_weights
 

@@ -98,10 +98,10 @@ def test_browser_origins_are_refused_unless_allowed():
 
 def test_metadata_has_no_checkpoint_path(tmp_path, monkeypatch):
     from tvfdit.cli import main
-    from tvfdit.runtime import commands
+    from tvfdit.runtime import policy_io
 
     spec = small_spec()
-    monkeypatch.setattr(commands, "_load_policy", lambda *a, **k: PolicyInference(FakeTorchPolicy(spec)))
+    monkeypatch.setattr(policy_io, "load_inference", lambda *a, **k: PolicyInference(FakeTorchPolicy(spec)))
     monkeypatch.setattr(PolicyInference, "warm_up", lambda self, prompt=None: 0.0)
     seen = {}
     monkeypatch.setattr(PolicyServer, "serve_forever", lambda self: seen.update(self.metadata))

@@ -1,44 +1,18 @@
-"""``tvfdit bench sim``: simulation step + camera rendering time, and the scripted experts' success rate.
+"""Simulation step + camera rendering time, and the scripted experts' success rate.
 
 Step timing: ``AlohaSim.act`` (one 20 ms control step: 10 physics steps and the task's reward)
 followed by ``observe`` (rendering every configured camera), holding the start pose.
 Expert success (``--expert-seeds N``): seeds 0..N-1 of each task, planned on the mocap scene and
 replayed in the joint scene without cameras; success = reward stage 4 in the replay.
+``tvfdit bench sim`` prints both.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import time
 from typing import Any
 
 import numpy as np
-
-
-def register_bench(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("sim", help="ALOHA sim: step + render time; scripted-expert success rate")
-    p.add_argument("--task", choices=("transfer_cube", "insertion"), default="transfer_cube")
-    p.add_argument("--steps", type=int, default=200, help="control steps timed")
-    p.add_argument("--image-size", type=int, default=224, help="square camera images, px")
-    p.add_argument(
-        "--render-threads",
-        type=int,
-        default=None,
-        help="drawing threads (default: one per camera on a multi-core machine; 0: the calling thread)",
-    )
-    p.add_argument(
-        "--visual-mesh-mm",
-        type=float,
-        default=None,
-        metavar="MM",
-        help="grid of the drawn meshes (default: SimConfig's, 2; 0: the scene's own meshes)",
-    )
-    p.add_argument(
-        "--expert-seeds", type=int, default=0, help="also run the experts on seeds 0..N-1 (both tasks)"
-    )
-    p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.set_defaults(func=run)
 
 
 def _pct(x: list[float]) -> dict[str, float]:
@@ -106,26 +80,3 @@ def bench_experts(n: int) -> dict[str, Any]:
             "seconds": time.perf_counter() - t0,
         }
     return out
-
-
-def run(args: argparse.Namespace) -> int:
-    step = bench_step(args.task, args.steps, args.image_size, args.render_threads, args.visual_mesh_mm)
-    experts = bench_experts(args.expert_seeds) if args.expert_seeds > 0 else None
-    if args.json:
-        print(json.dumps({"step": step, "experts": experts}))
-        return 0
-    fmt = lambda d: f"mean {d['mean']:6.2f}   p50 {d['p50']:6.2f}   p99 {d['p99']:6.2f} ms"  # noqa: E731
-    print(
-        f"sim {step['task']}: {len(step['cameras'])} cameras at {step['image_size']} px, {step['steps']} steps, "
-        f"{step['render_threads'] or 'no'} drawing threads, {step['drawn_triangles']} triangles drawn "
-        f"(meshes on a {step['visual_mesh_mm']:g} mm grid)"
-    )
-    print(f"  step (physics + reward)   {fmt(step['step_ms'])}")
-    print(f"  render (all cameras)      {fmt(step['render_ms'])}")
-    print(f"  step + render             {fmt(step['total_ms'])}   (target <= 15 ms)")
-    for task, r in (experts or {}).items():
-        print(
-            f"expert {task}: {r['success']}/{r['seeds']} seeds succeed in the joint replay "
-            f"({r['mocap_success']}/{r['seeds']} in the mocap scene), {r['seconds']:.1f} s"
-        )
-    return 0

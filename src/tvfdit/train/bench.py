@@ -1,14 +1,12 @@
-"""``tvfdit bench train``: training samples/s with online encoders vs. the frozen-feature cache.
+"""Training samples/s with online encoders vs. the frozen-feature cache.
 
 Writes a small synthetic dataset to a temporary directory (or uses ``--dataset``), builds its
 feature cache, then runs the real trainer in both modes: a few warm-up steps, then timed steps
-(data loading, forward, backward and optimizer update included).
+(data loading, forward, backward and optimizer update included). ``tvfdit bench train`` prints it.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import tempfile
 import time
 from collections.abc import Sequence
@@ -19,24 +17,6 @@ _DEFAULTS = {  # preset -> (batch, warm-up steps, timed steps, episodes, frames 
     "tiny": (8, 2, 24, 3, 40),
     "paper": (2, 1, 3, 2, 12),
 }
-
-
-def register_bench(subparsers: argparse._SubParsersAction) -> None:
-    from tvfdit.train.commands import add_policy_overrides
-
-    p = subparsers.add_parser("train", help="training samples/s: online encoders vs. feature cache")
-    p.add_argument("--preset", default="tiny", help="policy preset (tiny | paper | dinov3-smollm2)")
-    p.add_argument("--dataset", default=None, help="use this dataset instead of a synthetic one")
-    p.add_argument("--batch-size", type=int, default=None, help="micro-batch (default: 8 tiny, 2 paper)")
-    p.add_argument("--warmup-steps", type=int, default=None, help="untimed steps first")
-    p.add_argument("--steps", type=int, default=None, help="timed steps per mode")
-    p.add_argument("--device", default=None, help="cpu | cuda (default: cuda if available)")
-    p.add_argument("--weights", default="random", choices=("random", "pretrained"),
-                   help="encoder weights (default random: the speed does not depend on their values)")  # fmt: skip
-    p.add_argument("--compile", action="store_true", help="torch.compile the training step (both modes)")
-    add_policy_overrides(p)
-    p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.set_defaults(func=run)
 
 
 def synthetic_dataset(
@@ -150,30 +130,3 @@ def bench(preset: str, dataset: str | None = None, batch: int | None = None, war
         ds.close()
     out["speedup"] = out["cached_samples_per_s"] / out["online_samples_per_s"]
     return out
-
-
-def run(args: argparse.Namespace) -> int:
-    r = bench(
-        args.preset,
-        args.dataset,
-        args.batch_size,
-        args.warmup_steps,
-        args.steps,
-        args.device,
-        args.weights,
-        args.compile,
-        args.policy_overrides,
-    )
-    if args.json:
-        print(json.dumps(r))
-        return 0
-    print(f"tvfdit bench train: preset {r['preset']}, {r['device']}, micro-batch {r['batch_size']}, "
-          f"{r['timed_steps']} timed steps per mode (median, in alternating blocks)"
-          f"{', compiled' if r['compile'] else ''}"
-          f"{''.join(f', --set {o}' for o in r['overrides'])}")  # fmt: skip
-    print(f"{'mode':<10}{'samples/s':>12}")
-    print(f"{'online':<10}{r['online_samples_per_s']:>12.2f}")
-    print(f"{'cached':<10}{r['cached_samples_per_s']:>12.2f}")
-    print(f"speed-up with the feature cache: {r['speedup']:.1f}x "
-          f"(cache build: {r['cache_build_s']:.1f} s, {r['cache_frames_per_s']:.0f} frames/s)")  # fmt: skip
-    return 0

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from tvfdit.commands.cameras import add_camera_option
+from tvfdit.cli.cameras import add_camera_option
+from tvfdit.cli.options import add_policy_overrides
 
 # CLI flag -> TrainConfig field (all default to None: "take the recipe's value")
 _OVERRIDES: dict[str, tuple[str, type]] = {
@@ -27,19 +28,6 @@ _OVERRIDES: dict[str, tuple[str, type]] = {
     "--keep-checkpoints": ("keep_checkpoints", int),
     "--num-workers": ("num_workers", int),
 }
-
-
-def add_policy_overrides(p: argparse.ArgumentParser) -> None:
-    """``--set KEY=VALUE`` (repeatable) into ``args.policy_overrides``, for
-    :meth:`~tvfdit.config.PolicyConfig.with_overrides`."""
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="policy_overrides",
-                   help="change a field of the preset's policy config, nested keys dotted (repeatable): "
-                        "--set chunk_size=100 --set adapter.readout_tokens=4")  # fmt: skip
-
-
-def default_weights(preset: str) -> str:
-    """``tiny`` has no pretrained weights (its encoders are shrunk); every other preset uses them."""
-    return "random" if preset == "tiny" else "pretrained"
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -83,8 +71,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _configs(args: argparse.Namespace):
     """The recipe and policy config the options name. A resume resolves them the same way and the
     trainer refuses any difference from the run's (naming it): nothing given is silently replaced."""
-    from tvfdit.commands.cameras import parse_cameras, with_cameras
-    from tvfdit.config import get_preset
+    from tvfdit.cli.cameras import parse_cameras, with_cameras
+    from tvfdit.config import default_weights, get_preset
     from tvfdit.train.config import get_train_preset
 
     overrides = {f: getattr(args, f) for f, _ in _OVERRIDES.values() if getattr(args, f) is not None}
@@ -103,7 +91,7 @@ def _configs(args: argparse.Namespace):
 def run(args: argparse.Namespace) -> int:
     from accelerate import Accelerator
 
-    from tvfdit.commands.cameras import dataset_cameras, parse_cameras
+    from tvfdit.cli.cameras import dataset_cameras, parse_cameras
     from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
     from tvfdit.train.trainer import Trainer
 

@@ -150,3 +150,14 @@ def test_too_few_samples_for_a_batch_is_one_line(two_cameras, tmp_path, capsys):
     cams = ["--camera", "top=cam_high", "--camera", "left_wrist=cam_left_wrist"]
     assert main(_train(two_cameras, tmp_path / "run", *cams, "--batch-size", "64")) == 2
     assert "fewer than one micro-batch of 64" in _error_line(capsys)
+
+
+def test_train_cli_set_reaches_the_policy_config(tmp_path):
+    from tvfdit.cli import build_parser
+    from tvfdit.cli.train import _configs
+
+    argv = ["train", "--dataset", "d", "--out", str(tmp_path), "--preset", "tiny",
+            "--set", "adapter.readout_tokens=4", "--set", "chunk_size=100"]  # fmt: skip
+    args = build_parser().parse_args(argv)
+    _, policy_cfg, _ = _configs(args)
+    assert policy_cfg.adapter.readout_tokens == 4 and policy_cfg.chunk_size == 100

@@ -1,49 +1,13 @@
-"""CLI commands of the data room: ``tvfdit convert`` and ``tvfdit cache``."""
+"""``tvfdit cache``: encode a dataset once with the frozen encoders (memory-mapped feature cache)."""
 
 from __future__ import annotations
 
 import argparse
 
-from tvfdit.commands.cameras import add_camera_option
+from tvfdit.cli.cameras import add_camera_option
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
-        "convert",
-        help="import ALOHA/ACT HDF5 episodes into a LeRobotDataset v3",
-        description="Convert ALOHA/ACT HDF5 episode files (or directories of them) into a LeRobotDataset v3.",
-    )
-    p.add_argument(
-        "--hdf5", nargs="+", required=True, metavar="DIR_OR_FILE", help="episode files or directories"
-    )
-    p.add_argument("--out", required=True, help="output dataset directory")
-    p.add_argument("--fps", type=int, default=50, help="frame rate of the recordings (default 50)")
-    p.add_argument("--task", required=True, help="task instruction stored with every episode")
-    p.add_argument("--robot-type", default="aloha", help="robot_type written to meta/info.json")
-    p.add_argument("--crf", type=int, default=23, help="H.264 quality, lower is better (default 23)")
-    p.add_argument("--gop", type=int, default=2, help="keyframe interval; small = fast random access")
-    p.add_argument("--lossless", action="store_true", help="bit-exact RGB video (libx264rgb, crf 0; large)")
-    p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
-    p.set_defaults(func=_convert)
-    register_cache(subparsers)
-
-
-def _convert(args: argparse.Namespace) -> int:
-    from tvfdit.data.hdf5 import convert_hdf5
-    from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
-    from tvfdit.data.video import VideoEncoding
-
-    encoding = VideoEncoding(crf=args.crf, gop=args.gop, lossless=args.lossless)
-    out = convert_hdf5(
-        args.hdf5, args.out, fps=args.fps, task=args.task, robot_type=args.robot_type,
-        encoding=encoding, overwrite=args.overwrite,
-    )  # fmt: skip
-    ds = LeRobotV3Dataset(out)
-    print(f"wrote {ds.num_episodes} episodes, {ds.num_frames} frames, cameras {ds.camera_keys} to {out}")
-    return 0
-
-
-def register_cache(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "cache",
         help="encode a dataset once with the frozen encoders (memory-mapped feature cache)",
@@ -71,19 +35,18 @@ def register_cache(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--batch-size", type=int, default=64, help="frames per encoder call")
     p.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
     add_camera_option(p)
-    p.set_defaults(func=_cache)
+    p.set_defaults(func=run)
 
 
-def _cache(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
     import torch
 
-    from tvfdit.commands.cameras import dataset_cameras, parse_cameras, with_cameras
-    from tvfdit.config import get_preset
+    from tvfdit.cli.cameras import dataset_cameras, parse_cameras, with_cameras
+    from tvfdit.config import default_weights, get_preset
     from tvfdit.data.feature_cache import build_cache, default_cache_root
     from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
     from tvfdit.data.windows import SampleConfig, TrainingSamples
     from tvfdit.models import TVFDiTPolicy
-    from tvfdit.train.commands import default_weights
 
     weights = args.weights or default_weights(args.preset)
     mapping = parse_cameras(args.cameras)

@@ -8,7 +8,8 @@ import json
 from pathlib import Path
 from typing import Any
 
-from tvfdit.commands.cameras import VIDEO_PREFIX, add_camera_option, parse_cameras
+from tvfdit.cli.cameras import VIDEO_PREFIX, add_camera_option, parse_cameras
+from tvfdit.cli.options import DTYPES
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -53,20 +54,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "cam_right_wrist), repeatable; default: the scene camera of the policy camera's name",
     )
     p.add_argument("--device", default=None)
-    p.add_argument("--dtype", default="auto", choices=("auto", "fp32", "bf16", "fp16"))
+    p.add_argument("--dtype", default="auto", choices=DTYPES)
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
     p.set_defaults(func=run)
-
-
-def checkpoint_meta(path: Path) -> dict:
-    from tvfdit.eval.evaluate import checkpoint_config
-
-    meta = checkpoint_config(path)
-    return {
-        "checkpoint": str(path),
-        "preset": meta["policy"].get("name"),
-        "encoder_weights": meta.get("encoder_weights"),
-    }
 
 
 def scene_cameras(spec: Any, items: list[str]) -> dict[str, str]:
@@ -107,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
     from tvfdit.config import ConfigError
     from tvfdit.eval.evaluate import EvalConfig, default_prompt, evaluate, recorded_scene
     from tvfdit.eval.rollout import Disturbance, RolloutConfig
+    from tvfdit.models.checkpoint_meta import read_checkpoint_meta
     from tvfdit.runtime.ensemble import EnsembleConfig
     from tvfdit.runtime.policy_io import load_inference
     from tvfdit.sim.aloha import parse_fovy
@@ -133,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
         ecfg = EvalConfig(task=args.task, episodes=args.episodes, seed=args.seed, videos=args.videos, **scene)
     except ValueError as err:
         raise ConfigError(str(err)) from err
-    report = evaluate(policy_fn, spec, rcfg, ecfg, out, meta=checkpoint_meta(args.checkpoint))
+    report = evaluate(policy_fn, spec, rcfg, ecfg, out, meta=read_checkpoint_meta(args.checkpoint).summary())
     if args.json:
         print(json.dumps(report))
     else:

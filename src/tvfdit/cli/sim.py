@@ -1,4 +1,5 @@
-"""``tvfdit sim record``: scripted demonstrations in the ALOHA MuJoCo scenes, as a LeRobotDataset v3.
+"""``tvfdit sim record``: scripted demonstrations in the ALOHA MuJoCo scenes, as a LeRobotDataset v3
+(:mod:`tvfdit.sim.record`).
 
 Heavy imports (MuJoCo, dm_control) happen inside the command function.
 """

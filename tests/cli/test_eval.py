@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
+from tvfdit.cli.eval import scene_cameras, with_scene_cameras
 from tvfdit.config import ConfigError
-from tvfdit.eval.commands import scene_cameras, with_scene_cameras
 from tvfdit.runtime.spec import PolicySpec
 
 SPEC = PolicySpec(cameras=("front", "left_wrist"), n_frames=1, image_size=(8, 8))

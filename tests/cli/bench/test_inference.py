@@ -1,24 +1,18 @@
-"""``tvfdit bench inference``: the report's fields, and a matmul measurement that fits its time budget."""
+"""``tvfdit bench inference``: the report's fields, and the matmul sizes it names."""
 
 import json
 import re
 
 import pytest
-import torch
 
+from tvfdit import hardware
 from tvfdit.cli import main
-from tvfdit.commands import bench_inference
 
-
-def test_matmul_size_shrinks_to_fit_the_budget():
-    rate, size = bench_inference.matmul_gflops("cpu", torch.float32, n=1024, reps=1, trials=1, budget_s=0.0)
-    assert size == 256 and rate > 0  # nothing fits a zero budget: the smallest size
-    rate, size = bench_inference.matmul_gflops("cpu", torch.float32, n=512, reps=1, trials=1, budget_s=60.0)
-    assert size == 512 and rate > 0  # a generous budget keeps the size asked for
+# the matmul measurement's budget: tests/test_hardware.py
 
 
 def test_bench_inference_tiny_json(capsys, monkeypatch):
-    monkeypatch.setattr(bench_inference, "MATMUL_BUDGET_S", 0.5)
+    monkeypatch.setattr(hardware, "MATMUL_BUDGET_S", 0.5)
     argv = ["bench", "inference", "--preset", "tiny", "--device", "cpu", "--iters", "2", "--warmup", "1", "--json"]  # fmt: skip
     assert main(argv) == 0
     r = json.loads(capsys.readouterr().out)
@@ -40,7 +34,7 @@ def test_bench_inference_tiny_json(capsys, monkeypatch):
 
 
 def test_bench_inference_text_names_the_matmul_sizes(capsys, monkeypatch):
-    monkeypatch.setattr(bench_inference, "MATMUL_BUDGET_S", 0.5)
+    monkeypatch.setattr(hardware, "MATMUL_BUDGET_S", 0.5)
     argv = ["bench", "inference", "--preset", "tiny", "--device", "cpu", "--iters", "1", "--warmup", "0",
             "--skip-plain"]  # fmt: skip
     assert main(argv) == 0

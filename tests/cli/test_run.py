@@ -1,4 +1,4 @@
-"""``tvfdit bench runtime`` and ``tvfdit run`` end to end (short runs, fake or recorded actions)."""
+"""``tvfdit run`` end to end (short runs, fake or recorded actions)."""
 
 import json
 
@@ -6,39 +6,6 @@ import numpy as np
 
 from tvfdit.cli import main
 from tvfdit.runtime.robot import Episode, aloha_description
-
-
-def test_bench_runtime_prints_loop_and_server_numbers(capsys):
-    argv = ["bench", "runtime", "--seconds", "0.4", "--round-trips", "5", "--image-size", "32", "--json"]
-    assert main(argv) == 0
-    out = json.loads(capsys.readouterr().out)
-    loop, server = out["loop"], out["server"]
-    assert loop["ticks"] >= 10 and loop["model_latency_ms"] == 60 and loop["chunks"] >= 1
-    assert set(loop["period_error_ms"]) == {"p50", "p99", "max"}
-    assert server["round_trips"] == 5 and server["request_bytes"] > 3 * 3 * 32 * 32 * 3
-    assert server["overhead_ms"]["p50"] > 0 and server["rtt_ms"]["p50"] >= server["overhead_ms"]["p50"]
-
-
-def test_bench_runtime_text_output(capsys):
-    assert main(["bench", "runtime", "--seconds", "0.2", "--round-trips", "3", "--image-size", "32"]) == 0
-    text = capsys.readouterr().out
-    assert "period error" in text and "(target p99 <= 2 ms)" in text and "overhead" in text
-
-
-def test_bench_server_reports_the_robots_round_trip_beside_flooders(capsys):
-    argv = ["bench", "server", "--flooders", "0,3", "--max-connections", "2", "--seconds", "0.6",
-            "--image-size", "32", "--service-ms", "5", "--json"]  # fmt: skip
-    assert main(argv) == 0
-    out = json.loads(capsys.readouterr().out)
-    assert [r["flooders"] for r in out["runs"]] == [0, 3] and out["request_mib"] > 0
-    quiet, flooded = out["runs"]
-    assert quiet["server"]["refused"] == 0 and quiet["flood"] == {}
-    assert flooded["flood"]["connected"] == 2 and flooded["server"]["refused"] == 1  # beyond the cap
-    assert flooded["flood"]["requests"] > 10  # they did flood
-    for r in out["runs"]:
-        robot = r["robot"]
-        assert robot["priority"] and robot["requests"] >= 20 and robot["errors"] == {}
-        assert 5 <= robot["rtt_ms"]["p50"] <= robot["rtt_ms"]["p99"] < 500 and robot["over_watchdog"] == 0
 
 
 def episode(n=40, image_size=(224, 224)) -> Episode:

@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     from tvfdit.demo import DemoConfig
 
-    d = DemoConfig()
+    # the defaults, read without building a DemoConfig (its checks import the simulator: --help stays fast)
+    d = argparse.Namespace(**{f.name: f.default for f in dataclasses.fields(DemoConfig)})
     p = sub.add_parser(
         "demo", help="record sim demonstrations, build the feature cache, train, evaluate, report"
     )
@@ -68,10 +70,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tvfdit.config import ConfigError
+    from tvfdit.config import ConfigError, default_weights
     from tvfdit.demo import DemoConfig, run_demo
     from tvfdit.sim.aloha import parse_fovy
-    from tvfdit.train.commands import default_weights
 
     weights = args.weights or default_weights(args.preset)
     try:

@@ -1,9 +1,8 @@
 """``tvfdit`` command line: a thin layer over the library.
 
-Each room registers its own commands: a module listed in ``_COMMAND_MODULES`` exposes
-``register(subparsers)`` and a module in ``_BENCH_MODULES`` exposes ``register_bench(subparsers)``;
-each parser sets ``func(args) -> int``. Registration modules keep heavy imports (torch, mujoco)
-inside the command functions, so ``tvfdit --help`` stays fast.
+Each module listed in ``_COMMAND_MODULES`` is one command: it exposes ``register(subparsers)``, and each
+parser it adds sets ``func(args) -> int``. The modules keep heavy imports (torch, mujoco) inside the
+command functions, so ``tvfdit --help`` stays fast.
 
 A mistake a user can make (a bad option, a dataset that does not fit, a damaged checkpoint, weights
 that cannot be fetched; :data:`USER_ERRORS`) prints as one line naming the fix and exits with code 2;
@@ -17,19 +16,16 @@ import importlib
 import sys
 
 _COMMAND_MODULES: tuple[str, ...] = (
-    "tvfdit.commands.info",
-    "tvfdit.data.commands",
-    "tvfdit.runtime.commands",
-    "tvfdit.train.commands",
-    "tvfdit.eval.commands",
-    "tvfdit.commands.demo",
-    "tvfdit.sim.commands",
-)
-_BENCH_MODULES: tuple[str, ...] = (
-    "tvfdit.runtime.bench",
-    "tvfdit.commands.bench_inference",
-    "tvfdit.train.bench",
-    "tvfdit.sim.bench",
+    "tvfdit.cli.info",
+    "tvfdit.cli.convert",
+    "tvfdit.cli.cache",
+    "tvfdit.cli.run",
+    "tvfdit.cli.serve",
+    "tvfdit.cli.train",
+    "tvfdit.cli.eval",
+    "tvfdit.cli.demo",
+    "tvfdit.cli.sim",
+    "tvfdit.cli.bench",
 )
 # (module, class): the project's errors whose message names the problem and its fix
 USER_ERRORS: tuple[tuple[str, str], ...] = (
@@ -38,6 +34,7 @@ USER_ERRORS: tuple[tuple[str, str], ...] = (
     ("tvfdit.data.feature_cache", "CacheMismatchError"),
     ("tvfdit.data.feature_cache", "CacheIncompleteError"),
     ("tvfdit.train.checkpoint", "CheckpointError"),
+    ("tvfdit.models.checkpoint_meta", "CheckpointMetaError"),
     ("tvfdit.encoders.hub", "PretrainedWeightsError"),
     ("tvfdit.normalize", "MissingStatisticError"),
     ("tvfdit.models.inputs", "ObservationError"),
@@ -54,13 +51,6 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in _COMMAND_MODULES:
         importlib.import_module(name).register(sub)
-    if _BENCH_MODULES:
-        bench = sub.add_parser(
-            "bench", help="benchmarks: " + ", ".join(m.rsplit(".", 1)[-1] for m in _BENCH_MODULES)
-        )
-        bench_sub = bench.add_subparsers(dest="bench", metavar="BENCH", required=True)
-        for name in _BENCH_MODULES:
-            importlib.import_module(name).register_bench(bench_sub)
     _add_debug(sub)
     return parser
 
@@ -108,7 +98,3 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"tvfdit {args.command}: error: {error_message(err)}", file=sys.stderr)
         return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,6 +1,6 @@
-"""``tvfdit run`` (drive a robot through the runtime loop) and ``tvfdit serve`` (the policy server).
+"""``tvfdit run``: drive a robot with a policy through the 50 Hz runtime loop.
 
-Heavy imports (torch, the model) happen inside the command functions.
+Heavy imports (torch, the model, MuJoCo) happen inside the command functions.
 """
 
 from __future__ import annotations
@@ -11,21 +11,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-
-def _add_token_args(p: argparse.ArgumentParser) -> None:
-    g = p.add_mutually_exclusive_group()
-    g.add_argument("--token", help="shared secret (visible in the process list; prefer --token-file)")
-    g.add_argument("--token-file", type=Path, help="file whose first line is the shared secret")
-
-
-def _token(args: argparse.Namespace) -> str | None:
-    if args.token_file is not None:
-        return _secret(args.token_file)
-    return args.token
-
-
-def _secret(path: Path | None) -> str | None:
-    return None if path is None else (path.read_text().strip() or None)
+from tvfdit.cli.options import DTYPES, add_token_args, secret, token
 
 
 def _share(text: str) -> float:
@@ -65,9 +51,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--threads", type=int, default=None,
                      help="--checkpoint on the CPU: the model's torch threads (default: one fewer than the "
                      "cores, leaving one to the loop)")  # fmt: skip
-    run.add_argument(
-        "--dtype", default="auto", choices=("auto", "fp32", "bf16", "fp16"), help="inference dtype"
-    )
+    run.add_argument("--dtype", default="auto", choices=DTYPES, help="inference dtype")
     run.add_argument("--seed", type=int, default=0, help="seed of the sampling noise and the sim's start")
     run.add_argument("--realtime-priority", type=int, default=None, help="SCHED_FIFO priority of the loop")
     run.add_argument("--max-watchdog-share", type=_share, default=0.1, metavar="SHARE",
@@ -76,39 +60,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--json", action="store_true", help="print the stats as one JSON object")
     run.add_argument("--priority-token-file", type=Path, default=None,
                      help="--server: the server's priority token, for the robot's priority slot")  # fmt: skip
-    _add_token_args(run)
+    add_token_args(run)
     run.set_defaults(func=run_command)
-
-    serve = sub.add_parser("serve", help="serve a policy over websocket + msgpack for another process")
-    serve.add_argument("--checkpoint", type=Path, required=True, help="policy checkpoint directory")
-    serve.add_argument(
-        "--host", default="127.0.0.1", help="interface to bind (0.0.0.0 exposes it: set a token)"
-    )
-    serve.add_argument("--port", type=int, default=8000)
-    serve.add_argument("--max-message-mb", type=float, default=None,
-                       help="largest request accepted (default: twice a full observation of the policy)")  # fmt: skip
-    serve.add_argument("--max-connections", type=int, default=8,
-                       help="ordinary clients at once; the robot's priority slot comes on top")  # fmt: skip
-    serve.add_argument("--priority-token-file", type=Path, default=None,
-                       help="file whose first line a client must send to claim the robot's priority slot "
-                       "(default: the first client that claims it gets it)")  # fmt: skip
-    serve.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
-                       help="a browser origin allowed to connect, e.g. http://localhost:3000 (repeatable; "
-                       "default: browsers are refused)")  # fmt: skip
-    serve.add_argument("--control-hz", type=float, default=50.0, help="control rate announced to clients")
-    serve.add_argument("--device", default=None, help="torch device (default: cpu)")
-    serve.add_argument(
-        "--dtype", default="auto", choices=("auto", "fp32", "bf16", "fp16"), help="inference dtype"
-    )
-    serve.add_argument("--seed", type=int, default=0, help="seed of the sampling noise")
-    _add_token_args(serve)
-    serve.set_defaults(func=serve_command)
-
-
-def _load_policy(checkpoint: Path, device: str | None, seed: int, dtype: str = "auto") -> Any:
-    from tvfdit.runtime.policy_io import load_inference
-
-    return load_inference(checkpoint, device=device, seed=seed, dtype=dtype)
 
 
 def _make_robot(args: argparse.Namespace, spec: Any) -> Any:
@@ -158,60 +111,14 @@ def run_command(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from tvfdit.runtime.async_runner import AsyncPolicyRunner, PolicyError, RunnerConfig
-    from tvfdit.runtime.control_loop import ControlConfig, ControlLoop
-    from tvfdit.runtime.ensemble import EnsembleConfig
-    from tvfdit.runtime.robot import Episode, ReplayRobot, playback_infer
-    from tvfdit.runtime.spec import PolicySpec
+    from tvfdit.runtime.async_runner import PolicyError
 
-    client = None
-    if args.checkpoint is not None:
-        infer = _load_policy(args.checkpoint, args.device, args.seed, args.dtype)
-        spec = infer.spec
-        if infer.device.type == "cpu" or args.threads is not None:
-            from tvfdit.runtime.policy_io import set_model_threads
-
-            n = set_model_threads(args.threads)
-            print(
-                f"model threads: {n}{' (one core left to the control loop)' if args.threads is None else ''}"
-            )
-        if args.prompt is None:
-            args.prompt = infer.default_prompt()
-            print(f"prompt: {args.prompt!r}")
-        try:
-            print(f"policy warmed up in {infer.warm_up(args.prompt):.1f} s")
-        except ValueError as exc:  # an ObservationError: e.g. a prompt a deployment checkpoint does not know
-            print(f"error: {exc}", file=sys.stderr)
-            return 1
-    elif args.server is not None:
-        from tvfdit.client import PolicyClient
-
-        client = PolicyClient(  # the robot: its requests go before any other client's
-            args.server, token=_token(args), priority=True, priority_token=_secret(args.priority_token_file)
-        )
-        infer, spec = client.infer_chunk, client.spec
-    else:
-        episode = Episode.load(args.playback)
-        spec = PolicySpec(n_frames=1, action_dim=episode.actions.shape[1])
-        infer = playback_infer(episode, spec.chunk_size)
+    infer, spec, client = _policy(args)
+    if args.checkpoint is not None and not _warm_up(infer, args):
+        return 1
     robot = _make_robot(args, spec)
-    d = robot.description
-    if args.playback is not None:  # the playback baseline looks at no image; take the robot's cameras
-        spec = PolicySpec(cameras=d.cameras, n_frames=1, image_size=d.image_size, action_dim=spec.action_dim)
-    missing = [c for c in spec.cameras if c not in d.cameras]
-    if missing or tuple(d.image_size) != tuple(spec.image_size):
-        raise SystemExit(
-            f"the robot delivers cameras {list(d.cameras)} at {tuple(d.image_size)}, the policy needs "
-            f"{list(spec.cameras)} at {tuple(spec.image_size)}; record the episode with the policy's cameras"
-        )
-    runner = AsyncPolicyRunner(
-        infer, spec, RunnerConfig(EnsembleConfig(args.ensemble, args.m), args.prompt or "")
-    )
-    config = ControlConfig(rate_hz=args.rate, realtime_priority=args.realtime_priority)
-    loop = ControlLoop(robot, runner, config=config)
-    max_ticks = len(robot.episode) if isinstance(robot, ReplayRobot) else None
     try:
-        stats = loop.run(max_ticks=max_ticks, duration_s=args.seconds)
+        stats = _drive(robot, infer, _fitted_spec(args, spec, robot.description), args)
     except PolicyError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
@@ -220,6 +127,89 @@ def _run(args: argparse.Namespace) -> int:
             client.close()
         if hasattr(robot, "close"):  # the sim's GL contexts
             robot.close()
+    return _report(stats, _robot_outcome(args, robot), args)
+
+
+def _policy(args: argparse.Namespace) -> tuple[Any, Any, Any]:
+    """``(infer, spec, client)`` from ``--checkpoint``, ``--server`` (the client, to close) or
+    ``--playback``."""
+    if args.checkpoint is not None:
+        from tvfdit.runtime.policy_io import load_inference
+
+        infer = load_inference(args.checkpoint, device=args.device, seed=args.seed, dtype=args.dtype)
+        if infer.device.type == "cpu" or args.threads is not None:
+            from tvfdit.runtime.policy_io import set_model_threads
+
+            n = set_model_threads(args.threads)
+            print(
+                f"model threads: {n}{' (one core left to the control loop)' if args.threads is None else ''}"
+            )
+        return infer, infer.spec, None
+    if args.server is not None:
+        from tvfdit.client import PolicyClient
+
+        client = PolicyClient(  # the robot: its requests go before any other client's
+            args.server, token=token(args), priority=True, priority_token=secret(args.priority_token_file)
+        )
+        return client.infer_chunk, client.spec, client
+    from tvfdit.runtime.robot import Episode, playback_infer
+    from tvfdit.runtime.spec import PolicySpec
+
+    episode = Episode.load(args.playback)
+    spec = PolicySpec(n_frames=1, action_dim=episode.actions.shape[1])
+    return playback_infer(episode, spec.chunk_size), spec, None
+
+
+def _warm_up(infer: Any, args: argparse.Namespace) -> bool:
+    """Run the checkpoint's model before the robot depends on it (``--prompt`` default: the
+    checkpoint's); False, with the error printed, when it cannot run."""
+    if args.prompt is None:
+        args.prompt = infer.default_prompt()
+        print(f"prompt: {args.prompt!r}")
+    try:
+        print(f"policy warmed up in {infer.warm_up(args.prompt):.1f} s")
+    except ValueError as exc:  # an ObservationError: e.g. a prompt a deployment checkpoint does not know
+        print(f"error: {exc}", file=sys.stderr)
+        return False
+    return True
+
+
+def _fitted_spec(args: argparse.Namespace, spec: Any, d: Any) -> Any:
+    """``spec`` checked against the robot's description ``d`` (the playback baseline looks at no image:
+    it takes the robot's cameras)."""
+    from tvfdit.runtime.spec import PolicySpec
+
+    if args.playback is not None:
+        spec = PolicySpec(cameras=d.cameras, n_frames=1, image_size=d.image_size, action_dim=spec.action_dim)
+    missing = [c for c in spec.cameras if c not in d.cameras]
+    if missing or tuple(d.image_size) != tuple(spec.image_size):
+        raise SystemExit(
+            f"the robot delivers cameras {list(d.cameras)} at {tuple(d.image_size)}, the policy needs "
+            f"{list(spec.cameras)} at {tuple(spec.image_size)}; record the episode with the policy's cameras"
+        )
+    return spec
+
+
+def _drive(robot: Any, infer: Any, spec: Any, args: argparse.Namespace) -> Any:
+    """The control loop's stats after ``--seconds`` (a replay: the recording's length)."""
+    from tvfdit.runtime.async_runner import AsyncPolicyRunner, RunnerConfig
+    from tvfdit.runtime.control_loop import ControlConfig, ControlLoop
+    from tvfdit.runtime.ensemble import EnsembleConfig
+    from tvfdit.runtime.robot import ReplayRobot
+
+    runner = AsyncPolicyRunner(
+        infer, spec, RunnerConfig(EnsembleConfig(args.ensemble, args.m), args.prompt or "")
+    )
+    config = ControlConfig(rate_hz=args.rate, realtime_priority=args.realtime_priority)
+    loop = ControlLoop(robot, runner, config=config)
+    max_ticks = len(robot.episode) if isinstance(robot, ReplayRobot) else None
+    return loop.run(max_ticks=max_ticks, duration_s=args.seconds)
+
+
+def _robot_outcome(args: argparse.Namespace, robot: Any) -> dict[str, Any]:
+    """What the robot says of the run: the sim's reward stage (0-4) and success, a replay's deviation."""
+    from tvfdit.runtime.robot import ReplayRobot
+
     extra: dict[str, Any] = {}
     if args.robot == "aloha":  # the task's reward stage (0-4) and whether it was solved
         extra.update(reward=robot.reward, max_reward=robot.max_reward, success=bool(robot.success))
@@ -230,7 +220,11 @@ def _run(args: argparse.Namespace) -> int:
         extra["mean_abs_deviation_from_recording"] = float(
             np.abs(np.stack(robot.commands) - robot.episode.actions[:n]).mean()
         )
-    held_too_long = stats.watchdog_share > args.max_watchdog_share
+    return extra
+
+
+def _report(stats: Any, extra: dict[str, Any], args: argparse.Namespace) -> int:
+    """Print the stats; 1 when the watchdog held the robot for more than ``--max-watchdog-share``."""
     if args.json:
         print(json.dumps({"ticks": stats.ticks, "sources": stats.sources, **_timing(stats), **extra}))
     else:
@@ -238,7 +232,7 @@ def _run(args: argparse.Namespace) -> int:
         for key, value in extra.items():
             shown = f"{value:.4f}" if isinstance(value, float) else str(value)
             print(f"{key.replace('_', ' ')}: {shown}")
-    if held_too_long:
+    if stats.watchdog_share > args.max_watchdog_share:
         reasons = sorted(
             {e.reason.split(" for ")[0] for e in stats.safety.events if e.kind == "watchdog_trip"}
         )
@@ -265,28 +259,3 @@ def _timing(stats: Any) -> dict[str, Any]:
         "failed_inferences": stats.runner.failed_inferences,
         "observe_errors": stats.observe_errors,
     }
-
-
-def serve_command(args: argparse.Namespace) -> int:
-    from tvfdit.runtime.server import PolicyServer, ServerConfig
-
-    config = ServerConfig(
-        host=args.host,
-        port=args.port,
-        token=_token(args),
-        max_message_bytes=None if args.max_message_mb is None else int(args.max_message_mb * 2**20),
-        control_hz=args.control_hz,
-        max_connections=args.max_connections,
-        priority_token=_secret(args.priority_token_file),
-        allowed_origins=tuple(args.allow_origin),
-    )
-    if config.host not in ("127.0.0.1", "localhost", "::1") and config.token is None:
-        print(
-            f"warning: serving on {config.host} without a token; anyone who can reach it can drive the policy"
-        )
-    infer = _load_policy(args.checkpoint, args.device, args.seed, args.dtype)
-    print(f"policy warmed up in {infer.warm_up():.1f} s")
-    server = PolicyServer(infer, infer.spec, config)  # no checkpoint path: clients need not know the disk
-    print(f"serving {args.checkpoint} on ws://{config.host}:{config.port} (health: /healthz); Ctrl-C stops")
-    server.serve_forever()
-    return 0

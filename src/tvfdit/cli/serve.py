@@ -1,0 +1,59 @@
+"""``tvfdit serve``: serve a policy over websocket + msgpack for another process (the robot's)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from tvfdit.cli.options import DTYPES, add_token_args, secret, token
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    serve = sub.add_parser("serve", help="serve a policy over websocket + msgpack for another process")
+    serve.add_argument("--checkpoint", type=Path, required=True, help="policy checkpoint directory")
+    serve.add_argument(
+        "--host", default="127.0.0.1", help="interface to bind (0.0.0.0 exposes it: set a token)"
+    )
+    serve.add_argument("--port", type=int, default=8000)
+    serve.add_argument("--max-message-mb", type=float, default=None,
+                       help="largest request accepted (default: twice a full observation of the policy)")  # fmt: skip
+    serve.add_argument("--max-connections", type=int, default=8,
+                       help="ordinary clients at once; the robot's priority slot comes on top")  # fmt: skip
+    serve.add_argument("--priority-token-file", type=Path, default=None,
+                       help="file whose first line a client must send to claim the robot's priority slot "
+                       "(default: the first client that claims it gets it)")  # fmt: skip
+    serve.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
+                       help="a browser origin allowed to connect, e.g. http://localhost:3000 (repeatable; "
+                       "default: browsers are refused)")  # fmt: skip
+    serve.add_argument("--control-hz", type=float, default=50.0, help="control rate announced to clients")
+    serve.add_argument("--device", default=None, help="torch device (default: cpu)")
+    serve.add_argument("--dtype", default="auto", choices=DTYPES, help="inference dtype")
+    serve.add_argument("--seed", type=int, default=0, help="seed of the sampling noise")
+    add_token_args(serve)
+    serve.set_defaults(func=serve_command)
+
+
+def serve_command(args: argparse.Namespace) -> int:
+    from tvfdit.runtime.policy_io import load_inference
+    from tvfdit.runtime.server import PolicyServer, ServerConfig
+
+    config = ServerConfig(
+        host=args.host,
+        port=args.port,
+        token=token(args),
+        max_message_bytes=None if args.max_message_mb is None else int(args.max_message_mb * 2**20),
+        control_hz=args.control_hz,
+        max_connections=args.max_connections,
+        priority_token=secret(args.priority_token_file),
+        allowed_origins=tuple(args.allow_origin),
+    )
+    if config.host not in ("127.0.0.1", "localhost", "::1") and config.token is None:
+        print(
+            f"warning: serving on {config.host} without a token; anyone who can reach it can drive the policy"
+        )
+    infer = load_inference(args.checkpoint, device=args.device, seed=args.seed, dtype=args.dtype)
+    print(f"policy warmed up in {infer.warm_up():.1f} s")
+    server = PolicyServer(infer, infer.spec, config)  # no checkpoint path: clients need not know the disk
+    print(f"serving {args.checkpoint} on ws://{config.host}:{config.port} (health: /healthz); Ctrl-C stops")
+    server.serve_forever()
+    return 0

@@ -1,1 +1,0 @@
-"""CLI commands of the core package (one module per command)."""
