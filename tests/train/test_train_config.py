@@ -38,4 +38,3 @@ def test_warmup_then_cosine():
     assert lr_at(60, c) == pytest.approx(0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * 0.5)))
     assert lr_at(110, c) == pytest.approx(0.1)
     assert lr_at(50, TrainConfig(lr=3e-4)) == 3e-4  # constant, no warm-up
-
