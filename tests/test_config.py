@@ -82,12 +82,8 @@ def test_policy_overrides_name_the_problem(item, message):
         get_preset("tiny").with_overrides([item])
 
 
-def test_train_cli_set_reaches_the_policy_config(tmp_path):
-    from tvfdit.cli import build_parser
-    from tvfdit.train.commands import _configs
+def test_default_weights_are_random_only_for_tiny():
+    from tvfdit.config import default_weights
 
-    argv = ["train", "--dataset", "d", "--out", str(tmp_path), "--preset", "tiny",
-            "--set", "readout.tokens=4", "--set", "chunk_size=100"]  # fmt: skip
-    args = build_parser().parse_args(argv)
-    _, policy_cfg, _ = _configs(args)
-    assert policy_cfg.readout.tokens == 4 and policy_cfg.chunk_size == 100
+    assert default_weights("tiny") == default_weights("tiny-demo") == "random"
+    assert {default_weights(p) for p in ("paper", "smolvlm2", "dinov3-smollm2")} == {"pretrained"}

@@ -167,7 +167,7 @@ def test_demo_with_the_paper_preset_trains_exactly_the_paper_model(weights):
 
 def test_demo_flags_are_shorthands_for_set():
     from tvfdit.cli import build_parser
-    from tvfdit.commands.demo import _alias_overrides
+    from tvfdit.cli.demo import _alias_overrides
 
     args = build_parser().parse_args(
         ["demo", "--chunk-size", "12", "--no-patch-position", "--readout-tokens", "0", "--frames", "2"]

@@ -123,7 +123,8 @@ def test_tvfdit_run_drives_the_mujoco_aloha(tiny, tmp_path, capsys):
 
     tiny.save_pretrained(tmp_path / "ckpt")
     argv = ["run", "--robot", "aloha", "--task", "transfer_cube", "--checkpoint", str(tmp_path / "ckpt"),
-            "--fovy", "top=45", "--seconds", "3", "--json"]  # fmt: skip
+            "--fovy", "top=45", "--seconds", "3", "--json",
+            "--max-watchdog-share", "1"]  # the tiny CPU policy on a loaded machine may hold; tested elsewhere  # fmt: skip
     assert main(argv) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert any(line.startswith("robot: AlohaSim (transfer_cube") and "'top': 45.0" in line for line in lines)

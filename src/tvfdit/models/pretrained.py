@@ -13,15 +13,12 @@ from typing import TYPE_CHECKING
 
 import torch
 
-from tvfdit.config import PolicyConfig
 from tvfdit.fsio import replace_dir
+from tvfdit.models.checkpoint_meta import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, read_checkpoint_meta
 from tvfdit.models.prompts import load_prompt_table, save_prompt_table
 
 if TYPE_CHECKING:
     from tvfdit.models.policy import TVFDiTPolicy
-
-CHECKPOINT_FORMAT = "tvfdit-policy"
-CHECKPOINT_VERSION = 1
 
 
 def save_policy(
@@ -82,18 +79,8 @@ def load_policy(cls: type[TVFDiTPolicy], path: str | os.PathLike, device=None) -
     from safetensors.torch import load_model
 
     path = Path(path)
-    cfg_file = path / "config.json"
-    if not cfg_file.is_file():
-        raise FileNotFoundError(f"{path} is not a tvfdit checkpoint: {cfg_file.name} is missing")
-    meta = json.loads(cfg_file.read_text())
-    if meta.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{cfg_file}: not a tvfdit policy checkpoint (format={meta.get('format')!r})")
-    if int(meta.get("version", 0)) > CHECKPOINT_VERSION:
-        raise ValueError(
-            f"{cfg_file}: checkpoint version {meta['version']} is newer than this tvfdit; upgrade"
-        )
-    config = PolicyConfig.from_dict(meta["policy"])
-    text_tower = bool(meta.get("text_tower", True))
+    meta = read_checkpoint_meta(path)  # the one reader of config.json
+    config, text_tower = meta.policy_config, meta.text_tower
     policy = cls(config, _saved_encoders=path / "encoders", _text_tower=text_tower)
     weights = path / "model.safetensors"
     if not weights.is_file():
@@ -106,8 +93,7 @@ def load_policy(cls: type[TVFDiTPolicy], path: str | os.PathLike, device=None) -
         )
     if not text_tower:
         policy.prompts.table = load_prompt_table(path / "prompts.safetensors")
-    policy.recorded_with = dict(meta.get("recorded_with") or {})
-    policy.trained_prompts = list(meta.get("trained_prompts") or [])
+    policy.recorded_with, policy.trained_prompts = meta.recorded_with, meta.trained_prompts
     norm_file = path / "normalization.json"
     if norm_file.is_file():
         norm = json.loads(norm_file.read_text())

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
+
+from tvfdit.cli.options import add_policy_overrides
 
 # demo flag -> (policy field, type, what it is): each is a shorthand for --set field=value
 _ALIASES: dict[str, tuple[str, type, str]] = {
@@ -32,9 +35,9 @@ def _alias_overrides(args: argparse.Namespace) -> list[str]:
 
 def register(sub: argparse._SubParsersAction) -> None:
     from tvfdit.demo import DemoConfig
-    from tvfdit.train.commands import add_policy_overrides
 
-    d = DemoConfig()
+    # the defaults, read without building a DemoConfig (its checks import the simulator: --help stays fast)
+    d = argparse.Namespace(**{f.name: f.default for f in dataclasses.fields(DemoConfig)})
     p = sub.add_parser(
         "demo", help="record sim demonstrations, build the feature cache, train, evaluate, report"
     )
@@ -80,10 +83,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tvfdit.config import ConfigError
+    from tvfdit.config import ConfigError, default_weights
     from tvfdit.demo import DemoConfig, run_demo
     from tvfdit.sim.aloha import parse_fovy
-    from tvfdit.train.commands import default_weights
 
     weights = args.weights or default_weights(args.preset)
     try:
