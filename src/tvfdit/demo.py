@@ -18,6 +18,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from tvfdit.config import ConfigError
+
 
 @dataclass(frozen=True)
 class DemoConfig:
@@ -58,14 +60,14 @@ class DemoConfig:
         object.__setattr__(self, "fovy", normalize_fovy(self.fovy))
         object.__setattr__(self, "policy_overrides", tuple(self.policy_overrides))
         if self.record_workers < 0:
-            raise ValueError(
+            raise ConfigError(
                 f"DemoConfig.record_workers={self.record_workers} must be >= 0 (0: one per core)"
             )
         for name in ("episodes", "steps", "batch_size", "eval_episodes", "query_every"):
             if getattr(self, name) < 1:
-                raise ValueError(f"DemoConfig.{name}={getattr(self, name)} must be >= 1")
+                raise ConfigError(f"DemoConfig.{name}={getattr(self, name)} must be >= 1")
         if self.prompt_variant not in ("irrelevant", "concise", "detailed"):
-            raise ValueError(
+            raise ConfigError(
                 f"DemoConfig.prompt_variant={self.prompt_variant!r}: use irrelevant, concise or detailed"
             )
         demo_policy_config(self)  # a bad preset or override fails here, before anything is recorded

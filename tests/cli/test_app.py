@@ -43,3 +43,10 @@ def test_a_directory_without_config_json_is_one_line_naming_it(tmp_path, capsys)
     err = capsys.readouterr().err.strip()
     assert err.startswith("tvfdit serve: error:") and "\n" not in err
     assert "is not a tvfdit checkpoint: config.json is missing" in err
+
+
+def test_a_bad_demo_option_is_one_line(capsys, tmp_path):
+    assert main(["demo", "--steps", "0", "--out", str(tmp_path / "demo")]) == 2
+    err = capsys.readouterr().err
+    assert err.strip() == "tvfdit demo: error: DemoConfig.steps=0 must be >= 1"
+    assert not (tmp_path / "demo").exists()  # refused before any stage ran
