@@ -103,18 +103,24 @@ def default_cache_root(dataset_root: str | os.PathLike) -> Path:
     return root.parent / f"{root.name}.tvfdit-cache"
 
 
-def file_signature(path: Path) -> dict[str, Any]:
-    """Size, mtime and sha256 of the first and last :data:`SAMPLE_BYTES` of ``path`` (all of a small
-    file): a re-encoded or swapped video changes its size or its header and index (an MP4's moov
-    sits at one end), a rewritten parquet file its footer."""
-    st = path.stat()
+def sample_sha256(path: Path) -> str:
+    """sha256 of the first and last :data:`SAMPLE_BYTES` of ``path`` (all of a small file): a
+    re-encoded or swapped video changes its header and index (an MP4's moov sits at one end), a
+    rewritten parquet file its footer."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         h.update(f.read(SAMPLE_BYTES))
-        if st.st_size > SAMPLE_BYTES:
-            f.seek(max(SAMPLE_BYTES, st.st_size - SAMPLE_BYTES))
+        size = f.seek(0, 2)
+        if size > SAMPLE_BYTES:
+            f.seek(max(SAMPLE_BYTES, size - SAMPLE_BYTES))
             h.update(f.read())
-    return {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "sample_sha256": h.hexdigest()}
+    return h.hexdigest()
+
+
+def file_signature(path: Path) -> dict[str, Any]:
+    """Size, mtime and :func:`sample_sha256` of ``path``."""
+    st = path.stat()
+    return {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "sample_sha256": sample_sha256(path)}
 
 
 def dataset_signature(samples: TrainingSamples) -> dict[str, Any]:

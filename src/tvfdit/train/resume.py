@@ -16,11 +16,11 @@ from pathlib import Path
 from typing import Any
 
 from tvfdit.config import ConfigError
+from tvfdit.data.feature_cache import sample_sha256
 
 # what a training run writes into its directory
 RUN_OUTPUTS = ("checkpoints", "metrics.jsonl", "tensorboard", "policy")
 _CHECKPOINT_ENTRIES = ("step-", ".tmp-step-", ".step-")  # .step-N.old-X: one being replaced
-_VIDEO_PROBE = 64 * 1024  # bytes hashed at each end of a video file (container headers, moov atom)
 _FRESH = (
     "Resume with the run's options (only --steps may change), or start afresh: --overwrite (deletes the "
     "run) or another --out"
@@ -69,22 +69,18 @@ def clear_run_dir(entries: list[Path]) -> None:
 
 
 # ---------------------------------------------------------------------------------------------- dataset
-def _sha256(path: Path, limit: int | None = None) -> str:
+def _sha256(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
-        if limit is None:
-            while chunk := f.read(1 << 20):
-                h.update(chunk)
-        else:  # both ends: where MP4 containers keep their headers (moov first or last)
-            h.update(f.read(limit))
-            f.seek(max(f.seek(0, 2) - limit, 0))
-            h.update(f.read(limit))
+        while chunk := f.read(1 << 20):
+            h.update(chunk)
     return h.hexdigest()
 
 
 def dataset_signature(dataset: Any) -> dict[str, Any]:
     """What a resume checks the data against: SHA-256 of every ``meta/`` and data (parquet) file, and
-    each video file's size and SHA-256 of its first and last 64 KiB. Paths are relative to the dataset
+    each video file's size and :func:`~tvfdit.data.feature_cache.sample_sha256` (its first and last
+    64 KiB). Paths are relative to the dataset
     root, so a moved or copied dataset still matches; a changed action, episode or re-encoded video
     does not."""
     root = Path(dataset.root)
@@ -94,7 +90,7 @@ def dataset_signature(dataset: Any) -> dict[str, Any]:
     return {
         "meta": {_relative(p, root): _sha256(p) for p in meta},
         "data": {_relative(p, root): _sha256(p) for p in data},
-        "videos": {_relative(p, root): [p.stat().st_size, _sha256(p, _VIDEO_PROBE)] for p in videos},
+        "videos": {_relative(p, root): [p.stat().st_size, sample_sha256(p)] for p in videos},
     }
 
 
