@@ -60,24 +60,27 @@ def test_run_with_the_model_behind_a_server(capsys):
     assert out["ticks"] >= 10 and out["sources"].get("chunk", 0) > 0
 
 
-def test_run_that_mostly_held_exits_non_zero_with_a_summary(capsys):
-    """The model answers once, then stalls: the watchdog holds most of the run, which is no success."""
+def _stalling_server():
+    """A server whose model answers once, then takes 2.5 s a chunk (5x the robot's watchdog)."""
     from tvfdit.runtime.fakes import FakeModel
     from tvfdit.runtime.server import PolicyServer, ServerConfig, ServerThread
     from tvfdit.runtime.spec import PolicySpec
 
     spec = PolicySpec(image_size=(32, 32))
     model = FakeModel(spec, latency_s=lambda i, tick: 0.0 if i == 0 else 2.5)
-    server = PolicyServer(model, spec, ServerConfig(port=0))
-    with ServerThread(server) as running:
+    return ServerThread(PolicyServer(model, spec, ServerConfig(port=0)))
+
+
+def test_run_that_mostly_held_exits_non_zero_with_a_summary(capsys):
+    """The model answers once, then stalls: the watchdog holds most of the run, which is no success."""
+    with _stalling_server() as running:
         argv = ["run", "--robot", "sim", "--server", running.uri, "--seconds", "2.0"]
         assert main(argv) == 1
     captured = capsys.readouterr()
     assert "watchdog trips 1" in captured.out  # the summary is printed
     assert "error: the watchdog held the robot for" in captured.err
     assert "no new action chunk" in captured.err and "--max-watchdog-share 0.1" in captured.err
-    with ServerThread(PolicyServer(FakeModel(spec, latency_s=lambda i, t: 0.0 if i == 0 else 2.5), spec,
-                                   ServerConfig(port=0))) as running:  # fmt: skip
+    with _stalling_server() as running:
         argv = [
             "run",
             "--robot",
