@@ -126,6 +126,7 @@ class AlohaSim:
             self.config.task, mocap=False, visual_mesh_mm=self.config.visual_mesh_mm
         )
         self.physics = self.env.physics
+        self.spec = scenes.task_spec(self.config.task)
         set_camera_fovy(self.physics, dict(self.config.fovy))
         self._renderer = (
             CameraRenderer(
@@ -170,7 +171,30 @@ class AlohaSim:
     # ------------------------------------------------------------------ beyond the protocol
     @property
     def success(self) -> bool:
-        return self.max_reward >= scenes.MAX_REWARD
+        return self.max_reward >= self.spec.max_reward
+
+    @property
+    def stage_names(self) -> tuple[str, ...]:
+        """Names of reward stages 1 .. max (the task's :attr:`~tvfdit.sim.scenes.TaskSpec.stages`)."""
+        return self.spec.stages
+
+    def task_metrics(self) -> dict[str, float]:
+        """The episode's task figures so far (a lab task's, e.g. the transferred fraction); {} for the
+        generic tasks."""
+        progress = getattr(self.env.task, "progress", None)
+        return dict(progress.metrics()) if progress is not None else {}
+
+    def failure_cause(self) -> str | None:
+        """Why the episode has not succeeded (so far): a task-specific cause if the task saw one
+        (a knocked-over tube), else the stage it stopped before; ``None`` once it succeeded."""
+        if self.success:
+            return None
+        progress = getattr(self.env.task, "progress", None)
+        cause = progress.failure() if progress is not None else None
+        return (
+            cause
+            or f"stopped before stage {self.max_reward + 1} ({self.spec.stage_name(self.max_reward + 1)})"
+        )
 
     def render(self) -> dict[str, np.ndarray]:
         """The configured cameras' images of the current state (rendered once per tick)."""

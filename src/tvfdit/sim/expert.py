@@ -30,105 +30,25 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import mujoco
 import numpy as np
 
 from tvfdit.sim import scenes
 from tvfdit.sim.aloha import AlohaSim, SimConfig
-
-# ------------------------------------------------------------------------------ quaternions (w, x, y, z)
-
-
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product ``a * b`` (apply ``b`` first, then ``a``, in the body frame of ``a``)."""
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ]
-    )
-
-
-def quat_axis_angle(axis: tuple[float, float, float], degrees: float) -> np.ndarray:
-    axis_arr = np.asarray(axis, dtype=np.float64)
-    half = np.deg2rad(degrees) / 2
-    return np.concatenate([[np.cos(half)], np.sin(half) * axis_arr / np.linalg.norm(axis_arr)])
-
-
-def slerp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
-    """Spherical interpolation from ``q0`` (s=0) to ``q1`` (s=1) along the shorter arc."""
-    d = float(np.dot(q0, q1))
-    if d < 0:
-        q1, d = -q1, -d
-    if d > 0.9995:  # nearly equal: normalised lerp
-        q = q0 + s * (q1 - q0)
-        return q / np.linalg.norm(q)
-    theta = np.arccos(d)
-    return (np.sin((1 - s) * theta) * q0 + np.sin(s * theta) * q1) / np.sin(theta)
-
-
-def min_jerk(s: float) -> float:
-    """0 -> 1 with zero velocity and acceleration at both ends."""
-    return s**3 * (10 - 15 * s + 6 * s**2)
-
-
-# ------------------------------------------------------------------------------ plans
-
-
-@dataclass(frozen=True)
-class Waypoint:
-    """The grasp point of one hand at control step ``t``: position (3,), orientation (w, x, y, z), opening 0..1."""
-
-    t: int
-    xyz: tuple[float, ...]
-    quat: tuple[float, ...]
-    grip: float
-
-
-Pose = tuple[np.ndarray, np.ndarray]  # (xyz (3,), quat (4,))
-
-
-def _wp(t: int, xyz: np.ndarray | tuple[float, ...], quat: np.ndarray | tuple, grip: float) -> Waypoint:
-    return Waypoint(t, tuple(float(v) for v in xyz), tuple(float(v) for v in quat), float(grip))
-
-
-def _v(x: float, y: float, z: float) -> np.ndarray:
-    """An offset (3,) in the world frame."""
-    return np.array([x, y, z])
-
-
-def _pitched(side: str, degrees: float) -> np.ndarray:
-    """Orientation of ``side``'s mocap frame with the fingers ``degrees`` below horizontal, pointing
-    towards the other arm (at rest the mocap x axis is level; the left fingers point along +x, the
-    right ones along -x)."""
-    return quat_axis_angle((0, 1, 0), degrees if side == "left" else -degrees)
-
-
-def _x_axis(quat: np.ndarray) -> np.ndarray:
-    """The x axis (3,) of a frame with orientation ``quat``."""
-    r = np.empty(9)
-    mujoco.mju_quat2Mat(r, np.asarray(quat, dtype=np.float64))
-    return r.reshape(3, 3)[:, 0]
-
-
-def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The smallest rotation (quaternion) taking unit vector ``a`` onto unit vector ``b``."""
-    axis = np.cross(a, b)
-    s = np.linalg.norm(axis)
-    if s < 1e-9:
-        return np.array([1.0, 0.0, 0.0, 0.0])
-    return quat_axis_angle(tuple(axis / s), np.rad2deg(np.arctan2(s, float(np.dot(a, b)))))
-
-
-def _rotate(quat: np.ndarray, v: np.ndarray) -> np.ndarray:
-    out = np.empty(3)
-    mujoco.mju_rotVecQuat(out, np.asarray(v, dtype=np.float64), np.asarray(quat, dtype=np.float64))
-    return out
-
+from tvfdit.sim.waypoints import (  # noqa: F401  (re-exported: the plans' vocabulary)
+    Pose,
+    Waypoint,
+    interpolate_waypoints,
+    min_jerk,
+    quat_axis_angle,
+    quat_mul,
+    slerp,
+)
+from tvfdit.sim.waypoints import pitched as _pitched
+from tvfdit.sim.waypoints import rotate as _rotate
+from tvfdit.sim.waypoints import rotation_between as _rotation_between
+from tvfdit.sim.waypoints import v as _v
+from tvfdit.sim.waypoints import wp as _wp
+from tvfdit.sim.waypoints import x_axis as _x_axis
 
 _DOWN = {"left": _pitched("left", 60), "right": _pitched("right", 60)}
 _SIDEWAYS = quat_axis_angle((1, 0, 0), 90)  # left hand on its side: the jaws close along z
@@ -136,7 +56,7 @@ _SIDEWAYS = quat_axis_angle((1, 0, 0), 90)  # left hand on its side: the jaws cl
 _GRASP_Z = {"red_box_joint": 0.035, "red_peg_joint": 0.02, "blue_socket_joint": 0.02}
 # Control step at which the expert looks where the held objects and the hands are (in the joint
 # scene) and re-aims the rest of the plan; the waypoints up to it do not depend on what it sees.
-CHECK = {"transfer_cube": 240, "insertion": 300}
+CHECK = {task: scenes.task_spec(task).checks[0] for task in scenes.GENERIC_TASKS}
 HANDOVER = np.array([0.0, 0.5, 0.25])  # transfer_cube: the right hand brings the cube here
 MEET = np.array([0.0, 0.5, 0.15])  # insertion: the socket waits 10 cm left of it
 # insertion: the peg's centre on the socket's axis, this far from the socket's centre: lined up
@@ -248,45 +168,34 @@ def plan_waypoints(
     task: str,
     poses: dict[str, np.ndarray],
     start: dict[str, Pose],
-    seen: dict[str, np.ndarray] | None = None,
+    seen: dict[str, np.ndarray] | dict[int, dict[str, np.ndarray]] | None = None,
     approach: dict[str, np.ndarray] | None = None,
 ) -> dict[str, list[Waypoint]]:
     """The waypoints of each hand (``{"left": [...], "right": [...]}``) for objects at ``poses``
     (:func:`tvfdit.sim.scenes.object_poses`), from the mocap poses ``start`` (side -> (xyz, quat)).
 
-    ``seen``: what the expert saw in the joint scene at step ``CHECK[task]``, once the hands hold
+    ``seen``: what the expert saw in the joint scene at its check step(s), once the hands hold
     their objects: each object's pose (free joint -> (7,) x, y, z, qw, qx, qy, qz) and each hand's
-    grasp-point pose (``"left"`` / ``"right"`` -> (7,), :func:`tvfdit.sim.scenes.hand_pose`). The
-    waypoints after that step then aim at where the objects really are (those up to it do not
-    depend on ``seen``). ``approach``: side -> (3,) offset of the waypoint above the object a hand
+    grasp-point pose (``"left"`` / ``"right"`` -> (7,), :func:`tvfdit.sim.scenes.hand_pose`). A
+    generic task has one check (:data:`CHECK`) and takes that look itself; a lab task may have
+    several and takes ``{check step: look}`` (:meth:`tvfdit.sim.lab.base.LabTask.plan`). The
+    waypoints after a check then aim at where the objects really are (those up to it do not
+    depend on it). ``approach``: side -> (3,) offset of the waypoint above the object a hand
     goes to first (None: none); the hand then corrects to the grasp itself, so a demonstration shows
     how to recover from an approach that is off.
     """
-    scenes.task_spec(task)
-    plan = _plan_transfer_cube if task == "transfer_cube" else _plan_insertion
+    spec = scenes.task_spec(task)
     zero = np.zeros(3)
     approach = {side: np.asarray((approach or {}).get(side, zero), dtype=np.float64) for side in scenes.HANDS}
+    if spec.lab:
+        looks = seen or {}
+        if any(not isinstance(k, int) for k in looks):
+            raise ValueError(f"{task}: seen must map check steps {spec.checks} to looks")
+        return scenes.lab_task(task).plan(poses, start, looks, approach)
+    if seen and all(isinstance(k, int) for k in seen):  # {check: look} for a generic task
+        seen = seen.get(CHECK[task])
+    plan = _plan_transfer_cube if task == "transfer_cube" else _plan_insertion
     return plan(poses, start, seen, approach)
-
-
-def interpolate_waypoints(waypoints: list[Waypoint], n_steps: int) -> np.ndarray:
-    """(n_steps, 8): per control step t, the pose (xyz, quat) and opening to reach at its end (time t+1)."""
-    out = np.empty((n_steps, 8))
-    times = [w.t for w in waypoints]
-    if times != sorted(times) or times[0] != 0 or times[-1] < n_steps:
-        raise ValueError(f"waypoint times {times} must rise from 0 to at least {n_steps}")
-    seg = 0
-    for t in range(n_steps):
-        now = t + 1
-        while waypoints[seg + 1].t < now:
-            seg += 1
-        w0, w1 = waypoints[seg], waypoints[seg + 1]
-        s = (now - w0.t) / (w1.t - w0.t)
-        m = min_jerk(s)
-        out[t, :3] = np.asarray(w0.xyz) + m * (np.asarray(w1.xyz) - np.asarray(w0.xyz))
-        out[t, 3:7] = slerp(np.asarray(w0.quat), np.asarray(w1.quat), m)
-        out[t, 7] = w0.grip + m * (w1.grip - w0.grip)
-    return out
 
 
 # ------------------------------------------------------------------------------ execution
@@ -316,7 +225,7 @@ class ExpertEpisode:
 
     @property
     def success(self) -> bool:
-        return self.max_reward >= scenes.MAX_REWARD
+        return self.max_reward >= scenes.task_spec(self.task).max_reward
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -374,9 +283,11 @@ class ScriptedExpert:
         best = 0
         previous = self._mocap.task.get_qpos(self._mocap.physics)  # (14,) the mocap scene's joints
         reached = self._twin.task.get_qpos(self._twin.physics)  # (14,) the joint scene's
+        looks: dict[int, dict[str, np.ndarray]] = {}
         for t in range(n):
-            if t == CHECK[self.task]:  # look where the objects and hands are; re-aim the rest of the plan
-                plan = plan_waypoints(self.task, poses, start, self._look(self._twin.physics), approach)
+            if t in self.spec.checks:  # look where the objects and hands are; re-aim the rest of the plan
+                looks[t] = self._look(self._twin.physics)
+                plan = plan_waypoints(self.task, poses, start, looks, approach)
                 left, right = interpolate_waypoints(plan["left"], n), interpolate_waypoints(plan["right"], n)
             step = self._mocap.step(np.concatenate([left[t], right[t]]))  # (16,)
             best = max(best, int(step.reward))

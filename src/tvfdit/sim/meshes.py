@@ -17,6 +17,7 @@ merging on a 2 mm grid takes them to 840 and every mesh's error is bounded by th
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -63,16 +64,33 @@ def cluster_vertices(verts: np.ndarray, faces: np.ndarray, cell: float) -> tuple
     return centres[used], tri.reshape(-1, 3).astype(np.int32)
 
 
-def light_visual_model(xml_path: str | Path, visual_mesh_mm: float = VISUAL_MESH_MM) -> mujoco.MjModel:
-    """The model of ``xml_path`` with light drawn twins of its fine meshes (see the module text);
-    ``visual_mesh_mm = 0`` compiles the file as it is."""
+@dataclass(frozen=True)
+class SceneXML:
+    """A scene given as MJCF text rather than a file (the lab tasks compose theirs); its includes
+    and mesh directory must be absolute paths."""
+
+    text: str
+    name: str = "scene"
+
+
+def light_visual_model(
+    xml_path: str | Path | SceneXML, visual_mesh_mm: float = VISUAL_MESH_MM
+) -> mujoco.MjModel:
+    """The model of ``xml_path`` (a file, or :class:`SceneXML` text) with light drawn twins of its
+    fine meshes (see the module text); ``visual_mesh_mm = 0`` compiles the scene as it is."""
     import mujoco
 
     check_visual_mesh_mm(visual_mesh_mm)
-    original = mujoco.MjModel.from_xml_path(str(xml_path))
+    if isinstance(xml_path, SceneXML):
+        original = mujoco.MjModel.from_xml_string(xml_path.text)
+    else:
+        original = mujoco.MjModel.from_xml_path(str(xml_path))
     if visual_mesh_mm == 0:
         return original
-    spec = mujoco.MjSpec.from_file(str(xml_path))
+    if isinstance(xml_path, SceneXML):
+        spec = mujoco.MjSpec.from_string(xml_path.text)
+    else:
+        spec = mujoco.MjSpec.from_file(str(xml_path))
     cell = visual_mesh_mm / 1000.0
     twins: dict[int, str] = {}  # mesh id -> its light twin's name (a mesh may serve several geoms)
     for g in range(original.ngeom):

@@ -11,16 +11,17 @@ import json
 from pathlib import Path
 
 VARIANTS = ("irrelevant", "concise", "detailed")
+IRRELEVANT = "this is a test sentence that is not related to the robot's task."  # the paper's prompt (a)
 DEFAULT_VARIANT = "concise"
 
 PROMPTS: dict[str, dict[str, str]] = {
     "transfer_cube": {
-        "irrelevant": "do something",
+        "irrelevant": IRRELEVANT,
         "concise": "transfer the cube",
         "detailed": "pick up the red cube with the right arm and hand it over to the left arm",
     },
     "insertion": {
-        "irrelevant": "do something",
+        "irrelevant": IRRELEVANT,
         "concise": "insert the peg into the socket",
         "detailed": (
             "pick up the red peg with the right arm and the blue socket with the left arm, "
@@ -32,10 +33,18 @@ PROMPTS: dict[str, dict[str, str]] = {
 PROMPTS_FILE = "meta/prompts.json"
 
 
-def prompt_variants(task: str) -> dict[str, str]:
-    """``{"irrelevant": ..., "concise": ..., "detailed": ...}`` for a sim task."""
+def prompt_variants(task: str, seed: int | None = None) -> dict[str, str]:
+    """``{"irrelevant": ..., "concise": ..., "detailed": ...}`` for a sim task; for a task whose
+    prompts name a per-episode choice (``tube_arrangement_hole``: the target hole), those of
+    ``seed``'s episode (``seed=None``: the task's general wording)."""
+    from tvfdit.sim import scenes
+
+    if task in scenes.LAB_TASKS:
+        return scenes.lab_task(task).prompt_variants(seed)
     if task not in PROMPTS:
-        raise ValueError(f"no prompts for task {task!r}; tasks with prompts: {list(PROMPTS)}")
+        raise ValueError(
+            f"no prompts for task {task!r}; tasks with prompts: {list(PROMPTS) + list(scenes.LAB_TASKS)}"
+        )
     return dict(PROMPTS[task])
 
 

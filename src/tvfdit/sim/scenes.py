@@ -35,20 +35,47 @@ from gym_aloha.tasks.sim import InsertionTask, TransferCubeTask
 from gym_aloha.tasks.sim_end_effector import InsertionEndEffectorTask, TransferCubeEndEffectorTask
 from gym_aloha.utils import sample_box_pose, sample_insertion_pose
 
-from tvfdit.sim.meshes import VISUAL_MESH_MM, light_visual_model
+from tvfdit.sim.meshes import VISUAL_MESH_MM, SceneXML, light_visual_model
 
-TASKS = ("transfer_cube", "insertion")
+GENERIC_TASKS = ("transfer_cube", "insertion")  # gym-aloha's scenes
+LAB_TASKS = (
+    "tube_cleaning",
+    "tube_arrangement",
+    "tube_arrangement_hole",
+    "powder_transfer",
+)  # tvfdit.sim.lab
+TASKS = GENERIC_TASKS + LAB_TASKS
 CONTROL_DT = 0.02  # s per control step (50 Hz); the physics runs 10 sub-steps of 2 ms
-MAX_REWARD = 4
+MAX_REWARD = 4  # the generic tasks' top stage; a lab task's is len(its stages)
 
 
 @dataclass(frozen=True)
 class TaskSpec:
-    """What distinguishes the tasks: scene files, movable objects (their free joints), episode length."""
+    """What distinguishes the tasks: scenes, movable objects (their free joints), episode length,
+    the names of the reward stages and the steps at which the scripted expert looks and re-aims.
+
+    ``stages[i]`` names reward stage ``i + 1`` (stage 0: nothing yet); the last stage is success.
+    ``checks``: control steps at which the expert reads the joint scene (objects and hands) and
+    re-plans the rest of its waypoints (:class:`tvfdit.sim.expert.ScriptedExpert`).
+    """
 
     name: str
     objects: tuple[str, ...]  # free joints of the movable objects, in the order of the pose sampler
-    episode_len: int  # control steps of a scripted demonstration (8 s at 50 Hz)
+    episode_len: int  # control steps of a scripted demonstration (400 = 8 s at 50 Hz)
+    stages: tuple[str, ...]
+    checks: tuple[int, ...]
+    lab: bool = False  # a tvfdit.sim.lab task (composed scene) rather than one of gym-aloha's
+
+    @property
+    def max_reward(self) -> int:
+        """The top reward stage: the task is solved when an episode reaches it."""
+        return len(self.stages)
+
+    def stage_name(self, stage: int) -> str:
+        """``"0: nothing"`` .. ``"4: transferred"``: a stage with its name, for reports."""
+        if not 0 <= stage <= self.max_reward:
+            raise ValueError(f"{self.name} has reward stages 0..{self.max_reward}, not {stage}")
+        return "nothing" if stage == 0 else self.stages[stage - 1]
 
     @property
     def joint_xml(self) -> str:
@@ -59,37 +86,65 @@ class TaskSpec:
         return f"bimanual_viperx_end_effector_{self.name}.xml"
 
 
-TASK_SPECS = {
-    "transfer_cube": TaskSpec("transfer_cube", ("red_box_joint",), 400),
-    "insertion": TaskSpec("insertion", ("red_peg_joint", "blue_socket_joint"), 400),
+_GENERIC_SPECS = {
+    "transfer_cube": TaskSpec(
+        "transfer_cube",
+        ("red_box_joint",),
+        400,
+        ("right hand touches the cube", "cube lifted", "left hand touches the cube", "handed over"),
+        (240,),
+    ),
+    "insertion": TaskSpec(
+        "insertion",
+        ("red_peg_joint", "blue_socket_joint"),
+        400,
+        ("peg or socket touched", "both grasped", "peg touches socket", "peg inserted"),
+        (300,),
+    ),
 }
 
 
 def task_spec(task: str) -> TaskSpec:
-    if task not in TASK_SPECS:
-        raise ValueError(f"unknown sim task {task!r}; choose one of {list(TASK_SPECS)}")
-    return TASK_SPECS[task]
+    if task in _GENERIC_SPECS:
+        return _GENERIC_SPECS[task]
+    if task in LAB_TASKS:
+        return lab_task(task).spec
+    raise ValueError(f"unknown sim task {task!r}; choose one of {list(TASKS)}")
+
+
+def lab_task(task: str) -> Any:
+    """The :class:`tvfdit.sim.lab.base.LabTask` of a lab task (its module is imported on first use)."""
+    if task not in LAB_TASKS:
+        raise ValueError(f"{task!r} is not a lab task; lab tasks: {list(LAB_TASKS)}")
+    from tvfdit.sim.lab import get_lab_task
+
+    return get_lab_task(task)
 
 
 def object_poses(task: str, seed: int) -> dict[str, np.ndarray]:
     """The initial pose (x, y, z, qw, qx, qy, qz) of each movable object for ``seed``.
 
-    Uses the package's samplers (``sample_box_pose`` / ``sample_insertion_pose``), which draw from
-    ``np.random.RandomState(seed)``: the same seed gives the same poses as gym-aloha's own envs.
+    Generic tasks use the package's samplers (``sample_box_pose`` / ``sample_insertion_pose``),
+    which draw from ``np.random.RandomState(seed)``: the same seed gives the same poses as
+    gym-aloha's own envs. A lab task's sampler may place more free bodies than its ``objects``
+    (the granules of ``powder_transfer``).
     """
     if not 0 <= int(seed) < 2**32:
         raise ValueError(f"seed={seed} must be in [0, 2**32)")
     spec = task_spec(task)
+    if spec.lab:
+        return lab_task(task).sample_poses(int(seed))
     poses = (sample_box_pose(int(seed)),) if task == "transfer_cube" else sample_insertion_pose(int(seed))
     return {name: np.asarray(p, dtype=np.float64) for name, p in zip(spec.objects, poses)}
 
 
-def load_physics(xml_name: str, visual_mesh_mm: float = VISUAL_MESH_MM) -> dm_mujoco.Physics:
+def load_physics(xml: str | SceneXML, visual_mesh_mm: float = VISUAL_MESH_MM) -> dm_mujoco.Physics:
     """A ``dm_control.mujoco.Physics`` of one of gym-aloha's scenes, with shadows and multisampling
     off (the scene asks for a 4096 shadow map and 4x MSAA; without them rendering is ~6x faster) and
     the arms drawn with light meshes merged on a ``visual_mesh_mm`` grid (0: the scene's own meshes;
-    :mod:`tvfdit.sim.meshes`: the physics is the same either way)."""
-    model = light_visual_model(ASSETS_DIR / xml_name, visual_mesh_mm)
+    :mod:`tvfdit.sim.meshes`: the physics is the same either way). ``xml``: the name of one of
+    the package's scene files, or a lab task's composed scene (:class:`tvfdit.sim.meshes.SceneXML`)."""
+    model = light_visual_model(xml if isinstance(xml, SceneXML) else ASSETS_DIR / xml, visual_mesh_mm)
     physics = dm_mujoco.Physics.from_model(dm_wrapper.MjModel(model))
     physics.model.vis.quality.shadowsize = 0
     physics.model.vis.quality.offsamples = 0
@@ -249,13 +304,19 @@ def make_environment(
     """``dm_control.rl.control.Environment`` of the joint (or mocap) scene of ``task``; set
     ``env.task.poses`` before ``env.reset()``. ``visual_mesh_mm`` as in :func:`load_physics`."""
     spec = task_spec(task)
-    physics = load_physics(spec.mocap_xml if mocap else spec.joint_xml, visual_mesh_mm)
+    if spec.lab:
+        lab = lab_task(task)
+        physics = load_physics(lab.scene_xml(mocap), visual_mesh_mm)
+        dm_task = lab.dm_task(mocap)
+    else:
+        physics = load_physics(spec.mocap_xml if mocap else spec.joint_xml, visual_mesh_mm)
+        dm_task = _TASK_CLASSES[task, mocap]()
     if mocap:
         stiffen_welds(physics)
         spring_forearm_rolls(physics)
     return control.Environment(
         physics,
-        _TASK_CLASSES[task, mocap](),
+        dm_task,
         time_limit=float("inf"),
         control_timestep=CONTROL_DT,
         flat_observation=False,
