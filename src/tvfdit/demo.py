@@ -101,6 +101,7 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
     from tvfdit.runtime.policy_io import load_inference
     from tvfdit.sim import RecordConfig, prompt_variants, record_dataset
     from tvfdit.sim.aloha import normalize_fovy
+    from tvfdit.sim.prompts import per_episode, prompt_mapping
     from tvfdit.sim.record import RecordResult
     from tvfdit.train.config import get_train_preset
     from tvfdit.train.trainer import Trainer, seeded_policy
@@ -134,11 +135,13 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
             workers = cfg.record_workers or min(os.cpu_count() or 1, 4)
             expert = record_dataset(rec_cfg, resume=True, progress=progress, workers=workers)
     dataset = LeRobotV3Dataset(data_dir)
+    # a task whose prompt names a per-episode choice trains on each episode's own prompt
+    train_prompt = prompt_mapping(data_dir, cfg.prompt_variant) if per_episode(cfg.task) else prompt
 
     with _stage("feature cache", timings, log):
         if policy_cfg.encoder.per_frame_features:  # SmolVLM2 trains online
             samples = TrainingSamples(
-                dataset, SampleConfig.from_policy(policy_cfg, prompt=prompt), load_images=False
+                dataset, SampleConfig.from_policy(policy_cfg, prompt=train_prompt), load_images=False
             )
             policy = seeded_policy(
                 policy_cfg, cfg.seed
@@ -170,7 +173,7 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
                 policy_cfg,
                 dataset,
                 train_dir,
-                prompt=prompt,
+                prompt=train_prompt,
                 cache="auto",
                 resume=True,
                 progress=progress,
@@ -184,6 +187,7 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
         rcfg = RolloutConfig(prompt=prompt, query_every=cfg.query_every, max_steps=cfg.eval_max_steps)
         ecfg = EvalConfig(
             task=cfg.task, episodes=cfg.eval_episodes, seed=cfg.eval_seed, videos=cfg.videos,
+            prompt_variant=cfg.prompt_variant if per_episode(cfg.task) else None,
             **recorded_scene(train_dir / "policy"),
         )  # fmt: skip
         meta = read_checkpoint_meta(train_dir / "policy").summary()
@@ -262,6 +266,9 @@ def _report(cfg, timings, wall, expert, episodes, history, evaluation, prompt, p
                 "success_rate",
                 "success_rate_wilson95",
                 "reward_stages",
+                "stage_names",
+                "failure_causes",
+                "task_metrics_mean",
                 "videos",
                 "plots",
             )
@@ -309,7 +316,14 @@ def _markdown(r: dict[str, Any]) -> str:
         )
     lines += [
         f"- **success {e['successes']}/{e['episodes']} = {e['success_rate']:.0%}** (95% Wilson interval {lo:.0%} - {hi:.0%})",
-        f"- reward stages: {e['reward_stages']}",
+        "- top reward stage reached: "
+        + ", ".join(f"{k} {e['stage_names'][k]}: {n}" for k, n in e["reward_stages"].items()),
+        *(
+            ["- failure causes: " + "; ".join(f"{c}: {n}" for c, n in e["failure_causes"].items())]
+            if e["failure_causes"]
+            else []
+        ),
+        *[f"- mean {k.replace('_', ' ')}: {v:.3g}" for k, v in e["task_metrics_mean"].items()],
         f"- wall time {r['wall_seconds'] / 60:.1f} min: "
         + ", ".join(f"{k} {v:.0f} s" for k, v in r["stage_seconds"].items()),
         f"- machine: {r['machine']['cpu']}, {r['machine']['cpu_threads']} torch threads"

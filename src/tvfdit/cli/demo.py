@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 
 from tvfdit.cli.options import add_policy_overrides
+from tvfdit.sim.names import TASKS
 
 # demo flag -> (policy field, type, what it is): each is a shorthand for --set field=value
 _ALIASES: dict[str, tuple[str, type, str]] = {
@@ -42,7 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "demo", help="record sim demonstrations, build the feature cache, train, evaluate, report"
     )
     p.add_argument("--out", type=Path, default=d.out)
-    p.add_argument("--task", default=d.task, help="transfer_cube | insertion")
+    p.add_argument("--task", default=d.task, choices=TASKS, help=f"the sim task (default {d.task})")
     p.add_argument("--preset", default=d.preset, help="tiny-demo (CPU, default) | tiny | paper (GPU) | ...")
     p.add_argument(
         "--weights",

@@ -10,12 +10,15 @@ from typing import Any
 
 from tvfdit.cli.cameras import VIDEO_PREFIX, add_camera_option, parse_cameras
 from tvfdit.cli.options import DTYPES
+from tvfdit.sim.names import TASKS
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="closed-loop rollouts in simulation: success rate, videos, plots, report")
     p.add_argument("--checkpoint", type=Path, required=True, help="policy checkpoint (save_pretrained)")
-    p.add_argument("--task", default="transfer_cube", help="transfer_cube | insertion")
+    p.add_argument(
+        "--task", default="transfer_cube", choices=TASKS, help="the sim task (default transfer_cube)"
+    )
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--seed", type=int, default=100_000, help="episode i starts from seed + i")
     p.add_argument("--out", type=Path, default=None, help="report folder (default: runs/eval/<task>)")
@@ -25,16 +28,24 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="task prompt (default: the checkpoint's training prompt if it was trained on one, "
         "else the task's concise prompt)",
     )
+    p.add_argument("--prompt-variant", default=None, choices=("irrelevant", "concise", "detailed"),
+                   help="each episode's prompt is the task's prompt of this granularity for its seed "
+                        "(default for tube_arrangement_hole, whose prompt names the target hole: the "
+                        "variant the checkpoint was trained on)")  # fmt: skip
     p.add_argument("--query-every", type=int, default=1, help="ticks between inference requests")
     p.add_argument("--latency-ticks", type=int, default=0, help="simulated model latency in ticks")
     p.add_argument("--ensemble", choices=("temporal", "newest"), default="temporal")
     p.add_argument("--m", type=float, default=0.01, help="temporal ensembling exponent, w_i = exp(-m i)")
-    p.add_argument(
-        "--disturb-step", type=int, default=None, help="move the object at this step (paper Fig. 6)"
-    )
-    p.add_argument(
-        "--disturb-offset", type=float, nargs=3, default=(0.05, 0.05, 0.0), metavar=("DX", "DY", "DZ")
-    )
+    p.add_argument("--disturb-step", type=int, default=None,
+                   help="disturb an object at this step (paper Fig. 6): move it (--disturb-offset) and/or "
+                        "turn it (--disturb-rotate)")  # fmt: skip
+    p.add_argument("--disturb-offset", type=float, nargs=3, default=None, metavar=("DX", "DY", "DZ"),
+                   help="metres to move the object by (default 0.05 0.05 0, or none with --disturb-rotate)")  # fmt: skip
+    p.add_argument("--disturb-rotate", type=float, default=0.0, metavar="DEG",
+                   help="degrees to turn the object by: in the grip of the hand holding it (tube_cleaning: "
+                        "the tube in the left hand), else about the vertical")  # fmt: skip
+    p.add_argument("--disturb-object", default=None, metavar="JOINT",
+                   help="the object's free joint (default: the task's first object)")  # fmt: skip
     p.add_argument("--videos", type=int, default=2, help="how many episodes to write as MP4")
     p.add_argument("--fovy", default=None, metavar="CAMERA=DEGREES[,...]",
                    help="cameras' fields of view (default: those the checkpoint's training data was "
@@ -95,7 +106,13 @@ def with_scene_cameras(infer: Any, spec: Any, scene: dict[str, str]) -> tuple[An
 
 def run(args: argparse.Namespace) -> int:
     from tvfdit.config import ConfigError
-    from tvfdit.eval.evaluate import EvalConfig, default_prompt, evaluate, recorded_scene
+    from tvfdit.eval.evaluate import (
+        EvalConfig,
+        default_prompt,
+        default_prompt_variant,
+        evaluate,
+        recorded_scene,
+    )
     from tvfdit.eval.rollout import Disturbance, RolloutConfig
     from tvfdit.models.checkpoint_meta import read_checkpoint_meta
     from tvfdit.runtime.ensemble import EnsembleConfig
@@ -104,9 +121,15 @@ def run(args: argparse.Namespace) -> int:
 
     infer = load_inference(args.checkpoint, device=args.device, seed=0, dtype=args.dtype)
     policy_fn, spec = with_scene_cameras(infer, infer.spec, scene_cameras(infer.spec, args.cameras))
-    disturbance = (
-        Disturbance(args.disturb_step, tuple(args.disturb_offset)) if args.disturb_step is not None else None
-    )
+    disturbance = None
+    if args.disturb_step is not None:
+        offset = args.disturb_offset or ((0.0, 0.0, 0.0) if args.disturb_rotate else (0.05, 0.05, 0.0))
+        disturbance = Disturbance(args.disturb_step, tuple(offset), args.disturb_object, args.disturb_rotate)
+    elif args.disturb_offset is not None or args.disturb_rotate or args.disturb_object is not None:
+        raise ConfigError("--disturb-offset / --disturb-rotate / --disturb-object need --disturb-step N")
+    variant = args.prompt_variant
+    if variant is None and args.prompt is None:
+        variant = default_prompt_variant(args.checkpoint, args.task)
     rcfg = RolloutConfig(
         prompt=args.prompt if args.prompt is not None else default_prompt(args.checkpoint, args.task),
         query_every=args.query_every,
@@ -121,7 +144,14 @@ def run(args: argparse.Namespace) -> int:
             scene["fovy"] = parse_fovy(args.fovy)
         if args.visual_mesh_mm is not None:
             scene["visual_mesh_mm"] = args.visual_mesh_mm
-        ecfg = EvalConfig(task=args.task, episodes=args.episodes, seed=args.seed, videos=args.videos, **scene)
+        ecfg = EvalConfig(
+            task=args.task,
+            episodes=args.episodes,
+            seed=args.seed,
+            videos=args.videos,
+            prompt_variant=variant,
+            **scene,
+        )
     except ValueError as err:
         raise ConfigError(str(err)) from err
     report = evaluate(policy_fn, spec, rcfg, ecfg, out, meta=read_checkpoint_meta(args.checkpoint).summary())

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-_TASKS = ("transfer_cube", "insertion")
+from tvfdit.sim.names import TASKS as _TASKS
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -3,8 +3,10 @@ videos, joint-trajectory and end-effector plots, ``report.json`` and ``report.md
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
+from collections import Counter
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -27,9 +29,18 @@ class EvalConfig:
     videos: int = 2  # the first ``videos`` episodes are written as MP4
     fovy: tuple[tuple[str, float], ...] = ()  # (camera, degrees): as the training data was recorded
     visual_mesh_mm: float = VISUAL_MESH_MM  # the drawn meshes' grid (tvfdit.sim.meshes): as recorded
+    # None: every episode uses the rollout's prompt; a variant (irrelevant / concise / detailed): each
+    # episode uses the task's prompt of that variant for its seed (tube_arrangement_hole names the hole)
+    prompt_variant: str | None = None
 
     def __post_init__(self) -> None:
         from tvfdit.sim.aloha import normalize_fovy
+        from tvfdit.sim.prompts import VARIANTS
+
+        if self.prompt_variant is not None and self.prompt_variant not in VARIANTS:
+            raise ConfigError(
+                f"EvalConfig.prompt_variant={self.prompt_variant!r}: use one of {list(VARIANTS)}"
+            )
 
         object.__setattr__(self, "fovy", normalize_fovy(self.fovy))
         check_visual_mesh_mm(self.visual_mesh_mm, "EvalConfig.")
@@ -62,6 +73,30 @@ def default_prompt(checkpoint: str | Path, task: str) -> str:
 
     trained = read_checkpoint_meta(checkpoint).trained_prompts
     return trained[0] if len(trained) == 1 else prompt_variants(task)["concise"]
+
+
+def default_prompt_variant(checkpoint: str | Path, task: str, probe_seeds: int = 64) -> str | None:
+    """For a task whose prompts name a per-episode choice: the variant whose per-seed prompts the
+    checkpoint was trained on (``concise`` if none matches); ``None`` for every other task."""
+    from tvfdit.models.checkpoint_meta import read_checkpoint_meta
+    from tvfdit.sim.prompts import DEFAULT_VARIANT, VARIANTS, per_episode, prompt_variants
+
+    if not per_episode(task):
+        return None
+    trained = set(read_checkpoint_meta(checkpoint).trained_prompts)
+    for variant in VARIANTS:
+        if trained and trained <= {prompt_variants(task, s)[variant] for s in range(probe_seeds)}:
+            return variant
+    return DEFAULT_VARIANT
+
+
+def episode_prompt(rollout_config: RolloutConfig, config: EvalConfig, seed: int) -> str:
+    """The prompt of the episode of ``seed``: the rollout's, or the task's of ``config.prompt_variant``."""
+    if config.prompt_variant is None:
+        return rollout_config.prompt
+    from tvfdit.sim.prompts import per_episode, prompt_variants
+
+    return prompt_variants(config.task, seed if per_episode(config.task) else None)[config.prompt_variant]
 
 
 def write_video(frames: list[np.ndarray], path: Path, fps: int = 50) -> Path:
@@ -129,7 +164,11 @@ def run_episodes(
     ) as sim:
         bar = tqdm(range(config.episodes), desc=f"eval {config.task}", unit="ep", disable=not progress)
         for i in bar:
-            r = rollout(sim, infer, spec, rollout_config, seed=config.seed + i, video=i < config.videos)
+            seed = config.seed + i
+            episode_config = dataclasses.replace(
+                rollout_config, prompt=episode_prompt(rollout_config, config, seed)
+            )
+            r = rollout(sim, infer, spec, episode_config, seed=seed, video=i < config.videos)
             results.append(r)
             if r.frames:
                 name = f"videos/episode_{i:03d}_seed{r.seed}_{'success' if r.success else 'fail'}.mp4"
@@ -157,8 +196,13 @@ def build_report(
 ) -> dict[str, Any]:
     """The report's figures: success rate with its 95% Wilson interval, reward stages, the settings,
     the episodes."""
+    from tvfdit.sim.scenes import task_spec
+
+    stages = task_spec(config.task)
     successes = sum(r.success for r in results)
     lo, hi = wilson_interval(successes, len(results))
+    histogram = stage_distribution([r.max_reward for r in results], stages.max_reward)
+    metric_names = sorted({k for r in results for k in r.metrics})
     return {
         "task": config.task,
         "episodes": len(results),
@@ -166,8 +210,14 @@ def build_report(
         "successes": successes,
         "success_rate": successes / len(results),
         "success_rate_wilson95": [lo, hi],
-        "reward_stages": {str(k): v for k, v in stage_distribution([r.max_reward for r in results]).items()},
-        "prompt": rollout_config.prompt,
+        "reward_stages": {str(k): v for k, v in histogram.items()},
+        "stage_names": {str(k): stages.stage_name(k) for k in histogram},
+        "failure_causes": dict(Counter(r.failure for r in results if r.failure).most_common()),
+        "task_metrics_mean": {
+            k: float(np.mean([r.metrics[k] for r in results if k in r.metrics])) for k in metric_names
+        },
+        "prompt": rollout_config.prompt if config.prompt_variant is None else None,
+        "prompt_variant": config.prompt_variant,
         "camera_fovy": dict(config.fovy),
         "visual_mesh_mm": config.visual_mesh_mm,
         "rollout": {
@@ -182,11 +232,16 @@ def build_report(
 
 def render_markdown(r: dict[str, Any]) -> str:
     lo, hi = r["success_rate_wilson95"]
+    prompt = (
+        f"`{r['prompt']}`"
+        if r.get("prompt") is not None
+        else f"the task's {r['prompt_variant']} prompt of each episode"
+    )
     lines = [
         f"# Evaluation: {r['task']}",
         "",
         f"- success: **{r['successes']}/{r['episodes']} = {r['success_rate']:.0%}** (95% Wilson interval {lo:.0%} - {hi:.0%})",
-        f"- prompt: `{r['prompt']}`",
+        f"- prompt: {prompt}",
     ]
     for key in ("checkpoint", "encoder_weights", "preset"):
         if key in r:
@@ -197,13 +252,21 @@ def render_markdown(r: dict[str, Any]) -> str:
         f"ensembling {ro['ensemble']['mode']} (m = {ro['ensemble']['m']})"
     )
     if ro["disturbance"]:
-        d = ro["disturbance"]
-        lines.append(f"- disturbance: object moved by {d['offset']} m at step {d['step']}")
+        from tvfdit.eval.rollout import Disturbance
+
+        lines.append(f"- disturbance: {Disturbance(**ro['disturbance']).describe()}")
+    for name, value in r.get("task_metrics_mean", {}).items():
+        lines.append(f"- mean {name.replace('_', ' ')}: {value:.3g}")
+    names = r.get("stage_names", {})
     lines += ["", "| top reward stage | episodes |", "|---|---|"]
-    lines += [f"| {k} | {v} |" for k, v in r["reward_stages"].items()]
-    lines += ["", "| seed | success | max reward | steps |", "|---|---|---|---|"]
+    lines += [f"| {k}: {names.get(k, '')} | {v} |" for k, v in r["reward_stages"].items()]
+    if r.get("failure_causes"):
+        lines += ["", "| failure cause | episodes |", "|---|---|"]
+        lines += [f"| {cause} | {n} |" for cause, n in r["failure_causes"].items()]
+    lines += ["", "| seed | success | top stage | steps | failure |", "|---|---|---|---|---|"]
     lines += [
-        f"| {e['seed']} | {'yes' if e['success'] else 'no'} | {e['max_reward']} | {e['steps']} |"
+        f"| {e['seed']} | {'yes' if e['success'] else 'no'} | {e['max_reward']}: {e.get('stage', '')} | {e['steps']} "
+        f"| {e.get('failure') or ''} |"
         for e in r["per_episode"]
     ]
     lines += media_markdown(r["videos"])

@@ -28,15 +28,31 @@ InferFn = Callable[[dict[str, Any]], np.ndarray]
 
 @dataclass(frozen=True)
 class Disturbance:
-    """Move object ``name`` (None: the task's first object) by ``offset`` (dx, dy, dz) metres at ``step``."""
+    """At ``step``, move object ``name`` (None: the task's first object) by ``offset`` (dx, dy, dz)
+    metres and turn it by ``rotate_deg`` degrees: in the grip of the hand holding it, or about the
+    vertical if no hand does (:meth:`tvfdit.sim.aloha.AlohaSim.rotate_object`; the paper's Fig. 6
+    turns the tube the left hand holds)."""
 
     step: int
     offset: tuple[float, float, float] = (0.05, 0.05, 0.0)
     name: str | None = None
+    rotate_deg: float = 0.0
 
     def __post_init__(self) -> None:
         if self.step < 0:
             raise ConfigError(f"Disturbance.step={self.step} must be >= 0")
+        if not np.isfinite(self.rotate_deg) or not np.all(np.isfinite(self.offset)):
+            raise ConfigError(
+                f"Disturbance: offset {self.offset} and rotate_deg {self.rotate_deg} must be finite"
+            )
+
+    def describe(self) -> str:
+        parts = []
+        if any(self.offset):
+            parts.append(f"moved by {tuple(self.offset)} m")
+        if self.rotate_deg:
+            parts.append(f"turned by {self.rotate_deg:g} degrees")
+        return f"{self.name or 'the first object'} {' and '.join(parts) or 'left alone'} at step {self.step}"
 
 
 @dataclass(frozen=True)
@@ -74,12 +90,20 @@ class EpisodeResult:
     actions: np.ndarray  # (T, 14)
     ee: dict[str, np.ndarray]  # arm -> (T, 3)
     frames: list[np.ndarray] | None  # video frames (H, W', 3), when recorded
+    prompt: str = ""
+    stage: str = ""  # the name of the top stage reached
+    failure: str | None = None  # why it failed: a task-specific cause, or the stage it stopped before
+    metrics: dict[str, float] = field(default_factory=dict)  # the task's own figures (a lab task's)
 
     def summary(self) -> dict[str, Any]:
         return {
             "seed": self.seed,
+            "prompt": self.prompt,
             "success": self.success,
             "max_reward": self.max_reward,
+            "stage": self.stage,
+            "failure": self.failure,
+            "metrics": self.metrics,
             "steps": self.steps,
             "holds": self.holds,
             "safety_limited_ticks": self.limited,
@@ -154,7 +178,7 @@ class _Trace:
         for arm, pos in sim.end_effector_positions().items():
             self.ee.setdefault(arm, []).append(pos)
 
-    def result(self, sim: Any, seed: int, video: bool) -> EpisodeResult:
+    def result(self, sim: Any, seed: int, video: bool, prompt: str) -> EpisodeResult:
         return EpisodeResult(
             seed=seed,
             success=bool(sim.success),
@@ -168,14 +192,21 @@ class _Trace:
             actions=np.stack(self.actions),
             ee={arm: np.stack(v) for arm, v in self.ee.items()},
             frames=self.frames if video else None,
+            prompt=prompt,
+            stage=sim.spec.stage_name(int(sim.max_reward)),
+            failure=sim.failure_cause(),
+            metrics=sim.task_metrics(),
         )
 
 
 def _disturb(sim: Any, d: Disturbance) -> None:
     name = d.name or sim.object_names[0]
-    pose = sim.object_pose(name)
-    pose[:3] += np.asarray(d.offset)
-    sim.set_object_pose(name, pose)
+    if any(d.offset):
+        pose = sim.object_pose(name)
+        pose[:3] += np.asarray(d.offset)
+        sim.set_object_pose(name, pose)
+    if d.rotate_deg:
+        sim.rotate_object(name, d.rotate_deg)
 
 
 def _model_input(
@@ -218,4 +249,4 @@ def rollout(
         trace.add(sim, obs["qpos"], last, n_clamped, n_limited)
         if config.stop_on_success and sim.success:
             break
-    return trace.result(sim, seed, video)
+    return trace.result(sim, seed, video, config.prompt)

@@ -21,12 +21,13 @@ if sys.platform.startswith("linux"):
     os.environ.setdefault("MUJOCO_GL", "egl")
 
 
-def _load_triton_first() -> None:
+def load_triton_first() -> None:
     """Load Triton's native library (shipped with CUDA builds of torch) before dm_control's GL stack.
 
     Triton's library and the Mesa EGL driver that dm_control loads each carry their own LLVM; when
     Triton comes second (torch imports it lazily, e.g. on the first ``torch.compile`` or ``torch._dynamo``
-    use) the process segfaults. Loaded first, both work.
+    use) the process segfaults. Loaded first, both work. :mod:`tvfdit.sim.scenes` calls it before it
+    imports dm_control, so importing the package itself stays light (the CLI reads the task names).
     """
     import contextlib
     import importlib.util
@@ -36,10 +37,8 @@ def _load_triton_first() -> None:
             importlib.import_module("triton")
 
 
-_load_triton_first()
-
 _EXPORTS = {
-    "TASKS": "scenes",
+    "TASKS": "names",
     "object_poses": "scenes",
     "SimConfig": "aloha",
     "AlohaSim": "aloha",

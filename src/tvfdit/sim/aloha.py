@@ -230,6 +230,40 @@ class AlohaSim:
         self.physics.forward()
         self._images = None
 
+    def grasp_points(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Per hand, the point between its fingers (3,) and the unit axis along which they close (3,)."""
+        xpos = self.physics.named.data.xpos
+        out = {}
+        for side in ("left", "right"):
+            a, b = xpos[f"vx300s_{side}/left_finger_link"], xpos[f"vx300s_{side}/right_finger_link"]
+            axis = b - a
+            out[side] = ((a + b) / 2, axis / max(float(np.linalg.norm(axis)), 1e-9))
+        return out
+
+    def rotate_object(self, name: str, degrees: float, held_within: float = 0.1) -> str:
+        """Turn an object by ``degrees`` mid-episode (the paper's Fig. 6 disturbance); its velocity is
+        zeroed. An object within ``held_within`` m of a hand's grasp point turns in that hand's grip,
+        about the axis along which the fingers close through the point between them (as a person
+        tilting a held tube does); any other object turns about the vertical through its centre.
+        Returns which (``"left hand"``, ``"right hand"`` or ``"vertical"``)."""
+        import mujoco
+
+        pose = self.object_pose(name)
+        pivot, axis, about = pose[:3].copy(), np.array([0.0, 0.0, 1.0]), "vertical"
+        held = {
+            s: g for s, g in self.grasp_points().items() if np.linalg.norm(g[0] - pose[:3]) <= held_within
+        }
+        if held:
+            side = min(held, key=lambda s: float(np.linalg.norm(held[s][0] - pose[:3])))
+            (pivot, axis), about = held[side], f"{side} hand"
+        turn = np.empty(4)
+        mujoco.mju_axisAngle2Quat(turn, axis, np.deg2rad(degrees))
+        moved, q = np.empty(3), np.empty(4)
+        mujoco.mju_rotVecQuat(moved, pose[:3] - pivot, turn)
+        mujoco.mju_mulQuat(q, turn, pose[3:])
+        self.set_object_pose(name, np.concatenate([pivot + moved, q / np.linalg.norm(q)]))
+        return about
+
     @property
     def object_names(self) -> tuple[str, ...]:
         return scenes.task_spec(self.config.task).objects

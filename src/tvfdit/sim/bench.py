@@ -2,8 +2,9 @@
 
 Step timing: ``AlohaSim.act`` (one 20 ms control step: 10 physics steps and the task's reward)
 followed by ``observe`` (rendering every configured camera), holding the start pose.
-Expert success (``--expert-seeds N``): seeds 0..N-1 of each task, planned on the mocap scene and
-replayed in the joint scene without cameras; success = reward stage 4 in the replay.
+Expert success (``--expert-seeds N``): seeds 0..N-1 of each task, planned on the mocap scene with
+the demo's approach noise and replayed in the joint scene without cameras; success = the task's top
+reward stage in the replay.
 ``tvfdit bench sim`` prints both.
 """
 
@@ -58,14 +59,18 @@ def bench_step(
     }
 
 
-def bench_experts(n: int) -> dict[str, Any]:
+def bench_experts(n: int, tasks: list[str] | tuple[str, ...], approach_noise: float = 0.0) -> dict[str, Any]:
+    """Seeds 0..n-1 of each of ``tasks``: successes in the joint replay and in the mocap scene, the
+    best stage of each replay and the stage histogram."""
+    from tvfdit.sim import scenes
     from tvfdit.sim.aloha import AlohaSim, SimConfig
     from tvfdit.sim.expert import ScriptedExpert
 
     out = {}
-    for task in ("transfer_cube", "insertion"):
+    for task in tasks:
         t0 = time.perf_counter()
-        expert, sim = ScriptedExpert(task), AlohaSim(SimConfig(task=task, cameras=()))
+        spec = scenes.task_spec(task)
+        expert, sim = ScriptedExpert(task, approach_noise), AlohaSim(SimConfig(task=task, cameras=()))
         mocap, replay = [], []
         for seed in range(n):
             ep = expert.episode(seed, sim)
@@ -74,9 +79,11 @@ def bench_experts(n: int) -> dict[str, Any]:
         sim.close()
         out[task] = {
             "seeds": n,
-            "success": sum(r == 4 for r in replay),
-            "mocap_success": sum(r == 4 for r in mocap),
+            "approach_noise": approach_noise,
+            "success": sum(r == spec.max_reward for r in replay),
+            "mocap_success": sum(r == spec.max_reward for r in mocap),
             "replay_max_reward": replay,
+            "stages": {f"{s}: {spec.stage_name(s)}": replay.count(s) for s in range(spec.max_reward + 1)},
             "seconds": time.perf_counter() - t0,
         }
     return out

@@ -48,15 +48,33 @@ def prompt_variants(task: str, seed: int | None = None) -> dict[str, str]:
     return dict(PROMPTS[task])
 
 
-def prompts_json(task: str) -> dict:
-    """What ``meta/prompts.json`` holds: the variants and, per variant, the episode-task -> prompt map."""
+def per_episode(task: str) -> bool:
+    """Whether ``task``'s prompts depend on the episode's seed (they name a per-episode choice)."""
+    from tvfdit.sim import scenes
+
+    return task in scenes.LAB_TASKS and bool(getattr(scenes.lab_task(task), "per_episode_prompts", False))
+
+
+def episode_task(task: str, seed: int) -> str:
+    """The task string a recorded episode of ``seed`` stores: its concise prompt."""
+    return prompt_variants(task, seed if per_episode(task) else None)[DEFAULT_VARIANT]
+
+
+def prompts_json(task: str, seeds: list[int] | tuple[int, ...] = ()) -> dict:
+    """What ``meta/prompts.json`` holds: the variants and, per variant, the episode-task -> prompt map
+    (over the episodes of ``seeds`` where the prompts name a per-episode choice)."""
     variants = prompt_variants(task)
-    episode_task = variants[DEFAULT_VARIANT]
+    sources = [prompt_variants(task, s) for s in seeds] if per_episode(task) else [variants]
+    mappings: dict[str, dict[str, str]] = {v: {} for v in variants}
+    for per_seed in sources:
+        for v, p in per_seed.items():
+            mappings[v][per_seed[DEFAULT_VARIANT]] = p
     return {
         "task": task,
         "episode_task_variant": DEFAULT_VARIANT,
+        "per_episode": per_episode(task),
         "variants": variants,
-        "mappings": {v: {episode_task: p} for v, p in variants.items()},
+        "mappings": mappings,
     }
 
 

@@ -372,7 +372,6 @@ def _write_dataset(config: RecordConfig, result: RecordResult, progress: bool) -
     features = {CAMERA_KEYS[c]: video_feature(size, size) for c in config.cameras}
     features["observation.state"] = vector_feature(14, JOINT_NAMES)
     features["action"] = vector_feature(14, JOINT_NAMES)
-    task_prompt = prompts.prompt_variants(config.task)[prompts.DEFAULT_VARIANT]
     with LeRobotV3Writer(
         config.out, fps=FPS, features=features, robot_type="aloha", overwrite=True, inputs=[config.staging]
     ) as w:
@@ -381,9 +380,10 @@ def _write_dataset(config: RecordConfig, result: RecordResult, progress: bool) -
             data = {CAMERA_KEYS[c]: staged[f"image.{c}"] for c in config.cameras}
             data["observation.state"] = staged["state"]
             data["action"] = staged["action"]
-            w.add_episode(data, task=task_prompt)
+            w.add_episode(data, task=prompts.episode_task(config.task, seed))
     meta = config.out / "meta"
-    (config.out / prompts.PROMPTS_FILE).write_text(json.dumps(prompts.prompts_json(config.task), indent=2))
+    prompt_meta = prompts.prompts_json(config.task, result.kept_seeds)
+    (config.out / prompts.PROMPTS_FILE).write_text(json.dumps(prompt_meta, indent=2))
     info = json.loads((meta / "info.json").read_text())
     info["tvfdit"] = {
         "source": "tvfdit sim record",
@@ -391,7 +391,7 @@ def _write_dataset(config: RecordConfig, result: RecordResult, progress: bool) -
         "episode_seeds": result.kept_seeds,
         "expert_failed_seeds": result.failed_seeds,
         "expert_success_rate": result.expert_success_rate,
-        "prompts": prompts.prompts_json(config.task)["variants"],
+        "prompts": prompt_meta["variants"],
         "prompts_file": prompts.PROMPTS_FILE,
     }
     write_json(meta / "info.json", info, indent=4)  # rewritten in place: whole or not at all

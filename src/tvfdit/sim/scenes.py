@@ -26,25 +26,23 @@ from typing import Any
 
 import mujoco
 import numpy as np
-from dm_control import mujoco as dm_mujoco
-from dm_control.mujoco import wrapper as dm_wrapper
-from dm_control.rl import control
-from dm_control.suite import base
-from gym_aloha.constants import ASSETS_DIR, START_ARM_POSE
-from gym_aloha.tasks.sim import InsertionTask, TransferCubeTask
-from gym_aloha.tasks.sim_end_effector import InsertionEndEffectorTask, TransferCubeEndEffectorTask
-from gym_aloha.utils import sample_box_pose, sample_insertion_pose
 
-from tvfdit.sim.meshes import VISUAL_MESH_MM, SceneXML, light_visual_model
+from tvfdit.sim import load_triton_first
+from tvfdit.sim.names import GENERIC_TASKS, LAB_TASKS, TASKS  # noqa: F401  (TASKS: re-exported)
 
-GENERIC_TASKS = ("transfer_cube", "insertion")  # gym-aloha's scenes
-LAB_TASKS = (
-    "tube_cleaning",
-    "tube_arrangement",
-    "tube_arrangement_hole",
-    "powder_transfer",
-)  # tvfdit.sim.lab
-TASKS = GENERIC_TASKS + LAB_TASKS
+load_triton_first()  # before dm_control's GL stack (see there)
+
+from dm_control import mujoco as dm_mujoco  # noqa: E402
+from dm_control.mujoco import wrapper as dm_wrapper  # noqa: E402
+from dm_control.rl import control  # noqa: E402
+from dm_control.suite import base  # noqa: E402
+from gym_aloha.constants import ASSETS_DIR, START_ARM_POSE  # noqa: E402
+from gym_aloha.tasks.sim import InsertionTask, TransferCubeTask  # noqa: E402
+from gym_aloha.tasks.sim_end_effector import InsertionEndEffectorTask, TransferCubeEndEffectorTask  # noqa: E402
+from gym_aloha.utils import sample_box_pose, sample_insertion_pose  # noqa: E402
+
+from tvfdit.sim.meshes import VISUAL_MESH_MM, SceneXML, light_visual_model  # noqa: E402
+
 CONTROL_DT = 0.02  # s per control step (50 Hz); the physics runs 10 sub-steps of 2 ms
 MAX_REWARD = 4  # the generic tasks' top stage; a lab task's is len(its stages)
 

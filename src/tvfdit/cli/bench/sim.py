@@ -6,10 +6,14 @@ from __future__ import annotations
 import argparse
 import json
 
+from tvfdit.sim.names import TASKS
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("sim", help="ALOHA sim: step + render time; scripted-expert success rate")
-    p.add_argument("--task", choices=("transfer_cube", "insertion"), default="transfer_cube")
+    p.add_argument("--task", action="append", choices=(*TASKS, "all"), default=None,
+                   help="task to time (and to run the expert of), repeatable; all: every task "
+                        "(default transfer_cube)")  # fmt: skip
     p.add_argument("--steps", type=int, default=200, help="control steps timed")
     p.add_argument("--image-size", type=int, default=224, help="square camera images, px")
     p.add_argument(
@@ -25,9 +29,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="MM",
         help="grid of the drawn meshes (default: SimConfig's, 2; 0: the scene's own meshes)",
     )
-    p.add_argument(
-        "--expert-seeds", type=int, default=0, help="also run the experts on seeds 0..N-1 (both tasks)"
-    )
+    p.add_argument("--expert-seeds", type=int, default=0, help="also run the tasks' experts on seeds 0..N-1")
+    p.add_argument("--approach-noise", type=float, default=0.05, metavar="M",
+                   help="the experts' approach noise in metres, as the demo records (default 0.05)")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
 
@@ -35,23 +39,28 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from tvfdit.sim.bench import bench_experts, bench_step
 
-    step = bench_step(args.task, args.steps, args.image_size, args.render_threads, args.visual_mesh_mm)
-    experts = bench_experts(args.expert_seeds) if args.expert_seeds > 0 else None
+    tasks = list(TASKS) if "all" in (args.task or ()) else list(dict.fromkeys(args.task or ["transfer_cube"]))
+    steps = {
+        t: bench_step(t, args.steps, args.image_size, args.render_threads, args.visual_mesh_mm) for t in tasks
+    }
+    experts = bench_experts(args.expert_seeds, tasks, args.approach_noise) if args.expert_seeds > 0 else None
     if args.json:
-        print(json.dumps({"step": step, "experts": experts}))
+        print(json.dumps({"step": steps, "experts": experts}))
         return 0
     fmt = lambda d: f"mean {d['mean']:6.2f}   p50 {d['p50']:6.2f}   p99 {d['p99']:6.2f} ms"  # noqa: E731
-    print(
-        f"sim {step['task']}: {len(step['cameras'])} cameras at {step['image_size']} px, {step['steps']} steps, "
-        f"{step['render_threads'] or 'no'} drawing threads, {step['drawn_triangles']} triangles drawn "
-        f"(meshes on a {step['visual_mesh_mm']:g} mm grid)"
-    )
-    print(f"  step (physics + reward)   {fmt(step['step_ms'])}")
-    print(f"  render (all cameras)      {fmt(step['render_ms'])}")
-    print(f"  step + render             {fmt(step['total_ms'])}   (target <= 15 ms)")
+    for step in steps.values():
+        print(
+            f"sim {step['task']}: {len(step['cameras'])} cameras at {step['image_size']} px, {step['steps']} steps, "
+            f"{step['render_threads'] or 'no'} drawing threads, {step['drawn_triangles']} triangles drawn "
+            f"(meshes on a {step['visual_mesh_mm']:g} mm grid)"
+        )
+        print(f"  step (physics + reward)   {fmt(step['step_ms'])}")
+        print(f"  render (all cameras)      {fmt(step['render_ms'])}")
+        print(f"  step + render             {fmt(step['total_ms'])}   (target <= 15 ms)")
     for task, r in (experts or {}).items():
         print(
             f"expert {task}: {r['success']}/{r['seeds']} seeds succeed in the joint replay "
-            f"({r['mocap_success']}/{r['seeds']} in the mocap scene), {r['seconds']:.1f} s"
+            f"({r['mocap_success']}/{r['seeds']} in the mocap scene; approach noise {r['approach_noise']:g} m), "
+            f"{r['seconds']:.1f} s"
         )
     return 0
