@@ -53,7 +53,20 @@ def test_two_episode_eval_writes_the_report(infer, tmp_path):
     assert len(report["videos"]) == 1 and (tmp_path / report["videos"][0]).stat().st_size > 1000
     for plot in report["plots"]:
         assert (tmp_path / plot).read_bytes()[:4] == b"\x89PNG"
-    assert "Wilson" in (tmp_path / "report.md").read_text()
+    md = (tmp_path / "report.md").read_text()
+    assert "Wilson" in md
+    # stages by name, and why each episode failed (24 ticks of a random policy solve nothing)
+    assert report["stage_names"] == {
+        "0": "nothing", "1": "right hand touches the cube", "2": "cube lifted",
+        "3": "left hand touches the cube", "4": "handed over",
+    }  # fmt: skip
+    top = [e["max_reward"] for e in report["per_episode"]]
+    assert [e["failure"] for e in report["per_episode"]] == [
+        f"stopped before stage {t + 1} ({report['stage_names'][str(t + 1)]})" for t in top
+    ]
+    assert sum(report["failure_causes"].values()) == 2
+    assert "| 4: handed over | 0 |" in md and "failure cause" in md
+    assert [e["prompt"] for e in report["per_episode"]] == ["transfer the cube"] * 2
 
 
 def test_rollout_counts_clamped_and_rate_limited_ticks_apart(infer):
@@ -91,6 +104,34 @@ def test_disturbance_moves_the_object(infer, tmp_path):
         rollout(sim, infer, infer.spec, rcfg, seed=3)
         after = sim.object_pose(name)
         assert after[0] - before[0] == pytest.approx(0.1, abs=0.02)
+
+
+def test_disturbance_turns_a_free_object_about_the_vertical(infer):
+    """The cube on the table, in no hand: it turns in place about the vertical through its centre."""
+    from tvfdit.sim import make_sim
+
+    with make_sim("transfer_cube", seed=3, image_size=infer.spec.image_size, cameras=()) as sim:
+        name = sim.object_names[0]
+        before = sim.object_pose(name)
+        assert sim.rotate_object(name, 30.0) == "vertical"
+        after = sim.object_pose(name)
+    np.testing.assert_allclose(after[:3], before[:3], atol=1e-12)
+    # the sampler places the cube unrotated: now a 30-degree turn about z
+    half = np.deg2rad(30.0) / 2
+    np.testing.assert_allclose(after[3:], [np.cos(half), 0, 0, np.sin(half)], atol=1e-9)
+
+
+def test_eval_prompt_variant_gives_each_episode_the_tasks_prompt(infer, tmp_path):
+    from tvfdit.sim.prompts import IRRELEVANT
+
+    rcfg = RolloutConfig(prompt="unused", query_every=8, max_steps=2)
+    cfg = EvalConfig(episodes=1, seed=7, videos=0, prompt_variant="irrelevant")
+    report = evaluate(infer, infer.spec, rcfg, cfg, tmp_path, progress=False)
+    assert report["per_episode"][0]["prompt"] == IRRELEVANT
+    assert report["prompt"] is None and report["prompt_variant"] == "irrelevant"
+    assert "irrelevant prompt of each episode" in (tmp_path / "report.md").read_text()
+    with pytest.raises(Exception, match="prompt_variant='vague'"):
+        EvalConfig(prompt_variant="vague")
 
 
 def test_rollout_feeds_the_measured_joints_to_a_state_token_policy(infer):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from typing import Any
 
 from tvfdit.cli.cameras import add_camera_option
 from tvfdit.cli.options import add_policy_overrides
@@ -45,6 +46,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--weights", default=None, choices=("pretrained", "random"),
                    help="encoder weights (default: random for tiny, pretrained otherwise)")  # fmt: skip
     p.add_argument("--prompt", default=None, help="replace every task by this prompt")
+    p.add_argument("--prompt-variant", default=None, choices=("irrelevant", "concise", "detailed"),
+                   help="train on the prompts of this granularity that 'tvfdit sim record' stored with the "
+                        "dataset (meta/prompts.json; per episode where the prompt names an episode's "
+                        "choice, as tube_arrangement_hole's target hole)")  # fmt: skip
     p.add_argument("--state-dim", type=int, default=None,
                    help="add a state token over observation.state, N = its width (14 for ALOHA); default: "
                         "the preset's, 0 = images and prompt only, as in the paper")  # fmt: skip
@@ -88,6 +93,19 @@ def _configs(args: argparse.Namespace):
     return cfg, policy_config, args.prompt
 
 
+def _variant_prompts(args: argparse.Namespace, dataset: Any) -> dict[str, str]:
+    """``episode task -> prompt`` of ``--prompt-variant`` from the dataset's ``meta/prompts.json``."""
+    from tvfdit.config import ConfigError
+    from tvfdit.sim.prompts import prompt_mapping
+
+    if args.prompt is not None:
+        raise ConfigError("--prompt replaces every task and --prompt-variant maps each one: pass one of them")
+    try:
+        return prompt_mapping(dataset.root, args.prompt_variant)
+    except (FileNotFoundError, ValueError) as err:
+        raise ConfigError(f"--prompt-variant {args.prompt_variant}: {err}") from err
+
+
 def run(args: argparse.Namespace) -> int:
     from accelerate import Accelerator
 
@@ -98,6 +116,8 @@ def run(args: argparse.Namespace) -> int:
     cfg, policy_config, prompt = _configs(args)
     cache = None if args.no_cache else (args.cache or "auto")
     dataset = LeRobotV3Dataset(args.dataset)
+    if args.prompt_variant is not None:
+        prompt = _variant_prompts(args, dataset)
     cameras = dataset_cameras(policy_config, dataset, parse_cameras(args.cameras))
     accelerator = Accelerator(cpu=True) if args.cpu else None
     trainer = Trainer(

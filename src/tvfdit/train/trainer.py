@@ -98,7 +98,7 @@ class Trainer:
         dataset: Any,
         run_dir: str | Path,
         *,
-        prompt: str | None = None,
+        prompt: str | Mapping[str, str] | None = None,
         cache: str | Path | None = "auto",
         resume: bool = False,
         overwrite: bool = False,
