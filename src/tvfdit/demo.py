@@ -89,22 +89,154 @@ def demo_policy_config(cfg: DemoConfig) -> Any:
     return get_preset(cfg.preset, weights=cfg.weights).with_overrides(cfg.policy_overrides)
 
 
-def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[str, Any]:
+def record_stage(
+    task: str,
+    data_dir: Path,
+    *,
+    episodes: int,
+    seed: int,
+    image_size: int,
+    approach_noise: float,
+    fovy: tuple[tuple[str, float], ...],
+    workers: int = 0,
+    progress: bool = True,
+    log: Any = print,
+) -> Any:
+    """Record ``episodes`` scripted demonstrations of ``task`` into ``data_dir`` (resumably), or reuse
+    the dataset there; the :class:`~tvfdit.sim.record.RecordResult` (seeds kept and failed)."""
+    from tvfdit.sim import RecordConfig, record_dataset
+    from tvfdit.sim.aloha import normalize_fovy
+    from tvfdit.sim.record import RecordResult
+
+    rec_cfg = RecordConfig(
+        task=task, episodes=episodes, out=data_dir, seed=seed, image_size=image_size,
+        approach_noise=approach_noise, fovy=fovy,
+    )  # fmt: skip
+    if (data_dir / "meta" / "info.json").exists():
+        log(f"dataset {data_dir} exists: reusing it")
+        info = json.loads((data_dir / "meta" / "info.json").read_text())
+        ours = info.get("tvfdit", {})  # what `tvfdit sim record` wrote: seeds kept and failed
+        recorded = normalize_fovy(ours.get("record_config", {}).get("fovy") or ())
+        if recorded != rec_cfg.fovy:
+            log(f"note: {data_dir} was recorded with fovy {dict(recorded)}, not {dict(rec_cfg.fovy)}; "
+                "training and evaluation use the recording's")  # fmt: skip
+        return RecordResult(data_dir, ours.get("episode_seeds", []), ours.get("expert_failed_seeds", []))
+    workers = workers or min(os.cpu_count() or 1, 4)
+    return record_dataset(rec_cfg, resume=True, progress=progress, workers=workers)
+
+
+def train_prompt(task: str, data_dir: Path, variant: str) -> Any:
+    """What a policy of ``task`` trains on for the prompt ``variant``: the task's prompt, or, where the
+    prompt names a per-episode choice, the dataset's ``episode task -> prompt`` mapping."""
+    from tvfdit.sim import prompt_variants
+    from tvfdit.sim.prompts import per_episode, prompt_mapping
+
+    return prompt_mapping(data_dir, variant) if per_episode(task) else prompt_variants(task)[variant]
+
+
+def cache_stage(
+    dataset: Any, policy_cfg: Any, prompt: Any, seed: int, progress: bool = True, log: Any = print
+) -> None:
+    """Build (or verify) the frozen-feature cache next to ``dataset`` for ``policy_cfg``'s encoders
+    (nothing for an encoder that cannot be cached: SmolVLM2 trains online)."""
     import torch
 
     from tvfdit.data.feature_cache import build_cache, default_cache_root
-    from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
     from tvfdit.data.windows import SampleConfig, TrainingSamples
+    from tvfdit.train.trainer import seeded_policy
+
+    if not policy_cfg.encoder.per_frame_features:
+        return
+    samples = TrainingSamples(dataset, SampleConfig.from_policy(policy_cfg, prompt=prompt), load_images=False)
+    policy = seeded_policy(policy_cfg, seed)  # the trainer builds the same encoders from this seed
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    build_cache(
+        samples,
+        policy.encoders.to(device),
+        policy_cfg,
+        default_cache_root(dataset.root),
+        progress=progress,
+        log=log,
+    )
+    del policy
+
+
+def train_stage(
+    train_dir: Path,
+    policy_cfg: Any,
+    dataset: Any,
+    prompt: Any,
+    *,
+    preset: str,
+    steps: int,
+    batch_size: int,
+    lr: float,
+    seed: int,
+    compile: bool,
+    accelerator: Any = None,
+    progress: bool = True,
+    log: Any = print,
+) -> list[dict]:
+    """Train (or resume, or reuse) the policy under ``train_dir`` with the preset's recipe; the
+    training history (also ``train_dir/demo_history.json``)."""
+    from tvfdit.train.config import get_train_preset
+    from tvfdit.train.trainer import Trainer
+
+    recipe = get_train_preset(preset)
+    tcfg = dataclasses.replace(
+        recipe, steps=steps, batch_size=batch_size, lr=lr, seed=seed, compile=compile,
+        checkpoint_every=0 if steps < 1000 else (steps // 4 // recipe.grad_accum) * recipe.grad_accum,
+        val_every=max(steps // 10, 1),
+    )  # fmt: skip
+    if (train_dir / "policy" / "model.safetensors").exists():
+        log(f"trained policy {train_dir / 'policy'} exists: reusing it")
+        return json.loads((train_dir / "demo_history.json").read_text())
+    trainer = Trainer(
+        tcfg, policy_cfg, dataset, train_dir, prompt=prompt, cache="auto", resume=True,
+        accelerator=accelerator, progress=progress, log=log,
+    )  # fmt: skip
+    history = trainer.fit()
+    (train_dir / "demo_history.json").write_text(json.dumps(history))
+    return history
+
+
+def eval_stage(
+    policy_dir: Path,
+    task: str,
+    eval_dir: Path,
+    prompt: str,
+    *,
+    prompt_variant: str | None,
+    infer_seed: int,
+    episodes: int,
+    seed: int,
+    videos: int,
+    query_every: int,
+    max_steps: int | None,
+    device: str | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Evaluate the policy in ``policy_dir`` on ``task`` in closed loop (``prompt``, or each episode's
+    prompt of ``prompt_variant``), writing the report under ``eval_dir``."""
     from tvfdit.eval.evaluate import EvalConfig, evaluate, recorded_scene
     from tvfdit.eval.rollout import RolloutConfig
     from tvfdit.models.checkpoint_meta import read_checkpoint_meta
     from tvfdit.runtime.policy_io import load_inference
-    from tvfdit.sim import RecordConfig, prompt_variants, record_dataset
-    from tvfdit.sim.aloha import normalize_fovy
-    from tvfdit.sim.prompts import per_episode, prompt_mapping
-    from tvfdit.sim.record import RecordResult
-    from tvfdit.train.config import get_train_preset
-    from tvfdit.train.trainer import Trainer, seeded_policy
+
+    infer = load_inference(policy_dir, seed=infer_seed, device=device)
+    rcfg = RolloutConfig(prompt=prompt, query_every=query_every, max_steps=max_steps)
+    ecfg = EvalConfig(
+        task=task, episodes=episodes, seed=seed, videos=videos, prompt_variant=prompt_variant,
+        **recorded_scene(policy_dir),
+    )  # fmt: skip
+    meta = read_checkpoint_meta(policy_dir).summary()
+    return evaluate(infer, infer.spec, rcfg, ecfg, eval_dir, meta=meta, progress=progress)
+
+
+def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[str, Any]:
+    from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
+    from tvfdit.sim import prompt_variants
+    from tvfdit.sim.prompts import per_episode
 
     out = cfg.out
     out.mkdir(parents=True, exist_ok=True)
@@ -115,83 +247,31 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
     start = time.perf_counter()
 
     with _stage("record demonstrations", timings, log):
-        image_size = policy_cfg.image_size[0]
-        rec_cfg = RecordConfig(
-            task=cfg.task, episodes=cfg.episodes, out=data_dir, seed=cfg.seed, image_size=image_size,
-            approach_noise=cfg.approach_noise, fovy=cfg.fovy,
+        expert = record_stage(
+            cfg.task, data_dir, episodes=cfg.episodes, seed=cfg.seed, image_size=policy_cfg.image_size[0],
+            approach_noise=cfg.approach_noise, fovy=cfg.fovy, workers=cfg.record_workers, progress=progress,
+            log=log,
         )  # fmt: skip
-        if (data_dir / "meta" / "info.json").exists():
-            log(f"dataset {data_dir} exists: reusing it")
-            info = json.loads((data_dir / "meta" / "info.json").read_text())
-            ours = info.get("tvfdit", {})  # what `tvfdit sim record` wrote: seeds kept and failed
-            expert = RecordResult(
-                data_dir, ours.get("episode_seeds", []), ours.get("expert_failed_seeds", [])
-            )
-            recorded = normalize_fovy(ours.get("record_config", {}).get("fovy") or ())
-            if recorded != cfg.fovy:
-                log(f"note: {data_dir} was recorded with fovy {dict(recorded)}, not {dict(cfg.fovy)}; "
-                    "training and evaluation use the recording's")  # fmt: skip
-        else:
-            workers = cfg.record_workers or min(os.cpu_count() or 1, 4)
-            expert = record_dataset(rec_cfg, resume=True, progress=progress, workers=workers)
     dataset = LeRobotV3Dataset(data_dir)
-    # a task whose prompt names a per-episode choice trains on each episode's own prompt
-    train_prompt = prompt_mapping(data_dir, cfg.prompt_variant) if per_episode(cfg.task) else prompt
+    prompts = train_prompt(cfg.task, data_dir, cfg.prompt_variant)
 
     with _stage("feature cache", timings, log):
-        if policy_cfg.encoder.per_frame_features:  # SmolVLM2 trains online
-            samples = TrainingSamples(
-                dataset, SampleConfig.from_policy(policy_cfg, prompt=train_prompt), load_images=False
-            )
-            policy = seeded_policy(
-                policy_cfg, cfg.seed
-            )  # the trainer builds the same encoders from this seed
-            device = "cuda" if torch.cuda.is_available() else "cpu"
-            build_cache(
-                samples,
-                policy.encoders.to(device),
-                policy_cfg,
-                default_cache_root(data_dir),
-                progress=progress,
-                log=log,
-            )
-            del policy
+        cache_stage(dataset, policy_cfg, prompts, cfg.seed, progress, log)
 
     with _stage("train", timings, log):
-        recipe = get_train_preset(cfg.preset)
-        tcfg = dataclasses.replace(
-            recipe, steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, seed=cfg.seed, compile=cfg.compile,
-            checkpoint_every=0 if cfg.steps < 1000 else (cfg.steps // 4 // recipe.grad_accum) * recipe.grad_accum,
-            val_every=max(cfg.steps // 10, 1),
+        history = train_stage(
+            train_dir, policy_cfg, dataset, prompts, preset=cfg.preset, steps=cfg.steps,
+            batch_size=cfg.batch_size, lr=cfg.lr, seed=cfg.seed, compile=cfg.compile, progress=progress, log=log,
         )  # fmt: skip
-        if (train_dir / "policy" / "model.safetensors").exists():
-            log(f"trained policy {train_dir / 'policy'} exists: reusing it")
-            history = json.loads((train_dir / "demo_history.json").read_text())
-        else:
-            trainer = Trainer(
-                tcfg,
-                policy_cfg,
-                dataset,
-                train_dir,
-                prompt=train_prompt,
-                cache="auto",
-                resume=True,
-                progress=progress,
-                log=log,
-            )
-            history = trainer.fit()
-            (train_dir / "demo_history.json").write_text(json.dumps(history))
 
     with _stage("evaluate", timings, log):
-        infer = load_inference(train_dir / "policy", seed=cfg.seed)
-        rcfg = RolloutConfig(prompt=prompt, query_every=cfg.query_every, max_steps=cfg.eval_max_steps)
-        ecfg = EvalConfig(
-            task=cfg.task, episodes=cfg.eval_episodes, seed=cfg.eval_seed, videos=cfg.videos,
-            prompt_variant=cfg.prompt_variant if per_episode(cfg.task) else None,
-            **recorded_scene(train_dir / "policy"),
+        evaluation = eval_stage(
+            train_dir / "policy", cfg.task, eval_dir, prompt,
+            prompt_variant=cfg.prompt_variant if per_episode(cfg.task) else None, infer_seed=cfg.seed,
+            episodes=cfg.eval_episodes,
+            seed=cfg.eval_seed, videos=cfg.videos, query_every=cfg.query_every, max_steps=cfg.eval_max_steps,
+            progress=progress,
         )  # fmt: skip
-        meta = read_checkpoint_meta(train_dir / "policy").summary()
-        evaluation = evaluate(infer, infer.spec, rcfg, ecfg, eval_dir, meta=meta, progress=progress)
 
     report = _report(
         cfg,
