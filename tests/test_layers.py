@@ -37,7 +37,9 @@ FLOORS: list[tuple[str, tuple[str, ...]]] = [
     # a checkpoint behind the runtime's infer contract (runtime.policy_io) beside training and the sim
     ("train, sim, deployment", ("tvfdit.train", "tvfdit.sim", "tvfdit.runtime.policy_io")),
     ("eval", ("tvfdit.eval",)),
+    # the experiment harness runs the demo's stages over a grid
     ("demo", ("tvfdit.demo",)),
+    ("experiment", ("tvfdit.experiment",)),
     ("cli", ("tvfdit.cli", "tvfdit.__main__")),
 ]
 # the modules of the runtime floor that may import torch: none

@@ -24,6 +24,7 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "tvfdit.cli.train",
     "tvfdit.cli.eval",
     "tvfdit.cli.demo",
+    "tvfdit.cli.experiment",
     "tvfdit.cli.sim",
     "tvfdit.cli.bench",
 )

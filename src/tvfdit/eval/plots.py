@@ -13,7 +13,8 @@ ALOHA_JOINTS = (
 )  # fmt: skip
 
 
-def _pyplot():
+def pyplot():
+    """matplotlib's pyplot on the file-only Agg backend (no display needed)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -31,7 +32,7 @@ def plot_joint_trajectories(
     title: str = "joint trajectories",
 ) -> Path:
     """One panel per joint, one line per episode ((T, A) arrays); failures dashed."""
-    plt = _pyplot()
+    plt = pyplot()
     a = episodes[0].shape[1]
     cols = 7 if a % 7 == 0 else min(a, 4)
     rows = int(np.ceil(a / cols))
@@ -62,7 +63,7 @@ def plot_ee_paths(
     title: str = "end-effector paths",
 ) -> Path:
     """3-D paths of each arm's end effector ({arm: (T, 3)} per episode); start o, end x."""
-    plt = _pyplot()
+    plt = pyplot()
     fig = plt.figure(figsize=(6, 5))
     ax = fig.add_subplot(projection="3d")
     colours = {"left": "tab:blue", "right": "tab:red"}
