@@ -214,7 +214,8 @@ class ExperimentRunner:
         return eval_stage(
             policy, cell.task, self.out / "eval" / cell.slug, prompt_variants(cell.task)[cell.eval_prompt],
             prompt_variant=cell.eval_prompt, infer_seed=cell.train.seed, episodes=self.spec.eval_episodes,
-            seed=self.spec.eval_seed, videos=self.spec.videos, query_every=self.spec.query_every, max_steps=None,
+            seed=self.spec.eval_seed, videos=self.spec.videos, query_every=self.spec.query_every,
+            max_steps=self.spec.eval_max_steps,
             device=self._eval_device(), progress=self.progress,
         )  # fmt: skip
 

@@ -97,6 +97,7 @@ class ExperimentSpec:
     eval_episodes: int = 20
     eval_seed: int = 100_000
     query_every: int = 4
+    eval_max_steps: int | None = None  # None: each task's episode length
     approach_noise: float = 0.05
     fovy: tuple[tuple[str, float], ...] = (("top", 45.0),)
     main_prompt: str = "detailed"
@@ -133,6 +134,7 @@ _EXPERIMENT_KEYS = {
     "eval_episodes": int,
     "eval_seed": int,
     "query_every": int,
+    "eval_max_steps": int,
     "approach_noise": float,
     "fovy": dict,
     "main_prompt": str,
@@ -244,7 +246,7 @@ def parse_spec(raw: dict[str, Any], source: str = "<spec>") -> ExperimentSpec:
         ex.fail(
             f"experiment.seeds = {list(seeds)} must be non-negative integers", "write e.g. seeds = [0, 1, 2]"
         )
-    for key in ("demonstrations", "steps", "batch_size", "eval_episodes", "query_every"):
+    for key in ("demonstrations", "steps", "batch_size", "eval_episodes", "query_every", "eval_max_steps"):
         if ex.get(key, 1) < 1:
             ex.fail(f"experiment.{key} = {ex.get(key)} must be >= 1", f"set {key} to a positive number")
     fovy = tuple(sorted((str(k), float(v)) for k, v in ex.get("fovy", {"top": 45.0}).items()))
@@ -325,6 +327,7 @@ def parse_spec(raw: dict[str, Any], source: str = "<spec>") -> ExperimentSpec:
         eval_episodes=ex.get("eval_episodes", 20),
         eval_seed=ex.get("eval_seed", 100_000),
         query_every=ex.get("query_every", 4),
+        eval_max_steps=ex.get("eval_max_steps", None),
         approach_noise=ex.get("approach_noise", 0.05),
         fovy=fovy,
         main_prompt=main_prompt,

@@ -1,0 +1,132 @@
+"""Experiment specs: the shipped ones parse, mistakes name the key and the fix, the grid and tables."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from tvfdit.config import ConfigError
+from tvfdit.experiment.runner import plan_cells
+from tvfdit.experiment.spec import load_spec, parse_spec
+from tvfdit.experiment.tables import build_tables, pool, render_tables
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _raw(**experiment):
+    return {
+        "experiment": {"name": "t", "tasks": ["transfer_cube", "insertion"], **experiment},
+        "method": [{"name": "TVF-DiT", "preset": "tiny"}, {"name": "Playback", "playback": True}],
+        "prompt_study": {
+            "method": "TVF-DiT",
+            "train_prompts": ["irrelevant", "detailed"],
+            "eval_prompts": ["concise", "detailed"],
+        },
+        "multitask": [{"name": "both", "method": "TVF-DiT", "tasks": ["transfer_cube", "insertion"]}],
+    }
+
+
+@pytest.mark.parametrize("name", ["paper", "cpu-smoke"])
+def test_the_shipped_specs_parse(name):
+    spec = load_spec(ROOT / "experiments" / f"{name}.toml")
+    assert spec.name == name and spec.methods and plan_cells(spec)
+    assert any(m.playback for m in spec.methods)
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda r: r["experiment"].update(stpes=3), r"unknown key experiment\.stpes.*Did you mean 'steps'"),
+        (
+            lambda r: r["experiment"].update(steps="many"),
+            r"experiment\.steps = 'many' must be a int; write e\.g\. 1",
+        ),
+        (
+            lambda r: r["experiment"].update(tasks=["tube_washing"]),
+            r"unknown task 'tube_washing'.*tube_cleaning",
+        ),
+        (lambda r: r["experiment"].update(device="tpu"), r"experiment\.device = 'tpu'; use one of"),
+        (lambda r: r["experiment"].update(main_prompt="vague"), r"main_prompt names prompt variant 'vague'"),
+        (
+            lambda r: r["method"][0].update(preset="tinyy"),
+            r"method\[0\]\.preset = 'tinyy' is unknown.*'tiny'",
+        ),
+        (lambda r: r["method"][1].update(preset="tiny"), r"sets both playback and preset.*drop preset"),
+        (lambda r: r["method"][0].pop("preset"), r"method\[0\]\.preset is missing; add preset ="),
+        (
+            lambda r: r["prompt_study"].update(method="Playback"),
+            r"is not a trained \[\[method\]\].*'TVF-DiT'",
+        ),
+        (lambda r: r["multitask"][0].update(tasks=["insertion"]), r"must name two or more"),
+        (lambda r: r.update(methods=[]), r"unknown table \[methods\].*Did you mean 'method'"),
+        (lambda r: r["experiment"].pop("name"), r"experiment\.name is missing; add name ="),
+    ],
+)
+def test_spec_mistakes_name_the_key_and_the_fix(change, message):
+    raw = _raw()
+    change(raw)
+    with pytest.raises(ConfigError, match=message):
+        parse_spec(raw, "my.toml")
+
+
+def test_a_missing_or_broken_file_is_explained(tmp_path):
+    with pytest.raises(ConfigError, match="not found; the shipped specs are"):
+        load_spec(tmp_path / "nope.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[experiment\nname = 1\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_spec(bad)
+
+
+def test_the_grid_has_every_cell_once():
+    spec = parse_spec(_raw(seeds=[0, 1]))
+    cells = plan_cells(spec)
+    slugs = [c.slug for c in cells]
+    assert len(slugs) == len(set(slugs))
+    # playback: one per task; TVF-DiT: 2 tasks x 2 training prompts x 2 seeds, each evaluated with its own
+    # prompt and the study's (irrelevant: + concise, detailed; detailed: + concise); multi-task: 2 seeds x 2 tasks
+    assert sum(c.train is None for c in cells) == 2
+    single = [c for c in cells if c.train is not None and c.multitask is None]
+    assert len({c.train.slug for c in single}) == 8
+    assert len(single) == 2 * 2 * (3 + 2)
+    multi = [c for c in cells if c.multitask]
+    assert len(multi) == 4 and {c.train.tasks for c in multi} == {("transfer_cube", "insertion")}
+
+
+def _rec(method, task, s, n, tp="detailed", ep="detailed", kind="policy", multitask=None):
+    return {"cell": f"{method}-{task}-{tp}-{ep}", "method": method, "kind": kind, "task": task, "train_prompt": tp,
+            "eval_prompt": ep, "successes": s, "episodes": n, "multitask": multitask,
+            "reward_stages": {"0": n - s, "4": s}, "stage_names": {"0": "nothing", "4": "done"},
+            "failure_causes": {}}  # fmt: skip
+
+
+def test_tables_pool_cells_as_the_paper_counts():
+    spec = parse_spec(_raw())
+    records = [
+        _rec("TVF-DiT", "transfer_cube", 8, 10),
+        _rec("TVF-DiT", "insertion", 9, 10),
+        _rec("Playback", "transfer_cube", 0, 10, tp=None, kind="playback"),
+        _rec("TVF-DiT", "transfer_cube", 2, 10, tp="irrelevant", ep="irrelevant"),
+        _rec("TVF-DiT", "transfer_cube", 5, 10, tp="detailed", ep="concise"),
+        _rec("TVF-DiT", "insertion", 7, 10, tp="detailed", ep="concise"),
+        _rec("TVF-DiT", "transfer_cube", 6, 10, multitask="both"),
+    ]
+    t = build_tables(spec, records)
+    methods = t["methods"]["table"]
+    assert (
+        methods["TVF-DiT"]["average"]["successes"] == 17 and methods["TVF-DiT"]["average"]["episodes"] == 20
+    )
+    assert methods["Playback"]["transfer_cube"]["rate"] == 0.0 and methods["Playback"]["insertion"] is None
+    assert pool([records[0]])["wilson95"] == pytest.approx([0.4902, 0.9433], abs=1e-4)  # Wilson of 8/10
+    assert t["prompts"]["table"]["irrelevant"]["transfer_cube"]["successes"] == 2
+    cross = t["cross_prompt"]["table"]
+    assert (
+        cross["detailed"]["concise"]["successes"] == 12 and cross["detailed"]["detailed"]["successes"] == 17
+    )
+    multi = t["multitask"][0]["table"]
+    assert multi["both"]["transfer_cube"]["successes"] == 6
+    assert multi["TVF-DiT (one policy per task)"]["transfer_cube"]["successes"] == 8
+    md = render_tables(spec, t, records, ["- test"])
+    assert "| TVF-DiT | 8/10 = 80% (49%-94%) | 9/10 = 90% (60%-98%) | 17/20 = 85% (64%-95%) |" in md
+    assert "## Training prompt x evaluation prompt" in md
