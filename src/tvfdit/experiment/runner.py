@@ -170,30 +170,31 @@ class ExperimentRunner:
         return data
 
     def _train(self, train: TrainCell) -> Path:
-        """The policy dir of ``train``, trained (or resumed) on first use."""
+        """The policy dir of ``train``, trained (or resumed) on first use: on its task's
+        demonstrations, or on every task's of a multi-task line (one dataset each, each with its own
+        prompts and feature cache)."""
         from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
         from tvfdit.demo import cache_stage, train_prompt, train_stage
+        from tvfdit.train.datasets import DatasetSpec
 
         policy_cfg = self.policy_config(train.method)
         run_dir = self.out / "train" / train.slug
         if (run_dir / "policy" / "model.safetensors").exists():
             return run_dir / "policy"
-        if len(train.tasks) > 1:
-            return self._train_multitask(train, policy_cfg, run_dir)
-        task = train.tasks[0]
-        data = self.dataset(task, policy_cfg.image_size[0])
-        dataset = LeRobotV3Dataset(data)
-        prompt = train_prompt(task, data, train.prompt)
-        cache_stage(dataset, policy_cfg, prompt, train.seed, self.progress, self.log)
+        specs = []
+        for task in train.tasks:
+            data = self.dataset(task, policy_cfg.image_size[0])
+            dataset = LeRobotV3Dataset(data)
+            prompt = train_prompt(task, data, train.prompt)
+            cache_stage(dataset, policy_cfg, prompt, train.seed, self.progress, self.log)
+            specs.append(DatasetSpec(dataset, prompt, "auto"))
+        dataset, prompt = (specs[0].dataset, specs[0].prompt) if len(specs) == 1 else (specs, None)
         train_stage(
             run_dir, policy_cfg, dataset, prompt, preset=train.method.preset, steps=self.spec.steps,
             batch_size=self.spec.batch_size, lr=self.spec.lr, seed=train.seed, compile=self.spec.compile,
             accelerator=self._accelerator(), progress=self.progress, log=self.log,
         )  # fmt: skip
         return run_dir / "policy"
-
-    def _train_multitask(self, train: TrainCell, policy_cfg: Any, run_dir: Path) -> Path:
-        raise NotImplementedError  # replaced below once multi-task training is in
 
     def _accelerator(self) -> Any:
         if self.spec.device != "cpu":
