@@ -72,8 +72,10 @@ def test_state_token_is_trained_with_the_training_split_state_statistics(
     policy_cfg = get_preset("tiny").replace(state_dim=14)
     trainer = Trainer(small_recipe.replace(steps=2, val_every=0, checkpoint_every=0), policy_cfg, ds, tmp_path / "run",
                       progress=False, log=lambda *a: None)  # fmt: skip
-    want = dataset_stats(ds, "observation.state", trainer.data.train_episodes)
-    assert list(trainer.data.train_episodes) != ds.episode_indices  # the statistics exclude validation
+    want = dataset_stats(ds, "observation.state", trainer.data.parts[0].train_episodes)
+    assert (
+        list(trainer.data.parts[0].train_episodes) != ds.episode_indices
+    )  # the statistics exclude validation
     assert trainer.policy.state_stats["min"] == pytest.approx(want["min"].tolist())
     assert trainer.policy.state_stats["max"] == pytest.approx(want["max"].tolist())
     trainer.fit()

@@ -160,9 +160,16 @@ def dataset_stats(dataset: object, key: str = "action", episodes: Sequence[int] 
     Returns :func:`policy_stats`-ready ``{"min": (D,), ..., "count": (1,)}`` (float64 arrays).
     """
     eps = dataset.episode_indices if episodes is None else list(episodes)  # type: ignore[attr-defined]
+    return pooled_stats([(dataset, eps)], key)
+
+
+def pooled_stats(parts: Sequence[tuple[object, Sequence[int]]], key: str = "action") -> dict:
+    """:func:`dataset_stats` of the union of several datasets' episodes: ``parts`` is
+    ``[(dataset, episodes), ...]``, and every frame of them counts once (a multi-task run's one set)."""
     acc = FeatureStats()
-    for ep in eps:
-        acc.update(dataset.episode_column(key, ep))  # type: ignore[attr-defined]
+    for dataset, episodes in parts:
+        for ep in episodes:
+            acc.update(dataset.episode_column(key, ep))  # type: ignore[attr-defined]
     return acc.result()
 
 

@@ -11,6 +11,7 @@ _EXPORTS = {
     "TrainConfig": "config",
     "get_train_preset": "config",
     "lr_at": "config",
+    "DatasetSpec": "datasets",
     "EMA": "ema",
     "Trainer": "trainer",
     "seeded_policy": "trainer",

@@ -1,4 +1,5 @@
-"""Batches for the trainer: the resumable sampler, train/val datasets (online or cached), loaders.
+"""Batches for the trainer: the resumable sampler, train/val datasets (online or cached) of one or
+several datasets, loaders.
 
 The sampler is a pure function of (seed, step): micro-batch ``k`` of the run takes positions
 ``[k*G, (k+1)*G)`` of epoch ``e``'s permutation (G = batch_size x processes, one permutation per
@@ -19,6 +20,7 @@ import torch
 from tvfdit.config import ConfigError
 from tvfdit.data.feature_cache import CachedSamples, FeatureCache, default_cache_root
 from tvfdit.data.windows import SampleConfig, TrainingSamples, split_episodes
+from tvfdit.train.datasets import DatasetSpec
 
 
 class ResumableBatchSampler:
@@ -60,47 +62,88 @@ class ResumableBatchSampler:
 
 
 @dataclass
-class DataSplit:
-    """The samples of the run: training and validation splits, online (images) or cached features."""
+class DataPart:
+    """One dataset's samples in the run: its training and validation episodes, online or cached."""
 
+    spec: DatasetSpec
+    sample_config: SampleConfig
     train: torch.utils.data.Dataset
     val: torch.utils.data.Dataset | None
     train_episodes: list[int]
     val_episodes: list[int]
-    sample_config: SampleConfig
     cache: FeatureCache | None
-    prompts: list[str]  # the distinct prompts of the training samples
+    prompts: list[str]  # the distinct prompts of its training samples
+
+
+@dataclass
+class DataSplit:
+    """The samples of the run: every dataset's part and their union (in dataset order), training
+    and validation."""
+
+    parts: list[DataPart]
+    train: torch.utils.data.Dataset
+    val: torch.utils.data.Dataset | None
+
+    @property
+    def sample_config(self) -> SampleConfig:
+        return self.parts[0].sample_config
+
+    @property
+    def prompts(self) -> list[str]:
+        """The distinct prompts of the training samples of every dataset, sorted."""
+        return sorted({p for part in self.parts for p in part.prompts})
 
     @property
     def mode(self) -> str:
-        return "cached" if self.cache is not None else "online"
+        return "cached" if self.parts[0].cache is not None else "online"
 
 
 def build_split(
-    dataset: Any,
+    specs: Sequence[DatasetSpec],
     policy: Any,
     val_fraction: float,
     seed: int,
-    prompt: str | Mapping[str, str] | None = None,
-    cache: str | Path | None = "auto",
     log: Any = print,
     cameras: Mapping[str, str] | Sequence[tuple[str, str]] | None = None,
 ) -> DataSplit:
-    """Train/val samples by episode; with ``cache`` ("auto": next to the dataset, a path, or None).
-    ``cameras``: policy camera -> dataset key (None: the ALOHA keys)."""
-    cfg = policy.config
+    """Train/val samples of every dataset, split by episode within each one (every dataset is
+    validated), with each dataset's prompt and cache. ``cameras``: policy camera -> dataset key (None:
+    the ALOHA keys), the same for every dataset."""
+    parts = [_build_part(spec, policy, val_fraction, seed, log, cameras) for spec in specs]
+    cached = [p.spec.name for p in parts if p.cache is not None]
+    if cached and len(cached) < len(parts):
+        online = [p.spec.name for p in parts if p.cache is None]
+        raise ConfigError(
+            f"the datasets {cached} have a feature cache and {online} do not; build theirs with "
+            "`tvfdit cache --dataset ...` (same preset, weights and seed) or train them all online with --no-cache"
+        )
+    vals = [p.val for p in parts if p.val is not None]
+    return DataSplit(parts, _union([p.train for p in parts]), _union(vals) if vals else None)
+
+
+def _union(datasets: list[torch.utils.data.Dataset]) -> torch.utils.data.Dataset:
+    """One dataset as itself; several concatenated (index ``i`` of the second follows the first's)."""
+    return datasets[0] if len(datasets) == 1 else torch.utils.data.ConcatDataset(datasets)
+
+
+def _build_part(
+    spec: DatasetSpec, policy: Any, val_fraction: float, seed: int, log: Any, cameras: Any
+) -> DataPart:
+    dataset = spec.dataset
     train_eps, val_eps = split_episodes(dataset.episode_indices, val_fraction, seed)
-    scfg = SampleConfig.from_policy(cfg, prompt=prompt, **({"cameras": cameras} if cameras else {}))
+    scfg = SampleConfig.from_policy(
+        policy.config, prompt=spec.prompt, **({"cameras": cameras} if cameras else {})
+    )
     train = TrainingSamples(dataset, scfg, train_eps, load_images=True)
     val = TrainingSamples(dataset, scfg, val_eps, load_images=True) if val_eps else None
     feature_cache = _open_cache(
-        dataset, policy, cache, TrainingSamples(dataset, scfg, load_images=False), log
+        dataset, policy, spec.cache, TrainingSamples(dataset, scfg, load_images=False), log
     )
     prompts = train.prompts_used
     if feature_cache is None:
-        return DataSplit(train, val, train_eps, val_eps, scfg, None, prompts)
+        return DataPart(spec, scfg, train, val, train_eps, val_eps, None, prompts)
     wrap = lambda s: CachedSamples(s, feature_cache) if s is not None else None  # noqa: E731
-    return DataSplit(wrap(train), wrap(val), train_eps, val_eps, scfg, feature_cache, prompts)
+    return DataPart(spec, scfg, wrap(train), wrap(val), train_eps, val_eps, feature_cache, prompts)
 
 
 def _open_cache(dataset: Any, policy: Any, cache: str | Path | None, samples: TrainingSamples, log: Any):

@@ -3,8 +3,8 @@ resume needs the same settings and the same data as the run it continues.
 
 A run writes only :data:`RUN_OUTPUTS` into its directory; ``overwrite`` deletes those and refuses a
 directory that holds anything else. A resume compares the policy config, the training recipe (all but
-``steps``), the prompt, the camera mapping and the dataset's content signature with the checkpoint's
-``state.json`` and names every field that differs.
+``steps``), the prompt, the camera mapping and the content signature of each dataset (in order) with
+the checkpoint's ``state.json`` and names every field that differs.
 """
 
 from __future__ import annotations
@@ -94,6 +94,12 @@ def dataset_signature(dataset: Any) -> dict[str, Any]:
     }
 
 
+def datasets_signature(datasets: list[Any]) -> dict[str, Any] | list[dict[str, Any]]:
+    """The run's signature: one dataset's :func:`dataset_signature`, or the list of several, in order."""
+    signatures = [dataset_signature(d) for d in datasets]
+    return signatures[0] if len(signatures) == 1 else signatures
+
+
 def _relative(path: Path, root: Path) -> str:
     """``path`` under ``root``, symlinks not followed (a hub snapshot's files link to its blob store)."""
     try:
@@ -139,6 +145,28 @@ def _dataset_changes(saved: dict[str, Any], now: dict[str, Any]) -> list[str]:
     return [f"dataset: its files are not the run's ({'; '.join(parts)})"] if parts else []
 
 
+def _signature_changes(saved: Any, now: Any, roots: Any) -> list[str]:
+    """What differs between the run's datasets and these: their number, or the files of one of them
+    (``roots``: the run's dataset paths, to name them)."""
+    runs, nows = (v if isinstance(v, list) else [v] for v in (saved, now))
+    roots = roots if isinstance(roots, list) else [roots]
+    if len(runs) != len(nows):
+        names = ", ".join(str(r) for r in roots)
+        return [
+            f"datasets: the run trained on {len(runs)} ({names}), this one on {len(nows)}; pass the run's "
+            "--dataset options, in its order"
+        ]
+    if len(runs) == 1:
+        return _dataset_changes(runs[0], nows[0])
+    out = []
+    for i, (a, b) in enumerate(zip(runs, nows, strict=True)):
+        name = roots[i] if i < len(roots) else "?"
+        out += [
+            c.replace("dataset:", f"dataset {i + 1} (the run's {name}):", 1) for c in _dataset_changes(a, b)
+        ]
+    return out
+
+
 def resume_differences(state: dict[str, Any], now: dict[str, Any]) -> list[str]:
     """The fields of ``now`` (train_config, policy_config, prompt, cameras, dataset_signature) that differ
     from the checkpoint's ``state`` (one it does not record differs too). ``steps`` may change."""
@@ -151,7 +179,7 @@ def resume_differences(state: dict[str, Any], now: dict[str, Any]) -> list[str]:
         if key == "train_config":
             saved, value = {**saved, "steps": None}, {**value, "steps": None}
         if key == "dataset_signature":
-            out += _dataset_changes(saved, value)
+            out += _signature_changes(saved, value, state.get("dataset"))
             continue
         if isinstance(saved, dict) and isinstance(value, dict):
             out += diff(saved, value, f"{key}.")

@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 from tvfdit.config import PolicyConfig
-from tvfdit.data.stats import dataset_stats, policy_stats
+from tvfdit.data.stats import policy_stats, pooled_stats
 from tvfdit.data.windows import SampleConfig
 from tvfdit.hardware import resolve_dtype
 from tvfdit.models import TVFDiTPolicy
@@ -27,9 +27,10 @@ from tvfdit.train import checkpoint as ckpt
 from tvfdit.train import trainer_state
 from tvfdit.train.batches import ResumableBatchSampler, build_split, to_device, val_subset
 from tvfdit.train.config import TrainConfig, lr_at
+from tvfdit.train.datasets import DatasetSpec, check_compatible, dataset_specs, shared_record_config
 from tvfdit.train.ema import EMA
 from tvfdit.train.flat import FlatParameters
-from tvfdit.train.resume import check_resumable, check_run_dir, clear_run_dir, dataset_signature
+from tvfdit.train.resume import check_resumable, check_run_dir, clear_run_dir, datasets_signature
 from tvfdit.train.run_log import RunLog
 from tvfdit.train.validation import validation_loss
 
@@ -58,14 +59,15 @@ def autocast_context(device: torch.device, amp_dtype: torch.dtype | None) -> Cal
     )
 
 
-def split_stats(dataset: Any, data: Any) -> tuple[dict[str, Any], dict[str, Any] | None]:
+def split_stats(data: Any) -> tuple[dict[str, Any], dict[str, Any] | None]:
     """The policy's normalisation statistics of the actions (and states, if any) of the training
-    split's episodes, exact (validation episodes excluded)."""
-    sc, episodes = data.sample_config, data.train_episodes
-    stats = dataset_stats(dataset, sc.action_key, episodes)
+    split's episodes of every dataset, one set over all, exact (validation episodes excluded)."""
+    sc = data.sample_config
+    episodes = [(part.spec.dataset, part.train_episodes) for part in data.parts]
+    stats = pooled_stats(episodes, sc.action_key)
     state_stats = None
     if sc.state_key is not None:
-        state_stats = policy_stats(dataset_stats(dataset, sc.state_key, episodes), sc.state_key)
+        state_stats = policy_stats(pooled_stats(episodes, sc.state_key), sc.state_key)
     return policy_stats(stats), state_stats
 
 
@@ -85,6 +87,10 @@ def build_optimizer(
 class Trainer:
     """Train ``policy_config`` on ``dataset`` into ``run_dir`` (see :meth:`fit`).
 
+    ``dataset``: one dataset (with ``prompt`` and ``cache``), or a list of
+    :class:`~tvfdit.train.datasets.DatasetSpec` for one policy on several (each with its own prompt
+    and cache; see :mod:`tvfdit.train.datasets`).
+
     ``run_dir`` must be empty or missing, unless ``resume`` (continue from its newest intact
     checkpoint, with the same settings and data) or ``overwrite`` (delete the old run first).
     ``cameras``: policy camera -> dataset key (None: the ALOHA keys, see
@@ -95,7 +101,7 @@ class Trainer:
         self,
         cfg: TrainConfig,
         policy_config: PolicyConfig,
-        dataset: Any,
+        dataset: Any | Sequence[DatasetSpec],
         run_dir: str | Path,
         *,
         prompt: str | Mapping[str, str] | None = None,
@@ -107,21 +113,22 @@ class Trainer:
         progress: bool = True,
         log: Any = print,
     ) -> None:
-        self.cfg, self.dataset, self.prompt = cfg, dataset, prompt
+        self.cfg, self.specs = cfg, dataset_specs(dataset, prompt, cache)
+        # what the checkpoint records and a resume compares: one dataset's prompt, or each one's
+        self.prompt = self.specs[0].prompt if len(self.specs) == 1 else [s.prompt for s in self.specs]
         self.run_dir = Path(run_dir)
         self._set_up_processes(accelerator, log, progress)
         old_run = check_run_dir(self.run_dir, resume=resume, overwrite=overwrite)
         picked = SampleConfig.from_policy(policy_config, **({"cameras": cameras} if cameras else {}))
+        check_compatible(self.specs, [k for k in (picked.action_key, picked.state_key) if k is not None])
         self.cameras = picked.cameras
-        self.dataset_signature = dataset_signature(dataset)
+        self.dataset_signature = datasets_signature([s.dataset for s in self.specs])
         start = self._resume_point(resume, policy_config)
         self.policy = self._build_policy(policy_config, start)
-        self.data = build_split(
-            dataset, self.policy, cfg.val_fraction, cfg.seed, prompt, cache, self.log, self.cameras
-        )
+        self.data = build_split(self.specs, self.policy, cfg.val_fraction, cfg.seed, self.log, self.cameras)
         self.policy.trained_prompts = self.data.prompts
         if start is None:
-            self.policy.set_normalization(*split_stats(dataset, self.data))
+            self.policy.set_normalization(*split_stats(self.data))
         self.policy.to(self.device).train()
         self.flat, self.optimizer, self.ema = build_optimizer(self.policy, cfg, self.device)
         self.noise = torch.Generator().manual_seed(cfg.seed * 1_000_003 + self.acc.process_index)
@@ -144,6 +151,11 @@ class Trainer:
     @property
     def checkpoint_root(self) -> Path:
         return self.run_dir / "checkpoints"
+
+    @property
+    def dataset(self) -> Any:
+        """The (first) dataset."""
+        return self.specs[0].dataset
 
     @property
     def history(self) -> list[dict[str, Any]]:
@@ -177,9 +189,8 @@ class Trainer:
         if start is None:
             policy = seeded_policy(config, self.cfg.seed)
             # a simulated dataset's recording settings travel with the checkpoint (its evaluation
-            # renders the same cameras)
-            info = getattr(self.dataset, "info", {})
-            policy.recorded_with = dict(info.get("tvfdit", {}).get("record_config") or {})
+            # renders the same cameras); of several datasets, those they share
+            policy.recorded_with = shared_record_config(self.specs)
             return policy
         policy = TVFDiTPolicy.from_pretrained(start / "policy")
         ckpt.load_trainable_state(policy, ckpt.load_tensors(start / "trainable.safetensors"))
@@ -276,11 +287,16 @@ class Trainer:
         counts = self.policy.parameter_counts()["total"]
         return (
             f"training {self.policy.config.name} ({self.cfg.name} recipe) on {len(self.data.train)} samples "
-            f"({len(self.data.train_episodes)} episodes; val {len(self.data.val_episodes)} episodes), "
+            f"({self._episodes('train_episodes')} episodes; val {self._episodes('val_episodes')} episodes), "
             f"{self.data.mode} features, {self.acc.num_processes} process(es) on {self.device}, "
             f"precision {self.amp_dtype or 'fp32'}; {counts['trainable'] / 1e6:.2f}M trainable / "
             f"{counts['frozen'] / 1e6:.2f}M frozen; step {self.step}/{self.cfg.steps}"
         )
+
+    def _episodes(self, field: str) -> str:
+        """``12``, or per dataset ``12 (8 + 4)``."""
+        counts = [len(getattr(part, field)) for part in self.data.parts]
+        return str(counts[0]) if len(counts) == 1 else f"{sum(counts)} ({' + '.join(map(str, counts))})"
 
     def _log_train(self, window: list[torch.Tensor], seconds: float, bar: Any) -> None:
         loss = torch.stack(window).mean()
@@ -340,6 +356,7 @@ class Trainer:
         )
 
     def _state(self) -> dict[str, Any]:
+        roots = [str(s.dataset.root) for s in self.specs]
         return {
             "step": self.step,
             "update": self.update,
@@ -348,7 +365,7 @@ class Trainer:
             "preset": self.policy.config.name,
             **self._settings(self.policy.config),
             "data_mode": self.data.mode,
-            "dataset": str(self.dataset.root),
+            "dataset": roots[0] if len(roots) == 1 else roots,
             "last": self.history[-1] if self.history else None,
         }
 

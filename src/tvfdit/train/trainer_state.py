@@ -15,7 +15,7 @@ from tvfdit.train import checkpoint as ckpt
 
 
 def run_settings(
-    cfg: Any, policy_config: Any, prompt: str | None, cameras: Any, signature: dict[str, Any]
+    cfg: Any, policy_config: Any, prompt: Any, cameras: Any, signature: Any
 ) -> dict[str, Any]:
     """What a resume must find unchanged in ``state.json`` (``train_config.steps`` excepted)."""
     return {
