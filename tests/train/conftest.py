@@ -16,13 +16,20 @@ LENGTHS = (12, 12, 12, 12)
 SIZE = (32, 48)
 
 
-def write_dataset(root: Path, lengths=LENGTHS, seed: int = 0) -> Path:
+def write_dataset(
+    root: Path,
+    lengths=LENGTHS,
+    seed: int = 0,
+    task: str = "transfer the cube",
+    action_dim: int = 14,
+    fps: int = 50,
+) -> Path:
     """Smooth frames; actions: sinusoids whose phase depends on the episode (learnable from t)."""
     rng = np.random.default_rng(seed)
     feats = {key: video_feature(*SIZE) for _, key in ALOHA_CAMERAS}
-    feats["action"] = vector_feature(14)
+    feats["action"] = vector_feature(action_dim)
     feats["observation.state"] = vector_feature(14)
-    with LeRobotV3Writer(root, 50, feats, robot_type="aloha", encoding=VideoEncoding(lossless=True)) as w:
+    with LeRobotV3Writer(root, fps, feats, robot_type="aloha", encoding=VideoEncoding(lossless=True)) as w:
         for ep, n in enumerate(lengths):
             t = np.arange(n)[:, None]
             data = {}
@@ -32,10 +39,17 @@ def write_dataset(root: Path, lengths=LENGTHS, seed: int = 0) -> Path:
                 img[..., 1] = (8 * t[:, :, None] + np.arange(SIZE[1])[None, None]) % 256
                 img[..., 2] = rng.integers(0, 50)
                 data[key] = img
-            data["action"] = np.sin(0.3 * t + 0.5 * ep + np.arange(14)[None]).astype(np.float32)
-            data["observation.state"] = (3.0 * data["action"] + 1.0).astype(np.float32)
-            w.add_episode(data, task="transfer the cube")
+            wave = np.sin(0.3 * t + 0.5 * ep + np.arange(max(action_dim, 14))[None]).astype(np.float32)
+            data["action"] = wave[:, :action_dim]
+            data["observation.state"] = (3.0 * wave[:, :14] + 1.0).astype(np.float32)
+            w.add_episode(data, task=task)
     return root
+
+
+@pytest.fixture(scope="session")
+def make_dataset():
+    """:func:`write_dataset`, for tests that write datasets of their own."""
+    return write_dataset
 
 
 @pytest.fixture(scope="session")

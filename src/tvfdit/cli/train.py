@@ -1,4 +1,5 @@
-"""``tvfdit train``: train a policy on a LeRobotDataset v3 (one process, or ``accelerate launch``)."""
+"""``tvfdit train``: train a policy on a LeRobotDataset v3, or one policy on several (``--dataset``
+repeated: multi-task, see :mod:`tvfdit.train.datasets`); one process, or ``accelerate launch``."""
 
 from __future__ import annotations
 
@@ -37,7 +38,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="train a policy (AdamW, grad accumulation, EMA, checkpoints, resume; multi-GPU via accelerate)",
         description="Train a TVF-DiT policy. Multi-GPU / multi-node: accelerate launch -m tvfdit train ...",
     )
-    p.add_argument("--dataset", required=True, help="LeRobotDataset v3 directory or hub repo id")
+    p.add_argument("--dataset", required=True, action="append",
+                   help="LeRobotDataset v3 directory or hub repo id; repeat it to train one policy on several "
+                        "datasets (multi-task: each keeps its tasks' prompts, cache and validation episodes)")  # fmt: skip
     p.add_argument("--out", required=True, help="run directory (checkpoints, tensorboard, policy/)")
     p.add_argument(
         "--preset", default="paper", help="policy preset: paper | tiny | smolvlm2 | dinov3-smollm2"
@@ -45,17 +48,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--recipe", default=None, help="training recipe: paper | tiny (default: the preset's)")
     p.add_argument("--weights", default=None, choices=("pretrained", "random"),
                    help="encoder weights (default: random for tiny, pretrained otherwise)")  # fmt: skip
-    p.add_argument("--prompt", default=None, help="replace every task by this prompt")
+    p.add_argument("--prompt", default=None,
+                   help="replace every task (of every dataset: the prompt then cannot tell them apart) by this "
+                        "prompt")  # fmt: skip
     p.add_argument("--prompt-variant", default=None, choices=("irrelevant", "concise", "detailed"),
-                   help="train on the prompts of this granularity that 'tvfdit sim record' stored with the "
-                        "dataset (meta/prompts.json; per episode where the prompt names an episode's "
+                   help="train on the prompts of this granularity that 'tvfdit sim record' stored with each "
+                        "dataset (its own meta/prompts.json; per episode where the prompt names an episode's "
                         "choice, as tube_arrangement_hole's target hole)")  # fmt: skip
     p.add_argument("--state-dim", type=int, default=None,
                    help="add a state token over observation.state, N = its width (14 for ALOHA); default: "
                         "the preset's, 0 = images and prompt only, as in the paper")  # fmt: skip
-    p.add_argument(
-        "--cache", default=None, help="feature cache root (default: next to the dataset, if there)"
-    )
+    p.add_argument("--cache", default=None, action="append",
+                   help="feature cache root (default: next to the dataset, if there); with several --dataset, "
+                        "one --cache per --dataset in the same order")  # fmt: skip
     p.add_argument("--no-cache", action="store_true", help="encode images online even if a cache exists")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --out from its newest intact checkpoint; give the run's options "
@@ -106,23 +111,50 @@ def _variant_prompts(args: argparse.Namespace, dataset: Any) -> dict[str, str]:
         raise ConfigError(f"--prompt-variant {args.prompt_variant}: {err}") from err
 
 
+def _caches(args: argparse.Namespace) -> list[str | None]:
+    """Each ``--dataset``'s cache: None (``--no-cache``), its ``--cache``, or "auto" (next to it)."""
+    from tvfdit.config import ConfigError
+
+    n = len(args.dataset)
+    if args.no_cache:
+        return [None] * n
+    if not args.cache:
+        return ["auto"] * n
+    if len(args.cache) != n:
+        raise ConfigError(
+            f"--cache is given {len(args.cache)} times for {n} --dataset: give one --cache per --dataset, in "
+            "the same order, or none (each dataset's cache next to it)"
+        )
+    return list(args.cache)
+
+
+def _dataset_specs(args: argparse.Namespace, policy_config: Any, prompt: str | None):
+    """The run's datasets, each with its prompt and cache, and the camera mapping they share."""
+    from tvfdit.cli.cameras import dataset_cameras, parse_cameras
+    from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
+    from tvfdit.train.datasets import DatasetSpec
+
+    mapping = parse_cameras(args.cameras)
+    specs, cameras = [], []
+    for root, cache in zip(args.dataset, _caches(args), strict=True):
+        dataset = LeRobotV3Dataset(root)
+        cameras.append(dataset_cameras(policy_config, dataset, mapping))  # every dataset has the cameras
+        own = _variant_prompts(args, dataset) if args.prompt_variant is not None else prompt
+        specs.append(DatasetSpec(dataset, own, cache))
+    return specs, cameras[0]
+
+
 def run(args: argparse.Namespace) -> int:
     from accelerate import Accelerator
 
-    from tvfdit.cli.cameras import dataset_cameras, parse_cameras
-    from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
     from tvfdit.train.trainer import Trainer
 
     cfg, policy_config, prompt = _configs(args)
-    cache = None if args.no_cache else (args.cache or "auto")
-    dataset = LeRobotV3Dataset(args.dataset)
-    if args.prompt_variant is not None:
-        prompt = _variant_prompts(args, dataset)
-    cameras = dataset_cameras(policy_config, dataset, parse_cameras(args.cameras))
+    specs, cameras = _dataset_specs(args, policy_config, prompt)
     accelerator = Accelerator(cpu=True) if args.cpu else None
     trainer = Trainer(
-        cfg, policy_config, dataset, args.out, prompt=prompt, cache=cache, resume=args.resume,
-        overwrite=args.overwrite, cameras=cameras, accelerator=accelerator, progress=not args.no_progress,
+        cfg, policy_config, specs, args.out, resume=args.resume, overwrite=args.overwrite, cameras=cameras,
+        accelerator=accelerator, progress=not args.no_progress,
     )  # fmt: skip
     history = trainer.fit()
     if trainer.acc.is_main_process:
