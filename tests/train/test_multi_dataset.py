@@ -14,15 +14,14 @@ import pytest
 from helpers import shallow
 from tvfdit.cli import main
 from tvfdit.config import ConfigError, get_preset
-from tvfdit.data.feature_cache import build_cache, default_cache_root
+from tvfdit.data.feature_cache import default_cache_root
 from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
 from tvfdit.data.stats import array_stats
-from tvfdit.data.windows import SampleConfig, TrainingSamples
 from tvfdit.models import TVFDiTPolicy
 from tvfdit.train.batches import ResumableBatchSampler, build_split
 from tvfdit.train.config import get_train_preset
 from tvfdit.train.datasets import DatasetSpec, check_compatible
-from tvfdit.train.trainer import Trainer, seeded_policy, split_stats
+from tvfdit.train.trainer import Trainer, split_stats
 
 CONFIG = shallow(get_preset("tiny"))
 RECIPE = get_train_preset("tiny").replace(
@@ -165,34 +164,23 @@ def test_cli_refuses_a_cache_count_or_a_joint_space_that_does_not_fit(
     assert "differ in 'action'" in capsys.readouterr().err
 
 
-def _build_cache(root: Path, prompt=None) -> Path:
-    samples = TrainingSamples(
-        LeRobotV3Dataset(root), SampleConfig.from_policy(CONFIG, prompt=prompt), load_images=False
-    )
-    policy = seeded_policy(CONFIG, RECIPE.seed)
-    build_cache(
-        samples, policy.encoders, CONFIG, default_cache_root(root), progress=False, log=lambda *a: None
-    )
-    return default_cache_root(root)
-
-
 @pytest.mark.slow
-def test_each_dataset_trains_on_its_own_cache_and_half_cached_is_refused(tmp_path, make_dataset):
-    cube = make_dataset(tmp_path / "cube", lengths=(12, 12, 12, 12), task=CUBE)
-    peg = make_dataset(tmp_path / "peg", lengths=(8, 8, 8), seed=2, task=PEG)
-    prompts = {cube: None, peg: {PEG: DETAILED[PEG]}}
-    _build_cache(cube)
-    with pytest.raises(ConfigError, match=r"\['cube'\] have a feature cache and \['peg'\] do not"):
-        Trainer(RECIPE, CONFIG, _specs(cube, peg, cache="auto", prompts=prompts), tmp_path / "run",
-                progress=False, log=lambda *a: None)  # fmt: skip
-    _build_cache(peg, prompt={PEG: DETAILED[PEG]})  # the cache holds this dataset's own prompt
-    trainer = Trainer(RECIPE, CONFIG, _specs(cube, peg, cache="auto", prompts=prompts), tmp_path / "run",
-                      progress=False, log=lambda *a: None)  # fmt: skip
-    assert trainer.data.mode == "cached"
-    assert [p.cache.dir.parent for p in trainer.data.parts] == [
-        default_cache_root(cube),
-        default_cache_root(peg),
-    ]
-    losses = [r["loss"] for r in trainer.fit() if r["kind"] == "train"]
-    assert len(losses) == 2 and all(np.isfinite(losses))
-    assert trainer.policy.trained_prompts == sorted([CUBE, DETAILED[PEG]])
+def test_each_dataset_trains_on_its_own_cache_and_half_cached_is_refused(tmp_path, make_dataset, capsys):
+    cube = _with_prompts(make_dataset(tmp_path / "cube", lengths=(6, 6, 6), task=CUBE), CUBE)
+    peg = _with_prompts(make_dataset(tmp_path / "peg", lengths=(6, 6), seed=2, task=PEG), PEG)
+    cache = ["cache", "--preset", "tiny", "--weights", "random", "--prompt-variant", "detailed"]
+    train = ["train", "--dataset", str(cube), "--dataset", str(peg), "--out", str(tmp_path / "run"), *FAST,
+             "--prompt-variant", "detailed", "--steps", "2", "--checkpoint-every", "0"]  # fmt: skip
+    assert main([*cache, "--dataset", str(cube)]) == 0
+    assert main(train) == 2
+    assert "['cube'] have a feature cache and ['peg'] do not" in capsys.readouterr().err
+    assert main([*cache, "--dataset", str(peg)]) == 0  # each cache holds its own dataset's prompts
+    capsys.readouterr()
+    assert main(train) == 0
+    out = capsys.readouterr().out
+    for root in (cube, peg):
+        assert f"training on the feature cache {default_cache_root(root)}" in out
+    assert "cached features" in out
+    assert TVFDiTPolicy.from_pretrained(tmp_path / "run" / "policy").trained_prompts == sorted(
+        DETAILED.values()
+    )

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from tvfdit.cli.cameras import add_camera_option
+from tvfdit.cli.options import add_prompt_variant
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -29,6 +30,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--prompt", default=None, help="replace every task by this prompt (as tvfdit train --prompt)"
     )
+    add_prompt_variant(p, "encode (as tvfdit train --prompt-variant)")
     p.add_argument(
         "--out", default=None, help="cache root (default: <dataset>.tvfdit-cache next to the dataset)"
     )
@@ -42,6 +44,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from tvfdit.cli.cameras import dataset_cameras, parse_cameras, with_cameras
+    from tvfdit.cli.options import variant_prompts
     from tvfdit.config import default_weights, get_preset
     from tvfdit.data.feature_cache import build_cache, default_cache_root
     from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
@@ -52,9 +55,8 @@ def run(args: argparse.Namespace) -> int:
     mapping = parse_cameras(args.cameras)
     cfg = with_cameras(get_preset(args.preset, weights=weights), mapping)  # as tvfdit train --camera
     ds = LeRobotV3Dataset(args.dataset)
-    sample_config = SampleConfig.from_policy(
-        cfg, prompt=args.prompt, cameras=dataset_cameras(cfg, ds, mapping)
-    )
+    prompt = variant_prompts(args, ds) if args.prompt_variant is not None else args.prompt
+    sample_config = SampleConfig.from_policy(cfg, prompt=prompt, cameras=dataset_cameras(cfg, ds, mapping))
     samples = TrainingSamples(ds, sample_config, load_images=False)
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     torch.manual_seed(args.seed)  # same seed -> same policy build as `tvfdit train --seed`

@@ -1,9 +1,11 @@
-"""Options more than one command takes: ``--set`` (policy overrides), ``--token`` / ``--token-file``."""
+"""Options more than one command takes: ``--set`` (policy overrides), ``--prompt-variant``, ``--token`` /
+``--token-file``."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 DTYPES = ("auto", "fp32", "bf16", "fp16")  # inference dtypes (tvfdit.hardware.resolve_dtype)
 
@@ -14,6 +16,27 @@ def add_policy_overrides(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="policy_overrides",
                    help="change a field of the preset's policy config, nested keys dotted (repeatable): "
                         "--set chunk_size=100 --set readout.tokens=4")  # fmt: skip
+
+
+def add_prompt_variant(p: argparse.ArgumentParser, what: str) -> None:
+    """``--prompt-variant irrelevant|concise|detailed`` (``what``: what the command does with them)."""
+    p.add_argument("--prompt-variant", default=None, choices=("irrelevant", "concise", "detailed"),
+                   help=f"{what} the prompts of this granularity that 'tvfdit sim record' stored with the "
+                        "dataset (each dataset's own meta/prompts.json; per episode where the prompt names an episode's "
+                        "choice, as tube_arrangement_hole's target hole)")  # fmt: skip
+
+
+def variant_prompts(args: argparse.Namespace, dataset: Any) -> dict[str, str]:
+    """``episode task -> prompt`` of ``--prompt-variant`` from the dataset's ``meta/prompts.json``."""
+    from tvfdit.config import ConfigError
+    from tvfdit.sim.prompts import prompt_mapping
+
+    if args.prompt is not None:
+        raise ConfigError("--prompt replaces every task and --prompt-variant maps each one: pass one of them")
+    try:
+        return prompt_mapping(dataset.root, args.prompt_variant)
+    except (FileNotFoundError, ValueError) as err:
+        raise ConfigError(f"--prompt-variant {args.prompt_variant}: {err}") from err
 
 
 def add_token_args(p: argparse.ArgumentParser) -> None:

@@ -7,7 +7,7 @@ import argparse
 from typing import Any
 
 from tvfdit.cli.cameras import add_camera_option
-from tvfdit.cli.options import add_policy_overrides
+from tvfdit.cli.options import add_policy_overrides, add_prompt_variant
 
 # CLI flag -> TrainConfig field (all default to None: "take the recipe's value")
 _OVERRIDES: dict[str, tuple[str, type]] = {
@@ -51,10 +51,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--prompt", default=None,
                    help="replace every task (of every dataset: the prompt then cannot tell them apart) by this "
                         "prompt")  # fmt: skip
-    p.add_argument("--prompt-variant", default=None, choices=("irrelevant", "concise", "detailed"),
-                   help="train on the prompts of this granularity that 'tvfdit sim record' stored with each "
-                        "dataset (its own meta/prompts.json; per episode where the prompt names an episode's "
-                        "choice, as tube_arrangement_hole's target hole)")  # fmt: skip
+    add_prompt_variant(p, "train on")
     p.add_argument("--state-dim", type=int, default=None,
                    help="add a state token over observation.state, N = its width (14 for ALOHA); default: "
                         "the preset's, 0 = images and prompt only, as in the paper")  # fmt: skip
@@ -98,19 +95,6 @@ def _configs(args: argparse.Namespace):
     return cfg, policy_config, args.prompt
 
 
-def _variant_prompts(args: argparse.Namespace, dataset: Any) -> dict[str, str]:
-    """``episode task -> prompt`` of ``--prompt-variant`` from the dataset's ``meta/prompts.json``."""
-    from tvfdit.config import ConfigError
-    from tvfdit.sim.prompts import prompt_mapping
-
-    if args.prompt is not None:
-        raise ConfigError("--prompt replaces every task and --prompt-variant maps each one: pass one of them")
-    try:
-        return prompt_mapping(dataset.root, args.prompt_variant)
-    except (FileNotFoundError, ValueError) as err:
-        raise ConfigError(f"--prompt-variant {args.prompt_variant}: {err}") from err
-
-
 def _caches(args: argparse.Namespace) -> list[str | None]:
     """Each ``--dataset``'s cache: None (``--no-cache``), its ``--cache``, or "auto" (next to it)."""
     from tvfdit.config import ConfigError
@@ -131,6 +115,7 @@ def _caches(args: argparse.Namespace) -> list[str | None]:
 def _dataset_specs(args: argparse.Namespace, policy_config: Any, prompt: str | None):
     """The run's datasets, each with its prompt and cache, and the camera mapping they share."""
     from tvfdit.cli.cameras import dataset_cameras, parse_cameras
+    from tvfdit.cli.options import variant_prompts
     from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
     from tvfdit.train.datasets import DatasetSpec
 
@@ -139,7 +124,7 @@ def _dataset_specs(args: argparse.Namespace, policy_config: Any, prompt: str | N
     for root, cache in zip(args.dataset, _caches(args), strict=True):
         dataset = LeRobotV3Dataset(root)
         cameras.append(dataset_cameras(policy_config, dataset, mapping))  # every dataset has the cameras
-        own = _variant_prompts(args, dataset) if args.prompt_variant is not None else prompt
+        own = variant_prompts(args, dataset) if args.prompt_variant is not None else prompt
         specs.append(DatasetSpec(dataset, own, cache))
     return specs, cameras[0]
 
