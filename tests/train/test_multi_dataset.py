@@ -184,3 +184,19 @@ def test_each_dataset_trains_on_its_own_cache_and_half_cached_is_refused(tmp_pat
     assert TVFDiTPolicy.from_pretrained(tmp_path / "run" / "policy").trained_prompts == sorted(
         DETAILED.values()
     )
+
+
+def test_one_dataset_as_a_spec_list_trains_as_the_dataset_itself(cube, tmp_path):
+    """The CLI always passes a DatasetSpec list: one of them is the single-dataset run, step for step."""
+    recipe = RECIPE
+    quiet = {"progress": False, "log": lambda *a: None}
+    bare = Trainer(
+        recipe, CONFIG, LeRobotV3Dataset(cube), tmp_path / "a", cache=None, prompt=DETAILED, **quiet
+    )
+    listed = Trainer(
+        recipe, CONFIG, [DatasetSpec(LeRobotV3Dataset(cube), DETAILED, None)], tmp_path / "b", **quiet
+    )
+    assert bare._settings(CONFIG) == listed._settings(CONFIG)  # a resume of either matches the other
+    a, b = bare.fit(), listed.fit()
+    assert [(r["step"], r["loss"]) for r in a] == [(r["step"], r["loss"]) for r in b]
+    assert len({r["loss"] for r in a}) == 2
