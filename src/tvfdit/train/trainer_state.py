@@ -14,9 +14,7 @@ from tvfdit.config import ConfigError
 from tvfdit.train import checkpoint as ckpt
 
 
-def run_settings(
-    cfg: Any, policy_config: Any, prompt: Any, cameras: Any, signature: Any
-) -> dict[str, Any]:
+def run_settings(cfg: Any, policy_config: Any, prompt: Any, cameras: Any, signature: Any) -> dict[str, Any]:
     """What a resume must find unchanged in ``state.json`` (``train_config.steps`` excepted)."""
     return {
         "train_config": cfg.to_dict(),
