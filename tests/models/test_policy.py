@@ -197,14 +197,22 @@ def test_training_prompts_travel_with_the_checkpoint_and_are_evals_default(tiny_
     plain = tiny_policy.save_pretrained(tmp_path / "plain")
     assert TVFDiTPolicy.from_pretrained(plain).trained_prompts == []
     assert default_prompt(plain, "transfer_cube") == concise  # nothing known: the task's concise prompt
-    for prompts, want in ((["hand the red cube over"], "hand the red cube over"), (["a", "b"], concise)):
+    detailed = prompt_variants("transfer_cube")["detailed"]
+    multi_task = [detailed, prompt_variants("insertion")["detailed"]]  # a policy of two tasks
+    cases = (
+        (["hand the red cube over"], "hand the red cube over"),
+        (["a", "b"], concise),
+        (multi_task, detailed),
+    )
+    for prompts, want in cases:
         tiny_policy.trained_prompts = prompts
         try:
             path = tiny_policy.save_pretrained(tmp_path / "ckpt")
         finally:
             tiny_policy.trained_prompts = []
         assert TVFDiTPolicy.from_pretrained(path).trained_prompts == prompts
-        assert default_prompt(path, "transfer_cube") == want  # several prompts: none is the default
+        # several prompts: the one that is this task's, else none is the default
+        assert default_prompt(path, "transfer_cube") == want
 
 
 def test_weights_in_one_training_buffer_save_and_load(tiny_cfg, tmp_path):

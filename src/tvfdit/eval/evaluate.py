@@ -66,28 +66,33 @@ def recorded_scene(checkpoint: str | Path) -> dict[str, Any]:
 
 
 def default_prompt(checkpoint: str | Path, task: str) -> str:
-    """The prompt to evaluate a checkpoint with when none is given: the one it was trained on if it
-    was trained on one (``trained_prompts`` in its ``config.json``), else the task's concise prompt."""
+    """The prompt to evaluate a checkpoint with when none is given: the one it was trained on for
+    this task (``trained_prompts`` in its ``config.json``: its only prompt, or the one of a
+    multi-task policy's prompts that is one of this task's variants), else the task's concise prompt."""
     from tvfdit.models.checkpoint_meta import read_checkpoint_meta
     from tvfdit.sim import prompt_variants
 
     trained = read_checkpoint_meta(checkpoint).trained_prompts
-    return trained[0] if len(trained) == 1 else prompt_variants(task)["concise"]
+    if len(trained) == 1:
+        return trained[0]
+    mine = [p for p in prompt_variants(task).values() if p in trained]
+    return mine[0] if len(mine) == 1 else prompt_variants(task)["concise"]
 
 
 def default_prompt_variant(checkpoint: str | Path, task: str, probe_seeds: int = 64) -> str | None:
     """For a task whose prompts name a per-episode choice: the variant whose per-seed prompts the
-    checkpoint was trained on (``concise`` if none matches); ``None`` for every other task."""
+    checkpoint was trained on (those of other tasks, in a multi-task policy, aside; ``concise`` if
+    none matches); ``None`` for every other task."""
     from tvfdit.models.checkpoint_meta import read_checkpoint_meta
     from tvfdit.sim.prompts import DEFAULT_VARIANT, VARIANTS, per_episode, prompt_variants
 
     if not per_episode(task):
         return None
     trained = set(read_checkpoint_meta(checkpoint).trained_prompts)
-    for variant in VARIANTS:
-        if trained and trained <= {prompt_variants(task, s)[variant] for s in range(probe_seeds)}:
-            return variant
-    return DEFAULT_VARIANT
+    per_variant = {v: {prompt_variants(task, s)[v] for s in range(probe_seeds)} for v in VARIANTS}
+    hits = {v: len(trained & prompts) for v, prompts in per_variant.items()}
+    best = max(VARIANTS, key=lambda v: hits[v])
+    return best if hits[best] else DEFAULT_VARIANT
 
 
 def episode_prompt(rollout_config: RolloutConfig, config: EvalConfig, seed: int) -> str:
