@@ -82,7 +82,7 @@ FIXED_HOLE = 2  # tube_arrangement: the middle hole
 # the tubes: a capsule along the body's z axis (round bottom at -z, cap at +z), centred on the body
 TUBE_RADIUS = 0.008
 TUBE_LENGTH = 0.15
-TUBE_MASS = 0.02
+TUBE_MASS = 0.012
 HALF = TUBE_LENGTH / 2
 CAP_LENGTH = 0.016
 
@@ -110,9 +110,10 @@ CLEAR_ALONG = 0.045  # half length (along the target) and half width (across) of
 CLEAR_ACROSS = 0.05  # right fingers sweep, plus a margin, kept free of other tubes' axes
 MARKER_Z = -0.3  # the invisible hole marker's height (below the table: nothing there)
 
+EXTRA_XML = ''
 KNOCK = 0.02  # another tube moved more than this: knocked
 
-TUBE_ATTRS = 'condim="4" friction="1 0.02 0.0001" solref="0.005 1" solimp="0.95 0.99 0.001"'
+TUBE_ATTRS = 'condim="4" priority="1" friction="1 0.02 0.0001" solref="0.004 1" solimp="0.99 0.9999 0.001"'
 
 
 def _objects_xml() -> str:
@@ -121,7 +122,7 @@ def _objects_xml() -> str:
     wall_h = (TRAY_WALL_TOP - TRAY_FLOOR) / 2
     wz = TRAY_FLOOR + wall_h
     t = TRAY_WALL / 2
-    tray_rgba = 'rgba="0.75 0.75 0.7 1"'
+    tray_rgba = 'rgba="0.35 0.38 0.45 1"'
     tray = [
         f'<geom name="tray/floor" type="box" size="{_f((hx + TRAY_WALL, hy + TRAY_WALL, TRAY_FLOOR / 2))}" '
         f'pos="0 0 {TRAY_FLOOR / 2:.6g}" {tray_rgba}/>',
@@ -368,6 +369,7 @@ class TubeArrangementTask(LabTask):
             lab=True,
         )
         self.objects_xml = _objects_xml()
+        self.extra_xml = EXTRA_XML
         self.prompts = {
             "irrelevant": IRRELEVANT_PROMPT,
             "concise": "set the tube.",
