@@ -3,9 +3,9 @@ over, and stand it upright in a designated hole of a rack.
 
 Scene (world frame: x to the right arm, y away from the robots' bases, z up; metres):
 
-- a tray (a 3 mm floor and 25 mm walls, 4 mm thick) on the right half of the table, its inside
-  x in [0.02, 0.25], y in [0.38, 0.66];
-- :data:`N_TUBES` test tubes (16 mm across, 13 cm long, a capsule: round bottom, 20 g) lying in the
+- a tray (a 3 mm floor, walls 4 mm thick and 25 mm high) on the right half of the table, its
+  inside x in [0.02, 0.25], y in [0.38, 0.66];
+- :data:`N_TUBES` test tubes (16 mm across, 15 cm long, a capsule: round bottom, 12 g) lying in the
   tray on their side, each pose drawn from the seed: centre anywhere in the tray, cap pointing
   towards the left arm within +-45 degrees, at least 1 cm between tubes and the target's grasp
   (where the right hand's open fingers come down) clear of the others and of the walls. Tube 0 is
@@ -34,13 +34,20 @@ Stages (latched, in order):
 A knock (another tube's centre more than 2 cm from its start) is the recorded failure cause
 (:meth:`TubeArrangementProgress.failure`: "knocked another tube (moved 3.1 cm)"): it keeps an
 episode that inserts the tube afterwards from succeeding. :meth:`TubeArrangementProgress.metrics`
-reports the largest displacement of another tube and how many were knocked.
+reports the largest displacement of another tube and how many were knocked. A tube put into
+another hole than the designated one is a failure cause too ("put the tube in the second hole, not
+the third").
 
-Expert plan: the right hand, fingers straight down and turned about z so its jaws close across the
-target, comes down on the target's lower half, grasps it, lifts it 8 cm, and carries it to the
-hand-over point while turning it upright (cap up, fingers level towards the left arm). The left
-hand, fingers straight down, waits above; at the first check it closes on the tube's upper end
-where the tube really is, the right hand lets go and backs off. At the second check the left hand
+A tube lying on the tray can only be pinched by the fingertips (they reach the floor 8 mm below the
+tube's axis), where MuJoCo's soft contacts let a held object creep out; the tubes' contacts
+therefore take their own, harder impedance (``priority``, :data:`TUBE_ATTRS`).
+
+Expert plan (:data:`EPISODE_LEN` steps; checks at :data:`CHECKS`): the right hand, fingers straight
+down and turned about z so its jaws close across the target, comes down on the target's lower part
+(4 cm from its bottom), grasps it, lifts it 8 cm, and carries it to the hand-over point while
+turning it upright (cap up, fingers level towards the left arm). The left hand, fingers pitched 60
+degrees down, waits up and left of the tube's top; at the first check it closes on the tube's upper
+end (3 cm below the top) where the tube really is, the right hand lets go and backs off. At the second check the left hand
 re-aims so that the tube's bottom is on the hole's axis and the tube is upright (correcting how it
 sits in the hand), carries it above the hole, re-aims once more at the third check, lowers it in,
 lets go and backs off.
@@ -96,7 +103,9 @@ TRAY_WALL_TOP = 0.028
 # the rack: sockets in a row along x (first = leftmost), their bottom on a plate, top at RACK_TOP
 HOLE_SPACING = 0.035
 RACK_CENTRE = np.array([-0.15, 0.55])
-HOLES = np.array([[RACK_CENTRE[0] + (i - (N_HOLES - 1) / 2) * HOLE_SPACING, RACK_CENTRE[1]] for i in range(N_HOLES)])
+HOLES = np.array(
+    [[RACK_CENTRE[0] + (i - (N_HOLES - 1) / 2) * HOLE_SPACING, RACK_CENTRE[1]] for i in range(N_HOLES)]
+)
 HOLE_RADIUS = 0.011
 HOLE_WALL = 0.003
 RACK_PLATE = 0.01  # the plate's top: where an inserted tube's bottom rests
@@ -110,7 +119,6 @@ CLEAR_ALONG = 0.045  # half length (along the target) and half width (across) of
 CLEAR_ACROSS = 0.05  # right fingers sweep, plus a margin, kept free of other tubes' axes
 MARKER_Z = -0.3  # the invisible hole marker's height (below the table: nothing there)
 
-EXTRA_XML = ''
 KNOCK = 0.02  # another tube moved more than this: knocked
 
 TUBE_ATTRS = 'condim="4" priority="1" friction="1 0.02 0.0001" solref="0.004 1" solimp="0.99 0.9999 0.001"'
@@ -144,7 +152,9 @@ def _objects_xml() -> str:
         ring = tube_geoms(
             f"rack/hole{i}", HOLE_RADIUS, HOLE_WALL, socket_h, segments=12, rgba=rack_rgba, bottom=False
         )
-        rack.append(f'<body name="rack/hole{i}" pos="{_f((x - RACK_CENTRE[0], 0, RACK_PLATE + socket_h / 2))}">')
+        rack.append(
+            f'<body name="rack/hole{i}" pos="{_f((x - RACK_CENTRE[0], 0, RACK_PLATE + socket_h / 2))}">'
+        )
         rack.append(ring)
         rack.append("</body>")
     tubes = []
@@ -213,39 +223,47 @@ def _segment_distance(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.nda
 
 
 def _sample_tubes(rng: np.random.Generator) -> list[tuple[np.ndarray, float]]:
-    """(centre (2,), cap yaw) of each tube, the target first."""
-    margin = TUBE_RADIUS + 0.006
+    """(centre (2,), cap yaw) of each tube, the target first: each drawn until it fits (inside the
+    tray, 1 cm from every tube before it, out of the target's grasp box; the target's grasp box
+    inside the walls), the whole layout drawn again if a tube does not fit in 200 draws."""
+    margin = TUBE_RADIUS + 0.006  # the tubes' ends from the walls
     lo = np.array([TRAY_X[0], TRAY_Y[0]]) + margin
     hi = np.array([TRAY_X[1], TRAY_Y[1]]) - margin
     while True:
         tubes: list[tuple[np.ndarray, float]] = []
         for i in range(N_TUBES):
             for _ in range(200):
-                yaw = np.pi + rng.uniform(-YAW_SPREAD, YAW_SPREAD)
+                yaw = np.pi + rng.uniform(-YAW_SPREAD, YAW_SPREAD)  # cap towards -x
                 c = np.array([np.cos(yaw), np.sin(yaw)])
-                ends = np.array([HALF, -HALF])[:, None] * c
-                span = np.abs(ends[0])
+                span = np.abs(HALF * c)
                 centre = rng.uniform(lo + span, hi - span)
                 if i == 0:
-                    across = np.array([-c[1], c[0]])
-                    grasp = centre + (GRASP_FROM_BOTTOM - HALF) * c
-                    corners = [grasp + a * CLEAR_ALONG * c + b * CLEAR_ACROSS * across for a in (-1, 1) for b in (-1, 1)]
-                    if not all(np.all(k > lo - margin + 0.004) and np.all(k < hi + margin - 0.004) for k in corners):
-                        continue
-                elif not _clear_of_grasp(tubes[0], centre, c):
-                    continue
-                if all(
-                    _segment_distance(centre - HALF * c, centre + HALF * c, o - HALF * oc, o + HALF * oc)
-                    > 2 * TUBE_RADIUS + MIN_GAP
-                    for o, oyaw in tubes
-                    for oc in [np.array([np.cos(oyaw), np.sin(oyaw)])]
-                ):
+                    fits = _grasp_in_tray(centre, c, lo - margin + 0.004, hi + margin - 0.004)
+                else:
+                    fits = _clear_of_grasp(tubes[0], centre, c) and all(
+                        _segment_distance(centre - HALF * c, centre + HALF * c, o - HALF * oc, o + HALF * oc)
+                        > 2 * TUBE_RADIUS + MIN_GAP
+                        for o, oyaw in tubes
+                        for oc in [np.array([np.cos(oyaw), np.sin(oyaw)])]
+                    )
+                if fits:
                     tubes.append((centre, yaw))
                     break
             else:
                 break
         if len(tubes) == N_TUBES:
             return tubes
+
+
+def _grasp_in_tray(centre: np.ndarray, c: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
+    """Whether the box the open right fingers sweep around the grasp of a target at ``centre``
+    along ``c`` lies inside ``lo`` .. ``hi`` (clear of the walls)."""
+    across = np.array([-c[1], c[0]])
+    grasp = centre + (GRASP_FROM_BOTTOM - HALF) * c
+    corners = np.array(
+        [grasp + a * CLEAR_ALONG * c + b * CLEAR_ACROSS * across for a in (-1, 1) for b in (-1, 1)]
+    )
+    return bool(np.all(corners > lo) and np.all(corners < hi))
 
 
 def _clear_of_grasp(target: tuple[np.ndarray, float], centre: np.ndarray, c: np.ndarray) -> bool:
@@ -283,6 +301,7 @@ class TubeArrangementProgress(Progress):
         self.hole = HOLES[self.hole_index]
         self.start = {i: self._pose(physics, f"tube{i}_joint")[:3].copy() for i in range(N_TUBES)}
         self.displacement = np.zeros(N_TUBES)  # the largest so far, per tube (the target's unused)
+        self.wrong_hole: int | None = None  # another hole the target went into
         scene = [n for n in GeomSets.prefixed(model, "tray/")] + ["table"]
         self.geoms = GeomSets(
             model,
@@ -307,17 +326,18 @@ class TubeArrangementProgress(Progress):
         offset = float(np.linalg.norm(bottom[:2] - self.hole))
         if stage == 3:
             return offset < 0.01 and RACK_TOP < bottom[2] < RACK_TOP + 0.05 and _tilt(axis) < 15
-        return (
-            bottom[2] < RACK_TOP
-            and offset < HOLE_RADIUS
-            and _tilt(axis) < 10
-            and not self.knocked
-        )
+        return bottom[2] < RACK_TOP and offset < HOLE_RADIUS and _tilt(axis) < 10 and not self.knocked
 
     def observe(self, physics: Any) -> None:
         for i in range(1, N_TUBES):
             d = float(np.linalg.norm(self._pose(physics, f"tube{i}_joint")[:3] - self.start[i]))
             self.displacement[i] = max(self.displacement[i], d)
+        bottom = tube_bottom(self._pose(physics, "tube0_joint"))
+        if bottom[2] < RACK_TOP:
+            near = np.linalg.norm(HOLES - bottom[:2], axis=1)
+            hole = int(np.argmin(near))
+            if hole != self.hole_index and near[hole] < HOLE_RADIUS:
+                self.wrong_hole = hole
 
     @property
     def knocked(self) -> bool:
@@ -332,6 +352,10 @@ class TubeArrangementProgress(Progress):
     def failure(self) -> str | None:
         if self.knocked:
             return f"knocked another tube (moved {100 * self.displacement.max():.1f} cm)"
+        if self.wrong_hole is not None:
+            return (
+                f"put the tube in the {ORDINALS[self.wrong_hole]} hole, not the {ORDINALS[self.hole_index]}"
+            )
         return None
 
 
@@ -369,7 +393,6 @@ class TubeArrangementTask(LabTask):
             lab=True,
         )
         self.objects_xml = _objects_xml()
-        self.extra_xml = EXTRA_XML
         self.prompts = {
             "irrelevant": IRRELEVANT_PROMPT,
             "concise": "set the tube.",
