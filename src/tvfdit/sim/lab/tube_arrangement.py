@@ -465,7 +465,7 @@ class TubeArrangementTask(LabTask):
         # again at c3), then lower it onto the rack's plate
         above = np.array([hole[0], hole[1], RACK_TOP + ABOVE])
         down = np.array([hole[0], hole[1], RACK_PLATE + 0.004])
-        q_above, p_above = _DOWN_L, above - (grip_l - top) - v(0, 0, TUBE_LENGTH)
+        q_above, p_above = _DOWN_L, above + (grip_l - top) + v(0, 0, TUBE_LENGTH)  # planned: held upright
         q_in, p_fine, p_in = q_above, p_above, p_above + (down - above)
         if c2 in looks:
             q_above, p_above = _aim(looks[c2], _DOWN_L, grip_l, above)
