@@ -188,6 +188,7 @@ class LabTask(ABC):
     objects_xml: str
     extra_xml: str = ""
     prompts: dict[str, str]  # {"irrelevant", "concise", "detailed"}: the paper's prompts
+    per_episode_prompts: bool = False  # the prompts name a choice drawn per episode (prompt_variants(seed))
 
     def scene_xml(self, mocap: bool) -> SceneXML:
         return compose_scene(self.objects_xml, mocap, self.extra_xml, name=self.spec.name)

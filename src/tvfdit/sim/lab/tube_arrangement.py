@@ -384,6 +384,7 @@ class TubeArrangementTask(LabTask):
 
     def __init__(self, name: str, prompted_hole: bool) -> None:
         self.prompted_hole = prompted_hole
+        self.per_episode_prompts = prompted_hole  # the prompt names the episode's hole
         self.spec = scenes.TaskSpec(
             name,
             tuple(f"tube{i}_joint" for i in range(N_TUBES)),
