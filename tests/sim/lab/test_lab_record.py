@@ -38,5 +38,7 @@ def test_a_lab_task_recording_reads_back(task, tmp_path):
     assert info["tvfdit"]["episode_seeds"] == [seed]
     detailed = prompt_mapping(out, "detailed")
     assert detailed == {episode_task(task, seed): prompt_variants(task, seed)["detailed"]}
-    samples = TrainingSamples(ds, SampleConfig(prompt=detailed, cameras=(("top", CAMERA_KEYS["top"]),)), load_images=False)
+    samples = TrainingSamples(
+        ds, SampleConfig(prompt=detailed, cameras=(("top", CAMERA_KEYS["top"]),)), load_images=False
+    )
     assert samples[0]["prompt"] == prompt_variants(task, seed)["detailed"]
