@@ -55,8 +55,9 @@ HANDLE = (0.05, 0.01, 0.01)
 HEAD_R, HEAD_LEN = 0.005, 0.10
 TIP = HANDLE[0] + HEAD_LEN
 BRUSH_COM = -0.01  # its centre of mass on the handle, 1 cm from the handle's centre towards the head
-# the rack: hole half-width, floor thickness, height, outer half-width
-HOLE = TUBE_R + 0.003
+# the rack: hole half-width, floor thickness, height (at the chamfer's rim), outer half-width
+HOLE = TUBE_R + 0.0035
+CHAMFER = 0.004  # the hole's funnel: this much wider at the top, 45 degrees
 FLOOR, RACK_H = 0.005, 0.045
 RACK_HALF = HOLE + 0.015
 TUBE_IN_RACK_Z = FLOOR + TUBE_LEN / 2  # the tube's centre, standing in the rack
@@ -70,32 +71,21 @@ STROKES = 3
 _GEOM = 'condim="4" solimp="0.95 0.99 0.001" solref="0.005 1" friction="1 0.005 0.0001"'
 # the tube's walls and the brush's handle: more torsional friction, so that a pinch holds its angle
 _HELD_GEOM = 'condim="4" solimp="0.95 0.99 0.001" solref="0.005 1" friction="1 0.05 0.0001"'
+# the brush's head: soft bristles that give a few millimetres and slide along the bore (its
+# contact parameters win over the tube's: priority)
+_HEAD_GEOM = 'condim="3" priority="1" solimp="0.3 0.9 0.003" solref="0.02 1" friction="0.3 0.005 0.0001"'
+# the handle: a rubber grip
+_HANDLE_GEOM = 'condim="4" solimp="0.95 0.99 0.001" solref="0.005 1" friction="2 0.05 0.0001"'
 
 
 def _objects_xml() -> str:
     tube = tube_geoms("tube", BORE, WALL, TUBE_LEN, segments=12, rgba="0.8 0.9 1 0.55", attrs=_HELD_GEOM)
     hx, hy, hz = HANDLE
-    walls = []
-    w = (RACK_HALF - HOLE) / 2  # half thickness of a wall
-    for i, (x, y, sx, sy) in enumerate(
-        (
-            (HOLE + w, 0, w, RACK_HALF),
-            (-HOLE - w, 0, w, RACK_HALF),
-            (0, HOLE + w, HOLE, w),
-            (0, -HOLE - w, HOLE, w),
-        )
-    ):
-        walls.append(
-            f'<geom name="rack/wall{i}" type="box" size="{sx:.6g} {sy:.6g} {RACK_H / 2:.6g}" '
-            f'pos="{x:.6g} {y:.6g} {RACK_H / 2:.6g}" rgba="0.3 0.5 0.8 1" {_GEOM}/>'
-        )
-    walls = "\n            ".join(walls)
+    walls = _rack_geoms()
     return f"""
         <body name="rack" pos="-0.15 0.5 0">
             <joint name="rack_joint" type="free" frictionloss="0.01"/>
             <inertial pos="0 0 {RACK_H / 2:.6g}" mass="1" diaginertia="0.0005 0.0005 0.0005"/>
-            <geom name="rack/floor" type="box" size="{HOLE:.6g} {HOLE:.6g} {FLOOR / 2:.6g}"
-                  pos="0 0 {FLOOR / 2:.6g}" rgba="0.3 0.5 0.8 1" {_GEOM}/>
             {walls}
         </body>
         <body name="tube" pos="-0.15 0.5 {TUBE_IN_RACK_Z:.6g}">
@@ -106,14 +96,51 @@ def _objects_xml() -> str:
         <body name="brush" pos="0.15 0.5 {hz:.6g}">
             <joint name="brush_joint" type="free" frictionloss="0.001"/>
             <inertial pos="{BRUSH_COM:.6g} 0 0" mass="0.04" diaginertia="2e-5 1.5e-4 1.5e-4"/>
-            <geom name="brush/handle" type="box" size="{hx:.6g} {hy:.6g} {hz:.6g}" rgba="0.9 0.5 0.1 1" {_HELD_GEOM}/>
+            <geom name="brush/handle" type="box" size="{hx:.6g} {hy:.6g} {hz:.6g}" rgba="0.9 0.5 0.1 1" {_HANDLE_GEOM}/>
             <geom name="brush/head" type="capsule" size="{HEAD_R:.6g} {HEAD_LEN / 2 - HEAD_R:.6g}"
-                  pos="{-hx - HEAD_LEN / 2:.6g} 0 0" quat="0.707107 0 0.707107 0" rgba="0.7 0.7 0.7 1" {_GEOM}/>
+                  pos="{-hx - HEAD_LEN / 2:.6g} 0 0" quat="0.707107 0 0.707107 0" rgba="0.7 0.7 0.7 1" {_HEAD_GEOM}/>
             <geom name="brush/bristles/visual" type="cylinder" size="{HEAD_R + 0.0003:.6g} 0.02"
                   pos="{-TIP + 0.02:.6g} 0 0" quat="0.707107 0 0.707107 0" rgba="1 1 1 1"
                   contype="0" conaffinity="0" group="1"/>
         </body>
 """
+
+
+def _rack_geoms() -> str:
+    """The rack's geoms: a floor, four walls around the hole and, along the hole's top edges, four
+    boxes turned 45 degrees whose faces make a chamfer :data:`CHAMFER` wide (a funnel into the hole)."""
+    w = (RACK_HALF - HOLE) / 2  # half thickness of a wall
+    h = (RACK_H - CHAMFER) / 2  # half height of a wall
+    rgba = 'rgba="0.3 0.5 0.8 1"'
+    out = [
+        f'<geom name="rack/floor" type="box" size="{_f((HOLE, HOLE, FLOOR / 2))}" pos="0 0 {FLOOR / 2:.6g}" '
+        f"{rgba} {_GEOM}/>"
+    ]
+    for i, (x, y, sx, sy) in enumerate(
+        (
+            (HOLE + w, 0, w, RACK_HALF),
+            (-HOLE - w, 0, w, RACK_HALF),
+            (0, HOLE + w, HOLE, w),
+            (0, -HOLE - w, HOLE, w),
+        )
+    ):
+        out.append(
+            f'<geom name="rack/wall{i}" type="box" size="{_f((sx, sy, h))}" pos="{_f((x, y, h))}" {rgba} {_GEOM}/>'
+        )
+    d = CHAMFER / np.sqrt(2)  # the half diagonal of the chamfer's square section
+    for i in range(4):
+        yaw = _yaw(90 * i)
+        pos = rotate(yaw, _v(HOLE + CHAMFER, 0, RACK_H - CHAMFER))
+        quat = quat_mul(yaw, quat_axis_angle((0, 1, 0), 45))
+        out.append(
+            f'<geom name="rack/chamfer{i}" type="box" size="{_f((d, HOLE + CHAMFER, d))}" pos="{_f(pos)}" '
+            f'quat="{_f(quat)}" {rgba} {_GEOM}/>'
+        )
+    return "\n            ".join(out)
+
+
+def _f(values) -> str:
+    return " ".join(f"{v:.6g}" for v in values)
 
 
 def _yaw(degrees: float) -> np.ndarray:
@@ -251,21 +278,30 @@ BRUSH_GRASP_Z = 0.02  # the right hand's grasp point over the handle's centre (a
 CHECKS = (270, 320, 620)
 
 
+PROMPTS = {  # the paper's, verbatim
+    "irrelevant": IRRELEVANT_PROMPT,
+    "concise": "brush the tube.",
+    "detailed": "take the tube with left hand and scrub with the brush in your right hand.",
+}
+
+
 class TubeCleaning(LabTask):
     spec = scenes.TaskSpec(
         "tube_cleaning",
         ("tube_joint", "brush_joint", "rack_joint"),
         760,
-        ("tube grasped", "brush grasped", "brush inserted", f"{STROKES} strokes done", "tube back in the rack"),
+        (
+            "tube grasped",
+            "brush grasped",
+            "brush inserted",
+            f"{STROKES} strokes done",
+            "tube back in the rack",
+        ),
         CHECKS,
         lab=True,
     )
     objects_xml = _objects_xml()
-    prompts = {
-        "irrelevant": IRRELEVANT_PROMPT,
-        "concise": "brush the tube.",
-        "detailed": "take the tube with left hand and scrub with the brush in your right hand.",
-    }
+    prompts = PROMPTS
 
     def sample_poses(self, seed: int) -> dict[str, np.ndarray]:
         rng = np.random.default_rng([seed, 0x74756265])
@@ -302,7 +338,7 @@ class TubeCleaning(LabTask):
         lifted = grasp + _v(0, 0, 0.12)
         rack = poses["rack_joint"][:3]
         over = np.array([rack[0], rack[1], RACK_H + OVER_HOLE + TUBE_LEN / 2 + GRASP_ON_TUBE])
-        quat_over, quat_in = _LEVEL, _LEVEL
+        quat_in = _LEVEL
         into = over - _v(0, 0, OVER_HOLE + RACK_H - FLOOR - 0.004)
         aligned = over
         seen = looks.get(CHECKS[2])
@@ -398,7 +434,9 @@ def _aim(seen: dict[str, np.ndarray], planned: np.ndarray, quat: np.ndarray):
     tube_c, axis = seen["tube_joint"][:3], _zaxis(seen["tube_joint"][3:])
     turn = rotation_between(-_xaxis(seen["brush_joint"][3:]), -axis)
     held = rotate(turn, seen["brush_joint"][:3] - seen["right"][:3])
-    at, q = _aimed(tube_c + axis * (TUBE_LEN / 2), axis, held - (planned - seen["right"][:3]), quat_mul(turn, quat))
+    at, q = _aimed(
+        tube_c + axis * (TUBE_LEN / 2), axis, held - (planned - seen["right"][:3]), quat_mul(turn, quat)
+    )
     return at, q
 
 
