@@ -265,8 +265,13 @@ class CleaningProgress(Progress):
 
 # ------------------------------------------------------------------------------ the task
 
-_LEVEL = pitched("left", 0)  # left fingers level along +x, jaws closing along y
-_TILTED = pitched("left", 90)  # fingers down: a tube held at _LEVEL turns its mouth to +x
+# the left hand holds the upright tube with its fingers along +x pitched 25 degrees down (jaws
+# closing along y; level fingers so low near the arm's base ask for its wrist's limit); pitched 90
+# degrees more, the tube's mouth faces +x
+GRIP_PITCH = 25
+_UPRIGHT = pitched("left", GRIP_PITCH)
+_TILTED = pitched("left", GRIP_PITCH + 90)
+_FINGERS_L = rotate(_UPRIGHT, _v(1, 0, 0))  # where the fingers point
 _DOWN_R = pitched("right", 60)
 # the left hand holds the tube's grasp point here, mouth to +x; the brush's tip lines up this far
 # out of the mouth, then scrubs between these depths
@@ -338,7 +343,7 @@ class TubeCleaning(LabTask):
         lifted = grasp + _v(0, 0, 0.12)
         rack = poses["rack_joint"][:3]
         over = np.array([rack[0], rack[1], RACK_H + OVER_HOLE + TUBE_LEN / 2 + GRASP_ON_TUBE])
-        quat_in = _LEVEL
+        quat_in = _UPRIGHT
         into = over - _v(0, 0, OVER_HOLE + RACK_H - FLOOR - 0.004)
         aligned = over
         seen = looks.get(CHECKS[2])
@@ -351,20 +356,20 @@ class TubeCleaning(LabTask):
             centre = np.array([rack[0], rack[1], RACK_H + OVER_HOLE * 0.5 + TUBE_LEN / 2])
             aligned = centre - held + lag
             into = aligned - _v(0, 0, OVER_HOLE * 0.5 + RACK_H - FLOOR - 0.003)
-            quat_in = quat_mul(turn, _LEVEL)
-        back = into + _v(-0.07, 0, 0.01)
+            quat_in = quat_mul(turn, _UPRIGHT)
+        back = into - 0.07 * _FINGERS_L
         c2 = CHECKS[2]
         return [
             _wp(0, l0, lq0, 0.0),
-            _wp(80, grasp + _v(-0.09, 0, 0.04) + approach, _LEVEL, 1.0),  # behind it, open
-            _wp(110, grasp + _v(-0.06, 0, 0), _LEVEL, 1.0),
-            _wp(140, grasp, _LEVEL, 1.0),  # fingers around it
-            _wp(165, grasp, _LEVEL, 0.0),  # grasp
-            _wp(200, lifted, _LEVEL, 0.0),  # out of the rack
+            _wp(80, grasp + _v(-0.07, 0, 0.07) + approach, _UPRIGHT, 1.0),  # behind and above it, open
+            _wp(115, grasp - 0.06 * _FINGERS_L, _UPRIGHT, 1.0),  # behind it
+            _wp(145, grasp, _UPRIGHT, 1.0),  # fingers around it
+            _wp(165, grasp, _UPRIGHT, 0.0),  # grasp
+            _wp(200, lifted, _UPRIGHT, 0.0),  # out of the rack
             _wp(250, HOLD_L, _TILTED, 0.0),  # mouth to the right hand
             _wp(550, HOLD_L, _TILTED, 0.0),  # while the brush scrubs
-            _wp(c2 - 10, over, _LEVEL, 0.0),  # upright over the hole
-            _wp(c2, over, _LEVEL, 0.0),
+            _wp(c2 - 10, over, _UPRIGHT, 0.0),  # upright over the hole
+            _wp(c2, over, _UPRIGHT, 0.0),
             _wp(c2 + 30, aligned, quat_in, 0.0),
             _wp(c2 + 70, into, quat_in, 0.0),  # in
             _wp(c2 + 90, into, quat_in, 1.0),  # let go
