@@ -314,6 +314,8 @@ class TubeCleaning(LabTask):
         ryaw = rng.uniform(-45, 45)
         bx, by = rng.uniform(0.12, 0.2), rng.uniform(0.42, 0.6)
         byaw = rng.uniform(-15, 15)
+        # the brush's tip clear of the rack (its corners reach out sqrt(2) half-widths) by 1 cm
+        bx = max(bx, rx + np.sqrt(2) * RACK_HALF + 0.01 + TIP * np.cos(np.deg2rad(byaw)))
         return {
             "rack_joint": np.r_[rx, ry, 0.0, _yaw(ryaw)],
             "tube_joint": np.r_[rx, ry, TUBE_IN_RACK_Z, 1.0, 0, 0, 0],
