@@ -7,22 +7,26 @@ Objects (metres; world frame as in :mod:`tvfdit.sim.waypoints`):
 - ``tube`` (free joint ``tube_joint``): an open test tube 12 cm long, bore radius 7 mm, wall
   2.5 mm (19 mm outer diameter; :func:`~tvfdit.sim.lab.base.tube_geoms`), its body frame at its
   centre with z out through the mouth; 20 g.
-- ``brush`` (``brush_joint``): a handle (a 10 x 2 x 2 cm box, the right hand's grip) and a head (a
-  cylinder of radius 5 mm, 10 cm long: 2 mm of radial clearance in the bore) along the body's -x
-  axis; its frame at the handle's centre, the head's tip 15 cm from it; 40 g.
-- ``rack`` (``rack_joint``): a heavy (1 kg) block, 5.5 cm square and 4.5 cm high, with a square
-  hole of half-width 12.5 mm (3 mm clearance around the tube) and a floor the tube stands on.
+- ``brush`` (``brush_joint``): a handle (a 10 x 2 x 2 cm box with a rubber grip) and a head (a
+  capsule of radius 5 mm, 10 cm long: 2 mm of radial clearance in the bore; soft contacts, the
+  bristles give a few millimetres) along the body's -x axis; its frame at the handle's centre, the
+  head's rounded tip 15 cm from it; 40 g, its centre of mass 1 cm towards the head.
+- ``rack`` (``rack_joint``): a heavy (1 kg) block, 5.6 cm square and 4.5 cm high, with a square
+  hole of half-width 13 mm (3.5 mm clearance around the tube) chamfered 4 mm at its top, and a
+  floor the tube stands on.
 
 The seed places the rack (with the tube standing in it) left of the middle and the brush, head to
 the left, right of it, each with a random yaw.
 
-Expert: the left hand closes on the tube from the side (fingers level, 4 cm below the mouth), lifts
-it out and pitches it 90 degrees, so that its mouth faces the right hand along +x; the right hand
-picks the brush up by its handle (fingers pitched down, as the insertion peg). At the first check
-it turns the brush onto the tube's axis as seen in the joint scene, pushes it in and scrubs
-(3 strokes between 2.5 and 8 cm deep), then pulls it out and backs off. The left hand turns the
-tube upright over the rack; at the second check it re-aims the tube over the hole as seen, lowers
-it in, opens and backs off.
+Expert: the left hand closes on the tube from the side, 4 cm below the mouth (fingers along +x
+pitched 25 degrees down), lifts it out and pitches it 90 degrees more, so that its mouth faces the
+right hand along +x, at (-0.02, 0.5, 0.2); the right hand picks the brush up at its centre of mass
+(fingers pitched 60 degrees down, as the insertion peg). At the first check it turns the brush onto
+the tube's axis as the joint scene shows it and lines the tip up 12 mm out of the mouth; at the
+second, with the hand still there, it re-aims; it pushes in slowly and scrubs (3 strokes between
+2.5 and 8 cm deep, half a second each way), then pulls out and backs off. The left hand turns the
+tube upright over the rack; at the third check it re-aims the tube over the hole as seen, lowers it
+in, opens and backs off along its fingers.
 """
 
 from __future__ import annotations
