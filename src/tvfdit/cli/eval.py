@@ -15,10 +15,17 @@ from tvfdit.sim.names import TASKS
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="closed-loop rollouts in simulation: success rate, videos, plots, report")
-    p.add_argument("--checkpoint", type=Path, required=True, help="policy checkpoint (save_pretrained)")
-    p.add_argument(
-        "--task", default="transfer_cube", choices=TASKS, help="the sim task (default transfer_cube)"
-    )
+    p.add_argument("--checkpoint", type=Path, default=None, help="policy checkpoint (save_pretrained)")
+    p.add_argument("--playback", type=Path, default=None, metavar="DATASET",
+                   help="instead of a policy, replay episode --episode of this dataset's recorded actions "
+                        "open-loop in every episode (the paper's playback baseline)")  # fmt: skip
+    p.add_argument("--episode", type=int, default=None, metavar="K", help="the episode --playback replays")
+    p.add_argument("--recorded-seed", action="store_true",
+                   help="with --playback: episode i starts from the replayed episode's own seed + i "
+                        "(a 'tvfdit sim record' dataset stores it), instead of --seed + i")  # fmt: skip
+    p.add_argument("--task", default=None, choices=TASKS,
+                   help="the sim task (default transfer_cube; with --playback the task the dataset was "
+                        "recorded in)")  # fmt: skip
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--seed", type=int, default=100_000, help="episode i starts from seed + i")
     p.add_argument("--out", type=Path, default=None, help="report folder (default: runs/eval/<task>)")
@@ -106,6 +113,72 @@ def with_scene_cameras(infer: Any, spec: Any, scene: dict[str, str]) -> tuple[An
 
 def run(args: argparse.Namespace) -> int:
     from tvfdit.config import ConfigError
+
+    if (args.checkpoint is None) == (args.playback is None):
+        raise ConfigError(
+            "tvfdit eval needs --checkpoint C (a policy) or --playback DATASET --episode K, one of them"
+        )
+    if args.playback is not None:
+        return run_playback(args)
+    if args.episode is not None or args.recorded_seed:
+        raise ConfigError("--episode / --recorded-seed belong to --playback DATASET; a checkpoint's "
+                          "episodes start from --seed")  # fmt: skip
+    return run_policy(args)
+
+
+# options that steer a policy's rollouts: a playback, which reads no observation, refuses them
+_POLICY_ONLY = {"prompt": None, "prompt_variant": None, "query_every": 1, "latency_ticks": 0,
+                "ensemble": "temporal", "m": 0.01, "disturb_step": None, "disturb_offset": None,
+                "disturb_rotate": 0.0, "disturb_object": None, "cameras": [], "device": None,
+                "dtype": "auto"}  # fmt: skip
+
+
+def run_playback(args: argparse.Namespace) -> int:
+    from tvfdit.config import ConfigError
+    from tvfdit.eval.evaluate import EvalConfig
+    from tvfdit.eval.playback import load_recorded_episode, playback_episodes
+    from tvfdit.sim.aloha import normalize_fovy, parse_fovy
+    from tvfdit.sim.meshes import VISUAL_MESH_MM
+
+    given = [k for k, default in _POLICY_ONLY.items() if getattr(args, k) != default]
+    if given:
+        flags = ", ".join("--" + ("camera" if k == "cameras" else k.replace("_", "-")) for k in given)
+        raise ConfigError(f"{flags}: a playback replays recorded actions and runs no policy; drop them")
+    if args.episode is None:
+        raise ConfigError(f"--playback {args.playback} needs --episode K: which recorded episode to replay")
+    recorded = load_recorded_episode(args.playback, args.episode)
+    task = args.task or recorded.require_task()
+    rec = recorded.record_config  # the scene as the demonstration was drawn, unless told otherwise
+    try:
+        ecfg = EvalConfig(
+            task=task,
+            episodes=args.episodes,
+            seed=recorded.require_seed() if args.recorded_seed else args.seed,
+            videos=args.videos,
+            fovy=parse_fovy(args.fovy) if args.fovy is not None else normalize_fovy(rec.get("fovy") or ()),
+            visual_mesh_mm=args.visual_mesh_mm
+            if args.visual_mesh_mm is not None
+            else float(rec.get("visual_mesh_mm", VISUAL_MESH_MM)),
+        )
+    except ValueError as err:
+        raise ConfigError(str(err)) from err
+    out = args.out or Path("runs") / "eval" / f"{task}_playback"
+    report = playback_episodes(args.playback, args.episode, ecfg, out)
+    return _print_report(args, task, report, out)
+
+
+def _print_report(args: argparse.Namespace, task: str, report: dict[str, Any], out: Path) -> int:
+    if args.json:
+        print(json.dumps(report))
+    else:
+        lo, hi = report["success_rate_wilson95"]
+        print(f"{task}: success {report['successes']}/{report['episodes']} = {report['success_rate']:.0%} "
+              f"(95% CI {lo:.0%}-{hi:.0%}); report: {out / 'report.md'}")  # fmt: skip
+    return 0
+
+
+def run_policy(args: argparse.Namespace) -> int:
+    from tvfdit.config import ConfigError
     from tvfdit.eval.evaluate import (
         EvalConfig,
         default_prompt,
@@ -119,6 +192,7 @@ def run(args: argparse.Namespace) -> int:
     from tvfdit.runtime.policy_io import load_inference
     from tvfdit.sim.aloha import parse_fovy
 
+    task = args.task or "transfer_cube"
     infer = load_inference(args.checkpoint, device=args.device, seed=0, dtype=args.dtype)
     policy_fn, spec = with_scene_cameras(infer, infer.spec, scene_cameras(infer.spec, args.cameras))
     disturbance = None
@@ -129,15 +203,15 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--disturb-offset / --disturb-rotate / --disturb-object need --disturb-step N")
     variant = args.prompt_variant
     if variant is None and args.prompt is None:
-        variant = default_prompt_variant(args.checkpoint, args.task)
+        variant = default_prompt_variant(args.checkpoint, task)
     rcfg = RolloutConfig(
-        prompt=args.prompt if args.prompt is not None else default_prompt(args.checkpoint, args.task),
+        prompt=args.prompt if args.prompt is not None else default_prompt(args.checkpoint, task),
         query_every=args.query_every,
         latency_ticks=args.latency_ticks,
         ensemble=EnsembleConfig(mode=args.ensemble, m=args.m),
         disturbance=disturbance,
     )
-    out = args.out or Path("runs") / "eval" / args.task
+    out = args.out or Path("runs") / "eval" / task
     try:
         scene = recorded_scene(args.checkpoint)  # as the training data was drawn, unless told otherwise
         if args.fovy is not None:
@@ -145,7 +219,7 @@ def run(args: argparse.Namespace) -> int:
         if args.visual_mesh_mm is not None:
             scene["visual_mesh_mm"] = args.visual_mesh_mm
         ecfg = EvalConfig(
-            task=args.task,
+            task=task,
             episodes=args.episodes,
             seed=args.seed,
             videos=args.videos,
@@ -155,10 +229,4 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as err:
         raise ConfigError(str(err)) from err
     report = evaluate(policy_fn, spec, rcfg, ecfg, out, meta=read_checkpoint_meta(args.checkpoint).summary())
-    if args.json:
-        print(json.dumps(report))
-    else:
-        lo, hi = report["success_rate_wilson95"]
-        print(f"{args.task}: success {report['successes']}/{report['episodes']} = {report['success_rate']:.0%} "
-              f"(95% CI {lo:.0%}-{hi:.0%}); report: {out / 'report.md'}")  # fmt: skip
-    return 0
+    return _print_report(args, task, report, out)

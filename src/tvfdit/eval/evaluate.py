@@ -243,6 +243,11 @@ def render_markdown(r: dict[str, Any]) -> str:
         f"- success: **{r['successes']}/{r['episodes']} = {r['success_rate']:.0%}** (95% Wilson interval {lo:.0%} - {hi:.0%})",
         f"- prompt: {prompt}",
     ]
+    if r.get("method") == "playback":
+        pb = r["playback"]
+        seed = f", recorded from seed {pb['seed']}" if pb.get("seed") is not None else ""
+        lines[-1] += " (not used: the playback replays its actions open-loop)"
+        lines.append(f"- method: playback of episode {pb['episode']} of `{pb['dataset']}`{seed}")
     for key in ("checkpoint", "encoder_weights", "preset"):
         if key in r:
             lines.append(f"- {key.replace('_', ' ')}: `{r[key]}`")
