@@ -11,7 +11,9 @@ from tvfdit.config import (
 )
 
 
-@pytest.mark.parametrize("name", ["paper", "tiny", "smolvlm2", "dinov3-smollm2"])
+@pytest.mark.parametrize(
+    "name", ["paper", "tiny", "smolvlm2", "dinov3-smollm2", "smolvlm2-tiny", "dinov3-smollm2-tiny"]
+)
 def test_presets_round_trip_through_dict(name):
     cfg = get_preset(name)
     assert PolicyConfig.from_dict(cfg.to_dict()) == cfg
@@ -82,8 +84,9 @@ def test_policy_overrides_name_the_problem(item, message):
         get_preset("tiny").with_overrides([item])
 
 
-def test_default_weights_are_random_only_for_tiny():
+def test_default_weights_are_random_only_for_the_shrunk_presets():
     from tvfdit.config import default_weights
 
     assert default_weights("tiny") == default_weights("tiny-demo") == "random"
+    assert default_weights("smolvlm2-tiny") == default_weights("dinov3-smollm2-tiny") == "random"
     assert {default_weights(p) for p in ("paper", "smolvlm2", "dinov3-smollm2")} == {"pretrained"}

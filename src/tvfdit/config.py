@@ -565,17 +565,69 @@ def _dinov3_smollm2() -> PolicyConfig:
     )
 
 
+def _smolvlm2_tiny() -> PolicyConfig:
+    """Baseline (i) shrunk as ``tiny`` shrinks ``paper``: the same SmolVLM2 classes (SigLIP vision
+    tower, 4x4 pixel-shuffle connector, Llama decoder with grouped-query attention, 64-wide heads) at
+    2 + 2 layers and a 192 px tile (12 x 12 patches -> 9 tokens per image); ``tiny``'s expert."""
+    tiny = _tiny()
+    return PolicyConfig(
+        name="smolvlm2-tiny",
+        image_size=tiny.image_size,
+        encoder=EncoderConfig(
+            dinov3=None,
+            siglip2=None,
+            smolvlm2=SmolVLM2Config(
+                image_size=192,
+                vision_width=128,
+                vision_layers=2,
+                vision_heads=2,
+                vision_ffn=256,
+                text_width=192,
+                text_layers=2,
+                text_heads=3,
+                text_kv_heads=1,
+                text_ffn=512,
+                vocab_size=1024,
+                image_token_id=1000,
+                text_length=16,
+            ),
+        ),
+        expert=tiny.expert,
+    )
+
+
+def _dinov3_smollm2_tiny() -> PolicyConfig:
+    """Baseline (ii) shrunk as ``tiny`` shrinks ``paper``: ``tiny``'s DINOv3, adapter and expert, and
+    SmolLM2's Llama decoder (grouped-query attention, 64-wide heads) at 2 layers for SigLIP2's text."""
+    tiny = _tiny()
+    return tiny.replace(
+        name="dinov3-smollm2-tiny",
+        encoder=EncoderConfig(
+            dinov3=tiny.encoder.dinov3,
+            siglip2=None,
+            smollm2=SmolLM2Config(
+                width=192, layers=2, heads=3, kv_heads=1, ffn=512, vocab_size=1024, text_length=16
+            ),
+        ),
+    )
+
+
 PRESETS: dict[str, typing.Callable[[], PolicyConfig]] = {
     "paper": _paper,
     "tiny": _tiny,
     "tiny-demo": _tiny_demo,
     "smolvlm2": _smolvlm2,
     "dinov3-smollm2": _dinov3_smollm2,
+    "smolvlm2-tiny": _smolvlm2_tiny,
+    "dinov3-smollm2-tiny": _dinov3_smollm2_tiny,
 }
+# the presets whose encoders are shrunk: no pretrained weights exist for them
+SMALL_PRESETS = ("tiny", "tiny-demo", "smolvlm2-tiny", "dinov3-smollm2-tiny")
 
 
 def get_preset(name: str, weights: str | None = None) -> PolicyConfig:
-    """The preset ``name`` (``paper``, ``tiny``, ``tiny-demo``, ``smolvlm2``, ``dinov3-smollm2``)."""
+    """The preset ``name`` (``paper``, ``tiny``, ``tiny-demo``, ``smolvlm2``, ``dinov3-smollm2``,
+    ``smolvlm2-tiny``, ``dinov3-smollm2-tiny``)."""
     if name not in PRESETS:
         raise ConfigError(
             f"unknown preset {name!r}; known presets: {list(PRESETS)}.{did_you_mean(name, PRESETS)}"
@@ -585,6 +637,6 @@ def get_preset(name: str, weights: str | None = None) -> PolicyConfig:
 
 
 def default_weights(preset: str) -> str:
-    """The encoder weights a preset is built with when none are named: ``tiny`` and ``tiny-demo`` have
-    no pretrained weights (their encoders are shrunk), every other preset uses them."""
-    return "random" if preset in ("tiny", "tiny-demo") else "pretrained"
+    """The encoder weights a preset is built with when none are named: the shrunk presets
+    (:data:`SMALL_PRESETS`) have no pretrained weights, every other preset uses them."""
+    return "random" if preset in SMALL_PRESETS else "pretrained"

@@ -50,3 +50,11 @@ def test_bench_applies_policy_overrides():
             device="cpu",
             overrides=["chunk_size=30", "expert.action_patch=4"],
         )
+
+
+def test_the_smolvlm2_baseline_is_timed_online_only():
+    from tvfdit.train.bench import bench
+
+    out = bench("smolvlm2-tiny", batch=2, warmup=1, steps=1, device="cpu")
+    assert out["online_samples_per_s"] > 0
+    assert out["cached_samples_per_s"] is None and out["speedup"] is None and out["cache_build_s"] is None

@@ -17,6 +17,8 @@ def test_paper_recipe_is_the_papers():
     )  # fmt: skip
     assert c.updates == 50_000
     assert get_train_preset("dinov3-smollm2").lr == 1e-4  # baselines share the paper's recipe
+    tiny = get_train_preset("tiny")  # and the CPU-sized baselines tiny's
+    assert get_train_preset("smolvlm2-tiny") == get_train_preset("dinov3-smollm2-tiny") == tiny
 
 
 def test_bad_values_are_named():

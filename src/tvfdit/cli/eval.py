@@ -39,6 +39,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="each episode's prompt is the task's prompt of this granularity for its seed "
                         "(default for tube_arrangement_hole, whose prompt names the target hole: the "
                         "variant the checkpoint was trained on)")  # fmt: skip
+    p.add_argument("--max-steps", type=int, default=None, metavar="N",
+                   help="end each episode after N ticks (default: the task's episode length)")  # fmt: skip
     p.add_argument("--query-every", type=int, default=1, help="ticks between inference requests")
     p.add_argument("--latency-ticks", type=int, default=0, help="simulated model latency in ticks")
     p.add_argument("--ensemble", choices=("temporal", "newest"), default="temporal")
@@ -127,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 # options that steer a policy's rollouts: a playback, which reads no observation, refuses them
-_POLICY_ONLY = {"prompt": None, "prompt_variant": None, "query_every": 1, "latency_ticks": 0,
+_POLICY_ONLY = {"prompt": None, "prompt_variant": None, "max_steps": None, "query_every": 1, "latency_ticks": 0,
                 "ensemble": "temporal", "m": 0.01, "disturb_step": None, "disturb_offset": None,
                 "disturb_rotate": 0.0, "disturb_object": None, "cameras": [], "device": None,
                 "dtype": "auto"}  # fmt: skip
@@ -210,6 +212,7 @@ def run_policy(args: argparse.Namespace) -> int:
         latency_ticks=args.latency_ticks,
         ensemble=EnsembleConfig(mode=args.ensemble, m=args.m),
         disturbance=disturbance,
+        max_steps=args.max_steps,
     )
     out = args.out or Path("runs") / "eval" / task
     try:

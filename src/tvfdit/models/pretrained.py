@@ -30,13 +30,15 @@ def save_policy(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+    # the SmolVLM2 baseline reads the prompt inside the VLM: it has no text tower apart to drop
+    reads_text = policy.encoders.text_tower is not None or not policy.config.encoder.per_frame_features
     try:
         meta = {
             "format": CHECKPOINT_FORMAT,
             "version": CHECKPOINT_VERSION,
             "encoder_weights": policy.config.encoder.weights,
             "policy": policy.config.to_dict(),
-            "text_tower": deploy_prompts is None and policy.encoders.text_tower is not None,
+            "text_tower": deploy_prompts is None and reads_text,
             **({"recorded_with": policy.recorded_with} if policy.recorded_with else {}),
             **({"trained_prompts": policy.trained_prompts} if policy.trained_prompts else {}),
         }

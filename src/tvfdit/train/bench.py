@@ -3,6 +3,8 @@
 Writes a small synthetic dataset to a temporary directory (or uses ``--dataset``), builds its
 feature cache, then runs the real trainer in both modes: a few warm-up steps, then timed steps
 (data loading, forward, backward and optimizer update included). ``tvfdit bench train`` prints it.
+The SmolVLM2 baseline encodes images and prompt jointly and has no feature cache: it is timed online
+only (``cached_samples_per_s`` and ``speedup`` are None).
 """
 
 from __future__ import annotations
@@ -13,8 +15,11 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+_TINY = (8, 2, 24, 3, 40)
 _DEFAULTS = {  # preset -> (batch, warm-up steps, timed steps, episodes, frames per episode)
-    "tiny": (8, 2, 24, 3, 40),
+    "tiny": _TINY,
+    "smolvlm2-tiny": _TINY,
+    "dinov3-smollm2-tiny": _TINY,
     "paper": (2, 1, 3, 2, 12),
 }
 
@@ -109,24 +114,29 @@ def bench(preset: str, dataset: str | None = None, batch: int | None = None, war
         ds = LeRobotV3Dataset(root)
         acc = Accelerator(cpu=use_cpu)
         policy = seeded_policy(cfg, recipe.seed).to(acc.device)
-        samples = TrainingSamples(ds, SampleConfig.from_policy(cfg), load_images=False)
-        t0 = time.perf_counter()
-        build_cache(samples, policy.encoders, cfg, Path(tmp) / "cache", progress=False, log=quiet)
-        cache_s = time.perf_counter() - t0
-        del policy
         out: dict[str, Any] = {"preset": preset, "weights": weights, "device": str(acc.device), "batch_size": batch,
-                               "compile": compile, "overrides": list(overrides),
-                               "timed_steps": steps, "cache_build_s": cache_s,
-                               "cache_frames_per_s": ds.num_frames * len(cfg.cameras) / cache_s}  # fmt: skip
+                               "compile": compile, "overrides": list(overrides), "timed_steps": steps,
+                               "cache_build_s": None, "cache_frames_per_s": None}  # fmt: skip
+        cached = cfg.encoder.per_frame_features  # SmolVLM2 has no per-frame features to cache
+        if cached:
+            samples = TrainingSamples(ds, SampleConfig.from_policy(cfg), load_images=False)
+            t0 = time.perf_counter()
+            build_cache(samples, policy.encoders, cfg, Path(tmp) / "cache", progress=False, log=quiet)
+            out["cache_build_s"] = cache_s = time.perf_counter() - t0
+            out["cache_frames_per_s"] = ds.num_frames * len(cfg.cameras) / cache_s
+        del policy
 
         def trainer(mode: str, cache: Path | None) -> Trainer:
             run_dir = Path(tmp) / f"run-{mode}"
             return Trainer(recipe, cfg, ds, run_dir, cache=cache, accelerator=acc, progress=False, log=quiet)
 
-        trainers = {"online": trainer("online", None), "cached": trainer("cached", Path(tmp) / "cache")}
+        trainers = {"online": trainer("online", None)}
+        if cached:
+            trainers["cached"] = trainer("cached", Path(tmp) / "cache")
+        out["cached_samples_per_s"] = None
         for mode, seconds in measure(trainers, warmup, steps).items():
             out[f"{mode}_samples_per_s"] = batch / seconds
         del trainers
         ds.close()
-    out["speedup"] = out["cached_samples_per_s"] / out["online_samples_per_s"]
+    out["speedup"] = out["cached_samples_per_s"] / out["online_samples_per_s"] if cached else None
     return out

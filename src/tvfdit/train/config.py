@@ -114,7 +114,13 @@ def _tiny() -> TrainConfig:
     )
 
 
-TRAIN_PRESETS: dict[str, Callable[[], TrainConfig]] = {"paper": _paper, "tiny": _tiny, "tiny-demo": _tiny}
+TRAIN_PRESETS: dict[str, Callable[[], TrainConfig]] = {
+    "paper": _paper,
+    "tiny": _tiny,
+    "tiny-demo": _tiny,
+    "smolvlm2-tiny": _tiny,
+    "dinov3-smollm2-tiny": _tiny,
+}
 
 
 def get_train_preset(name: str) -> TrainConfig:

@@ -11,9 +11,14 @@ from tvfdit.cli.options import add_policy_overrides
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("train", help="training samples/s: online encoders vs. feature cache")
-    p.add_argument("--preset", default="tiny", help="policy preset (tiny | paper | dinov3-smollm2)")
+    p.add_argument("--preset", default="tiny", help="policy preset (tiny | paper | smolvlm2-tiny | ...)")
     p.add_argument("--dataset", default=None, help="use this dataset instead of a synthetic one")
-    p.add_argument("--batch-size", type=int, default=None, help="micro-batch (default: 8 tiny, 2 paper)")
+    p.add_argument(
+        "--batch-size",
+        type=int,
+        default=None,
+        help="micro-batch (default: 8 for the tiny presets, 2 otherwise)",
+    )
     p.add_argument("--warmup-steps", type=int, default=None, help="untimed steps first")
     p.add_argument("--steps", type=int, default=None, help="timed steps per mode")
     p.add_argument("--device", default=None, help="cpu | cuda (default: cuda if available)")
@@ -48,6 +53,9 @@ def run(args: argparse.Namespace) -> int:
           f"{''.join(f', --set {o}' for o in r['overrides'])}")  # fmt: skip
     print(f"{'mode':<10}{'samples/s':>12}")
     print(f"{'online':<10}{r['online_samples_per_s']:>12.2f}")
+    if r["speedup"] is None:
+        print("no feature cache: this preset encodes images and prompt jointly (SmolVLM2), online only")
+        return 0
     print(f"{'cached':<10}{r['cached_samples_per_s']:>12.2f}")
     print(f"speed-up with the feature cache: {r['speedup']:.1f}x "
           f"(cache build: {r['cache_build_s']:.1f} s, {r['cache_frames_per_s']:.0f} frames/s)")  # fmt: skip
