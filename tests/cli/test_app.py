@@ -6,7 +6,7 @@ import sys
 
 from tvfdit.cli import build_parser, main
 
-COMMANDS = ["info", "convert", "cache", "run", "serve", "train", "eval", "demo", "sim", "bench"]
+COMMANDS = ["info", "convert", "cache", "run", "serve", "train", "eval", "explain", "demo", "sim", "bench"]
 
 
 def _choices(parser):

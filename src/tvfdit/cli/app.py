@@ -23,6 +23,7 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "tvfdit.cli.serve",
     "tvfdit.cli.train",
     "tvfdit.cli.eval",
+    "tvfdit.cli.explain",
     "tvfdit.cli.demo",
     "tvfdit.cli.sim",
     "tvfdit.cli.bench",
