@@ -244,3 +244,30 @@ def test_a_control_step_projects_only_its_new_frames(tiny_cfg, tiny_policy, monk
     obs, ids = next(_stream(tiny_cfg, 1))
     engine.sample_actions(obs, torch.Generator().manual_seed(0), frame_ids=ids)
     assert projected[-1] == [0, 1, 2] * 3
+
+
+@pytest.mark.parametrize("options", [PLAIN, InferenceOptions(dtype="fp32")])
+def test_guided_chunk_continuation(tiny_cfg, tiny_policy, options):
+    """Real-time chunking in both engines: weight 0 is today's chunk bit for bit; a large weight
+    reproduces the frozen prefix; the guided steps reuse the chunk's keys/values."""
+    from tvfdit.flow import ChunkPrefix
+
+    policy = _perturbed(tiny_policy)
+    engine = InferenceEngine(policy, options)
+    obs, ids = next(_stream(tiny_cfg, 1))
+    fids = ids if options.reuse_frames else None
+    h, a = tiny_cfg.chunk_size, tiny_cfg.action_dim
+    prev = 0.5 * torch.sin(torch.linspace(0, 3, 20))[None, :, None].expand(1, 20, a).contiguous()
+    today = engine.sample_actions(obs, torch.Generator().manual_seed(0), frame_ids=fids)
+    zero = ChunkPrefix(prev, delay=4, max_guidance=0.0)
+    same = engine.sample_actions(obs, torch.Generator().manual_seed(0), frame_ids=fids, prefix=zero)
+    assert torch.equal(same, today)
+    strong = ChunkPrefix(prev, delay=4, max_guidance=10.0)
+    guided = engine.sample_actions(obs, torch.Generator().manual_seed(0), frame_ids=fids, prefix=strong)
+    assert guided.shape == (1, h, a)
+    assert (guided[0, :4] - prev[0, :4]).abs().max() < 0.03 < (today[0, :4] - prev[0, :4]).abs().max()
+    # the policy's own sampler agrees with the engine's
+    ref = policy.sample_actions(obs, torch.Generator().manual_seed(0), prefix=strong)
+    assert torch.allclose(ref, guided, atol=1e-4)
+    with torch.inference_mode(), pytest.raises(RuntimeError, match="no_grad"):
+        engine.sample_actions(obs, torch.Generator().manual_seed(0), frame_ids=fids, prefix=strong)

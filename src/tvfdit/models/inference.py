@@ -36,6 +36,7 @@ from typing import Any, Literal
 
 import torch
 
+from tvfdit.flow import ChunkPrefix
 from tvfdit.hardware import DTYPES, cpu_has_bf16_matmul, resolve_dtype
 from tvfdit.models.conditioning import FrameHistory, FrameIds
 from tvfdit.models.policy import TVFDiTPolicy
@@ -176,10 +177,16 @@ class InferenceEngine:
         observation: Mapping[str, Any],
         generator: torch.Generator | None = None,
         frame_ids: FrameIds | None = None,
+        prefix: ChunkPrefix | None = None,
     ) -> torch.Tensor:
-        """Action chunk (B, H, A) float32 in robot units, as ``TVFDiTPolicy.sample_actions``."""
+        """Action chunk (B, H, A) float32 in robot units, as ``TVFDiTPolicy.sample_actions``.
+
+        ``prefix``: continue the previous chunk (real-time chunking). Its guided steps reuse the
+        chunk's precomputed keys/values and modulations, and run the eager expert (the compiled one is
+        built for inference without autograd).
+        """
         with self._compile_context():
-            return self._sample_actions(observation, generator, frame_ids)
+            return self._sample_actions(observation, generator, frame_ids, prefix)
 
     def _compile_context(self) -> contextlib.AbstractContextManager:
         if not self._freeze:
@@ -193,6 +200,7 @@ class InferenceEngine:
         observation: Mapping[str, Any],
         generator: torch.Generator | None,
         frame_ids: FrameIds | None,
+        prefix: ChunkPrefix | None = None,
     ) -> torch.Tensor:
         policy, cfg = self.policy, self.policy.config
         policy.action_bounds()  # fail before the encoders run
@@ -207,14 +215,19 @@ class InferenceEngine:
 
             def velocity(x: torch.Tensor, tau: torch.Tensor, step: int) -> torch.Tensor:
                 step_mods = [m[step * b : (step + 1) * b] for m in mods]
-                return self._velocity(x, tau, kv=kv, mods=step_mods).float()
+                return self._expert()(x, tau, kv=kv, mods=step_mods).float()
         else:
-            velocity = lambda x, tau, step: self._velocity(x, tau, cond=cond).float()  # noqa: E731
-        actions = policy.denoise(velocity, cond.shape[0], generator)
+            velocity = lambda x, tau, step: self._expert()(x, tau, cond=cond).float()  # noqa: E731
+        actions = policy.denoise(velocity, cond.shape[0], generator, prefix=prefix)
         _sync(self.device)
         end = time.perf_counter()
         self.last_timings.update(denoise=end - t_denoise, total=end - start)
         return actions
+
+    def _expert(self) -> Any:
+        """The expert a denoising step runs: the compiled one, or the eager one for a guided step
+        (autograd on)."""
+        return self.policy.expert if torch.is_grad_enabled() else self._velocity
 
     def reset(self) -> None:
         """Forget the frame history (a new episode)."""

@@ -185,18 +185,21 @@ class TVFDiTPolicy(nn.Module):
         observation: Mapping[str, Any],
         generator: torch.Generator | None = None,
         num_steps: int | None = None,
+        prefix: flow.ChunkPrefix | None = None,
     ) -> torch.Tensor:
         """Action chunk (B, H, A) float32 in robot units: 10 Euler steps from noise.
 
         The condition (encoders + adapter) and the cross-attention keys/values are computed once and
-        reused by every denoising step.
+        reused by every denoising step. ``prefix``: continue the previous chunk (real-time chunking,
+        :func:`tvfdit.flow.guided_euler_sample`); needs autograd, so not under ``torch.inference_mode``.
         """
         self.action_bounds()  # fail before the encoders run
         cond = self.condition(observation)
         kv = self.expert.precompute_kv(cond)
         return self.denoise(
-            lambda x_t, tau, step: self.expert(x_t, tau, kv=kv).float(), cond.shape[0], generator, num_steps
-        )
+            lambda x_t, tau, step: self.expert(x_t, tau, kv=kv).float(),
+            cond.shape[0], generator, num_steps, prefix,
+        )  # fmt: skip
 
     def denoise(
         self,
@@ -204,15 +207,29 @@ class TVFDiTPolicy(nn.Module):
         batch: int,
         generator: torch.Generator | None = None,
         num_steps: int | None = None,
+        prefix: flow.ChunkPrefix | None = None,
     ) -> torch.Tensor:
         """Action chunk (B, H, A) float32 in robot units: Euler steps of ``velocity(x, tau, step)`` from
-        noise drawn from ``generator``."""
+        noise drawn from ``generator``, guided towards ``prefix`` when one is given."""
         cfg = self.config
         low, high = self.action_bounds()
         noise = torch.randn(
             (batch, cfg.chunk_size, cfg.action_dim), generator=generator, device=_gen_device(generator)
         )
-        x = flow.euler_sample(velocity, noise.to(self.device), num_steps or cfg.flow.num_steps)
+        steps = num_steps or cfg.flow.num_steps
+        if prefix is None:
+            x = flow.euler_sample(velocity, noise.to(self.device), steps)
+        else:
+            if prefix.actions.shape[0] != batch or prefix.actions.shape[2] != cfg.action_dim:
+                raise ValueError(
+                    f"ChunkPrefix.actions has shape {tuple(prefix.actions.shape)}; the policy needs "
+                    f"(B, R, A) = ({batch}, R, {cfg.action_dim})"
+                )
+            to_flow = lambda a: normalize(a.to(self.device), low, high)  # noqa: E731  (robot units -> [-1, 1])
+            target, weights = prefix.target_and_weights(cfg.chunk_size, to_flow)
+            x = flow.guided_euler_sample(
+                velocity, noise.to(self.device), steps, target, weights, prefix.max_guidance
+            )
         return unnormalize(x.float(), low, high)
 
     def cast_weights(self, dtype: torch.dtype) -> TVFDiTPolicy:
