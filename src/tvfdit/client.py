@@ -47,7 +47,8 @@ class ServerError(RuntimeError):
         self.code = code
 
 
-PROTOCOL = 2  # the server protocol this client speaks (request ids echoed in replies)
+PROTOCOL = 2  # the oldest server protocol this client speaks (request ids echoed in replies)
+RTC_PROTOCOL = 3  # the first that reads previous_actions and delay (real-time chunking)
 PRIORITY_HEADER = "X-Tvfdit-Priority"
 
 
@@ -169,12 +170,24 @@ class PolicyClient:
         return self.request({"type": "ping"})
 
     def runner(self, prompt: str = "", mode: str = "temporal", m: float = 0.01) -> Any:
-        """An :class:`~tvfdit.runtime.async_runner.AsyncPolicyRunner` whose model is this server."""
+        """An :class:`~tvfdit.runtime.async_runner.AsyncPolicyRunner` whose model is this server
+        (``mode="rtc"`` needs a server of protocol 3, which reads the real-time-chunking fields)."""
         from tvfdit.runtime.async_runner import AsyncPolicyRunner, RunnerConfig
         from tvfdit.runtime.ensemble import EnsembleConfig
 
+        self.check_rtc(mode)
         config = RunnerConfig(ensemble=EnsembleConfig(mode=mode, m=m), prompt=prompt)
         return AsyncPolicyRunner(self.infer_chunk, self.spec, config)
+
+    def check_rtc(self, mode: str) -> None:
+        """:class:`ServerError` for ``mode="rtc"`` against a server older than protocol 3: it would
+        ignore the previous chunk and answer unguided chunks."""
+        if mode == "rtc" and int(self.metadata.get("protocol", 0)) < RTC_PROTOCOL:
+            raise ServerError(
+                f"{self.uri} speaks protocol {self.metadata.get('protocol')}; ensemble 'rtc' needs protocol "
+                f"{RTC_PROTOCOL} (it sends the previous chunk's actions): update tvfdit on the server or "
+                "use ensemble 'temporal'"
+            )
 
     def close(self) -> None:
         self._stack.close()

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from tvfdit.eval.metrics import _z, stage_distribution, wilson_interval
+from tvfdit.eval.metrics import _z, mean_jerk, seam_jump, stage_distribution, wilson_interval
 from tvfdit.eval.plots import plot_ee_paths, plot_joint_trajectories
 
 
@@ -36,3 +36,16 @@ def test_plots_are_written(tmp_path):
     )
     assert p.stat().st_size > 10_000 and q.stat().st_size > 10_000
     assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_seam_jump_and_jerk_by_hand():
+
+    cmd = np.array([[0.0, 0.0], [0.1, 0.0], [0.2, 0.5], [0.2, 0.4], [0.9, 0.4]])
+    stamps = np.array([-1, 0, 0, 2, 2])
+    # switches at ticks 3 (0 -> 2); tick 1 follows a hold and does not count
+    assert seam_jump(cmd, stamps) == pytest.approx(0.1)  # |0.4 - 0.5|
+    assert seam_jump(cmd, np.zeros(5, int)) == 0.0
+    # third differences: joint 0: [0,.1,.2,.2,.9] -> d1 [.1,.1,0,.7] -> d2 [0,-.1,.7] -> d3 [-.1,.8]
+    # joint 1: [0,0,.5,.4,.4] -> d1 [0,.5,-.1,0] -> d2 [.5,-.6,.1] -> d3 [-1.1,.7]
+    assert mean_jerk(cmd) == pytest.approx((0.1 + 0.8 + 1.1 + 0.7) / 4)
+    assert mean_jerk(cmd[:3]) == 0.0

@@ -46,7 +46,7 @@ def test_round_trip_equals_in_process_inference():
             50.0,
             "fake",
         )
-        assert meta["protocol"] == 2 and meta["priority"] is False
+        assert meta["protocol"] == 3 and meta["priority"] is False
         assert client.spec == spec
         reply = client.infer(obs)
     assert reply["actions"].dtype == np.float32 and reply["actions"].shape == (32, 14)

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from tvfdit.cli.cameras import VIDEO_PREFIX, add_camera_option, parse_cameras
-from tvfdit.cli.options import DTYPES
+from tvfdit.cli.options import DTYPES, add_ensemble_args, add_guidance_arg
 from tvfdit.sim.names import TASKS
 
 
@@ -34,8 +34,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "variant the checkpoint was trained on)")  # fmt: skip
     p.add_argument("--query-every", type=int, default=1, help="ticks between inference requests")
     p.add_argument("--latency-ticks", type=int, default=0, help="simulated model latency in ticks")
-    p.add_argument("--ensemble", choices=("temporal", "newest"), default="temporal")
-    p.add_argument("--m", type=float, default=0.01, help="temporal ensembling exponent, w_i = exp(-m i)")
+    add_ensemble_args(p)
+    add_guidance_arg(p)
     p.add_argument("--disturb-step", type=int, default=None,
                    help="disturb an object at this step (paper Fig. 6): move it (--disturb-offset) and/or "
                         "turn it (--disturb-rotate)")  # fmt: skip
@@ -119,7 +119,9 @@ def run(args: argparse.Namespace) -> int:
     from tvfdit.runtime.policy_io import load_inference
     from tvfdit.sim.aloha import parse_fovy
 
-    infer = load_inference(args.checkpoint, device=args.device, seed=0, dtype=args.dtype)
+    infer = load_inference(
+        args.checkpoint, device=args.device, seed=0, dtype=args.dtype, max_guidance=args.max_guidance
+    )
     policy_fn, spec = with_scene_cameras(infer, infer.spec, scene_cameras(infer.spec, args.cameras))
     disturbance = None
     if args.disturb_step is not None:

@@ -8,6 +8,22 @@ from pathlib import Path
 from typing import Any
 
 DTYPES = ("auto", "fp32", "bf16", "fp16")  # inference dtypes (tvfdit.hardware.resolve_dtype)
+ENSEMBLES = ("temporal", "newest", "rtc")  # tvfdit.runtime.ensemble.EnsembleConfig.mode
+
+
+def add_ensemble_args(p: argparse.ArgumentParser, default: str = "temporal") -> None:
+    """``--ensemble`` and ``--m``: how the chunks that cover a tick are combined."""
+    p.add_argument("--ensemble", choices=ENSEMBLES, default=default,
+                   help="temporal: ACT's exp-weighted average of the covering chunks; newest: the newest "
+                        "chunk; rtc: the newest chunk, computed as a guided continuation of the one "
+                        f"before (real-time chunking). Default: {default}")  # fmt: skip
+    p.add_argument("--m", type=float, default=0.01, help="temporal ensembling exponent, w_i = exp(-m i)")
+
+
+def add_guidance_arg(p: argparse.ArgumentParser) -> None:
+    """``--max-guidance``: the clip of the real-time-chunking guidance weight (the model's side)."""
+    p.add_argument("--max-guidance", type=float, default=5.0, metavar="BETA",
+                   help="real-time chunking: the clip of the guidance weight (default 5, the paper's)")  # fmt: skip
 
 
 def add_policy_overrides(p: argparse.ArgumentParser) -> None:

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from tvfdit.cli.options import DTYPES, add_token_args, secret, token
+from tvfdit.cli.options import DTYPES, add_ensemble_args, add_guidance_arg, add_token_args, secret, token
 
 
 def _share(text: str) -> float:
@@ -45,8 +45,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                      "first prompt it was trained or exported with; else none)")  # fmt: skip
     run.add_argument("--seconds", type=float, default=10.0, help="how long to run")
     run.add_argument("--rate", type=float, default=None, help="control rate in Hz (default: the robot's, 50)")
-    run.add_argument("--ensemble", choices=("temporal", "newest"), default="temporal")
-    run.add_argument("--m", type=float, default=0.01, help="temporal ensembling exponent, w_i = exp(-m i)")
+    add_ensemble_args(run)
+    add_guidance_arg(run)
     run.add_argument("--device", default=None, help="torch device for --checkpoint (default: cpu)")
     run.add_argument("--threads", type=int, default=None,
                      help="--checkpoint on the CPU: the model's torch threads (default: one fewer than the "
@@ -136,7 +136,9 @@ def _policy(args: argparse.Namespace) -> tuple[Any, Any, Any]:
     if args.checkpoint is not None:
         from tvfdit.runtime.policy_io import load_inference
 
-        infer = load_inference(args.checkpoint, device=args.device, seed=args.seed, dtype=args.dtype)
+        infer = load_inference(
+            args.checkpoint, args.device, args.seed, args.dtype, max_guidance=args.max_guidance
+        )
         if infer.device.type == "cpu" or args.threads is not None:
             from tvfdit.runtime.policy_io import set_model_threads
 
@@ -151,6 +153,7 @@ def _policy(args: argparse.Namespace) -> tuple[Any, Any, Any]:
         client = PolicyClient(  # the robot: its requests go before any other client's
             args.server, token=token(args), priority=True, priority_token=secret(args.priority_token_file)
         )
+        client.check_rtc(args.ensemble)  # the guidance clip is the server's (tvfdit serve --max-guidance)
         return client.infer_chunk, client.spec, client
     from tvfdit.runtime.robot import Episode, playback_infer
     from tvfdit.runtime.spec import PolicySpec

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from tvfdit.cli.options import DTYPES, add_token_args, secret, token
+from tvfdit.cli.options import DTYPES, add_guidance_arg, add_token_args, secret, token
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -29,6 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     serve.add_argument("--device", default=None, help="torch device (default: cpu)")
     serve.add_argument("--dtype", default="auto", choices=DTYPES, help="inference dtype")
     serve.add_argument("--seed", type=int, default=0, help="seed of the sampling noise")
+    add_guidance_arg(serve)  # for clients that run --ensemble rtc
     add_token_args(serve)
     serve.set_defaults(func=serve_command)
 
@@ -51,9 +52,12 @@ def serve_command(args: argparse.Namespace) -> int:
         print(
             f"warning: serving on {config.host} without a token; anyone who can reach it can drive the policy"
         )
-    infer = load_inference(args.checkpoint, device=args.device, seed=args.seed, dtype=args.dtype)
+    infer = load_inference(
+        args.checkpoint, args.device, args.seed, args.dtype, max_guidance=args.max_guidance
+    )
     print(f"policy warmed up in {infer.warm_up():.1f} s")
-    server = PolicyServer(infer, infer.spec, config)  # no checkpoint path: clients need not know the disk
+    # no checkpoint path: clients need not know the disk
+    server = PolicyServer(infer, infer.spec, config, rtc={"max_guidance": infer.max_guidance})
     print(f"serving {args.checkpoint} on ws://{config.host}:{config.port} (health: /healthz); Ctrl-C stops")
     server.serve_forever()
     return 0

@@ -216,6 +216,7 @@ def build_report(
         "success_rate": successes / len(results),
         "success_rate_wilson95": [lo, hi],
         "reward_stages": {str(k): v for k, v in histogram.items()},
+        "smoothness": smoothness(results),
         "stage_names": {str(k): stages.stage_name(k) for k in histogram},
         "failure_causes": dict(Counter(r.failure for r in results if r.failure).most_common()),
         "task_metrics_mean": {
@@ -232,6 +233,18 @@ def build_report(
             "disturbance": asdict(rollout_config.disturbance) if rollout_config.disturbance else None,
         },
         "per_episode": [r.summary() for r in results],
+    }
+
+
+def smoothness(results: list[EpisodeResult]) -> dict[str, float]:
+    """The episodes' commanded motion: the seam jump (largest joint change at a chunk switch) as the
+    mean over episodes and the largest, the mean jerk, and the share of ticks the safety limits changed."""
+    seams = [r.seam_jump for r in results]
+    return {
+        "seam_jump_mean": float(np.mean(seams)),
+        "seam_jump_max": float(np.max(seams)),
+        "jerk_mean": float(np.mean([r.jerk for r in results])),
+        "safety_limited_share": sum(r.limited for r in results) / max(sum(r.steps for r in results), 1),
     }
 
 
@@ -262,16 +275,25 @@ def render_markdown(r: dict[str, Any]) -> str:
         lines.append(f"- disturbance: {Disturbance(**ro['disturbance']).describe()}")
     for name, value in r.get("task_metrics_mean", {}).items():
         lines.append(f"- mean {name.replace('_', ' ')}: {value:.3g}")
+    sm = r["smoothness"]
+    lines.append(
+        f"- commanded motion: seam jump {sm['seam_jump_mean']:.4f} mean / {sm['seam_jump_max']:.4f} max, "
+        f"jerk {sm['jerk_mean']:.2e}, safety-limited {sm['safety_limited_share']:.1%} of the ticks"
+    )
     names = r.get("stage_names", {})
     lines += ["", "| top reward stage | episodes |", "|---|---|"]
     lines += [f"| {k}: {names.get(k, '')} | {v} |" for k, v in r["reward_stages"].items()]
     if r.get("failure_causes"):
         lines += ["", "| failure cause | episodes |", "|---|---|"]
         lines += [f"| {cause} | {n} |" for cause, n in r["failure_causes"].items()]
-    lines += ["", "| seed | success | top stage | steps | failure |", "|---|---|---|---|---|"]
+    lines += [
+        "",
+        "| seed | success | top stage | steps | seam jump | jerk | failure |",
+        "|---|---|---|---|---|---|---|",
+    ]
     lines += [
         f"| {e['seed']} | {'yes' if e['success'] else 'no'} | {e['max_reward']}: {e.get('stage', '')} | {e['steps']} "
-        f"| {e.get('failure') or ''} |"
+        f"| {e['seam_jump']:.4f} | {e['jerk']:.2e} | {e.get('failure') or ''} |"
         for e in r["per_episode"]
     ]
     lines += media_markdown(r["videos"])

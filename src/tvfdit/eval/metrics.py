@@ -1,9 +1,11 @@
-"""Success statistics as plain functions."""
+"""Success and smoothness statistics as plain functions."""
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+
+import numpy as np
 
 
 def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
@@ -45,3 +47,26 @@ def stage_distribution(max_stages: Sequence[int], n_stages: int = 4) -> dict[int
             raise ValueError(f"reward stage {s} outside 0..{n_stages}")
         counts[int(s)] += 1
     return counts
+
+
+def seam_jump(commands: np.ndarray, stamps: np.ndarray) -> float:
+    """The largest change of one commanded joint at a chunk switch: over the ticks k whose newest
+    chunk ``stamps[k]`` differs from tick k-1's (both from a chunk, ``-1`` marks a hold),
+    ``max_j |commands[k, j] - commands[k-1, j]|``. ``commands`` (T, A), ``stamps`` (T,); 0 when no
+    chunk switched."""
+    if len(commands) != len(stamps):
+        raise ValueError(f"seam_jump: {len(commands)} commands but {len(stamps)} stamps")
+    if len(commands) < 2:
+        return 0.0
+    switch = (stamps[1:] != stamps[:-1]) & (stamps[1:] >= 0) & (stamps[:-1] >= 0)  # (T-1,)
+    if not switch.any():
+        return 0.0
+    jumps = np.abs(np.diff(np.asarray(commands, dtype=np.float64), axis=0))  # (T-1, A)
+    return float(jumps[switch].max())
+
+
+def mean_jerk(commands: np.ndarray) -> float:
+    """Mean absolute third difference of the commanded joints (T, A), per tick^3 (0 under 4 ticks)."""
+    if len(commands) < 4:
+        return 0.0
+    return float(np.abs(np.diff(np.asarray(commands, dtype=np.float64), n=3, axis=0)).mean())

@@ -7,7 +7,12 @@ around the :class:`~tvfdit.models.inference.InferenceEngine`, or a policy-server
 and the safety layer's clamp to the joint limits and limit on the change per tick (from the sim's
 robot description) shape every command.
 Time is simulated, not wall-clock: a chunk is requested every ``query_every`` ticks and becomes usable
-``latency_ticks`` later, so an evaluation is reproducible whatever the machine's load.
+``latency_ticks`` later, so an evaluation is reproducible whatever the machine's load. With
+``ensemble.mode="rtc"`` a request carries the newest arrived chunk's remaining actions and the delay
+the buffer measured, as in the runtime.
+
+Each episode also reports the smoothness of what was commanded (:mod:`tvfdit.eval.metrics`): the
+largest jump at a chunk switch and the mean jerk.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from tvfdit.config import ConfigError
+from tvfdit.eval.metrics import mean_jerk, seam_jump
 from tvfdit.runtime.ensemble import ChunkBuffer, EnsembleConfig
 from tvfdit.runtime.safety import clamp_to_limits, limit_rate
 from tvfdit.runtime.spec import FrameHistory, PolicySpec
@@ -74,6 +80,13 @@ class RolloutConfig:
             raise ConfigError(f"RolloutConfig.query_every={self.query_every} must be >= 1 tick")
         if self.latency_ticks < 0:
             raise ConfigError(f"RolloutConfig.latency_ticks={self.latency_ticks} must be >= 0")
+        if self.ensemble.mode == "rtc" and self.query_every < self.latency_ticks:
+            raise ConfigError(
+                f"RolloutConfig: ensemble 'rtc' with query_every={self.query_every} < latency_ticks="
+                f"{self.latency_ticks} keeps several requests in flight, each guided towards a chunk that "
+                "the ones before it replace (the runtime runs one request at a time); use query_every >= "
+                "latency_ticks"
+            )
 
 
 @dataclass
@@ -86,6 +99,8 @@ class EpisodeResult:
     limited: int  # ticks whose command the safety limits changed (clamped, rate-limited or both)
     clamped: int  # ticks with a joint clipped to its limit (e.g. a gripper predicted below 0: harmless)
     rate_limited: int  # ticks with a joint slowed to its largest change per tick
+    seam_jump: float  # largest change of a commanded joint at a chunk switch (rad or m per tick)
+    jerk: float  # mean |third difference| of the commanded joints (per tick^3)
     qpos: np.ndarray  # (T, 14)
     actions: np.ndarray  # (T, 14)
     ee: dict[str, np.ndarray]  # arm -> (T, 3)
@@ -109,6 +124,8 @@ class EpisodeResult:
             "safety_limited_ticks": self.limited,
             "clamped_ticks": self.clamped,
             "rate_limited_ticks": self.rate_limited,
+            "seam_jump": self.seam_jump,
+            "jerk": self.jerk,
         }
 
 
@@ -128,11 +145,15 @@ class _DelayedChunks:
     def request(self, tick: int, chunk: np.ndarray) -> None:
         self.pending.append((tick + self.latency_ticks, tick, chunk))
 
-    def action(self, tick: int) -> Any:
-        """The buffer's action for ``tick`` (None: nothing covers it) once the chunks due are in."""
+    def deliver(self, tick: int) -> None:
+        """Hand the chunks usable at ``tick`` to the buffer."""
         for item in [p for p in self.pending if p[0] <= tick]:
             self.buffer.add(item[1], item[2])
             self.pending.remove(item)
+
+    def action(self, tick: int) -> Any:
+        """The buffer's action for ``tick`` (None: nothing covers it) once the chunks due are in."""
+        self.deliver(tick)
         return self.buffer.action(tick)
 
 
@@ -164,12 +185,16 @@ class _Trace:
     actions: list[np.ndarray] = field(default_factory=list)
     ee: dict[str, list[np.ndarray]] = field(default_factory=dict)
     frames: list[np.ndarray] = field(default_factory=list)
+    stamps: list[int] = field(default_factory=list)  # the newest chunk behind each tick (-1: a hold)
     holds: int = 0
     limited: int = 0
     clamped: int = 0
     rate_limited: int = 0
 
-    def add(self, sim: Any, qpos: np.ndarray, action: np.ndarray, n_clamped: int, n_limited: int) -> None:
+    def add(
+        self, sim: Any, qpos: np.ndarray, action: np.ndarray, stamp: int, n_clamped: int, n_limited: int
+    ) -> None:
+        self.stamps.append(stamp)
         self.limited += int(n_clamped + n_limited > 0)
         self.clamped += int(n_clamped > 0)
         self.rate_limited += int(n_limited > 0)
@@ -179,6 +204,7 @@ class _Trace:
             self.ee.setdefault(arm, []).append(pos)
 
     def result(self, sim: Any, seed: int, video: bool, prompt: str) -> EpisodeResult:
+        actions = np.stack(self.actions)
         return EpisodeResult(
             seed=seed,
             success=bool(sim.success),
@@ -188,8 +214,10 @@ class _Trace:
             limited=self.limited,
             clamped=self.clamped,
             rate_limited=self.rate_limited,
+            seam_jump=seam_jump(actions, np.asarray(self.stamps)),
+            jerk=mean_jerk(actions),
             qpos=np.stack(self.qpos),
-            actions=np.stack(self.actions),
+            actions=actions,
             ee={arm: np.stack(v) for arm, v in self.ee.items()},
             frames=self.frames if video else None,
             prompt=prompt,
@@ -218,6 +246,14 @@ def _model_input(
     return model_input
 
 
+def _with_prefix(model_input: dict, buffer: ChunkBuffer, tick: int) -> dict:
+    """``model_input`` with the newest chunk's remaining actions and the measured delay (``rtc``)."""
+    prefix = buffer.prefix(tick)
+    if prefix is not None:
+        model_input["previous_actions"], model_input["delay"] = prefix
+    return model_input
+
+
 def rollout(
     sim: Any, infer: InferFn, spec: PolicySpec, config: RolloutConfig, seed: int, video: bool = False
 ) -> EpisodeResult:
@@ -238,7 +274,11 @@ def rollout(
         if video:
             trace.frames.append(_video_frame(obs["images"], config.video_camera))
         if k % config.query_every == 0:
-            chunks.request(k, infer(_model_input(history, obs, spec, config.prompt, k)))
+            chunks.deliver(k)  # a chunk that arrives at k is there for a request made at k
+            model_input = _model_input(history, obs, spec, config.prompt, k)
+            if config.ensemble.mode == "rtc":
+                model_input = _with_prefix(model_input, chunks.buffer, k)
+            chunks.request(k, infer(model_input))
         got = chunks.action(k)
         previous = last if last is not None else obs["qpos"]
         if got is None:  # nothing covers tick k: hold the last command (or where the robot is)
@@ -246,7 +286,8 @@ def rollout(
         action, n_clamped, n_limited = limits.apply(previous if got is None else got.action, previous)
         sim.act(action)
         last = np.asarray(action, dtype=np.float32)
-        trace.add(sim, obs["qpos"], last, n_clamped, n_limited)
+        stamp = -1 if got is None else max(got.stamps)
+        trace.add(sim, obs["qpos"], last, stamp, n_clamped, n_limited)
         if config.stop_on_success and sim.success:
             break
     return trace.result(sim, seed, video, config.prompt)

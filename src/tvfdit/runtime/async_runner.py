@@ -4,7 +4,9 @@ The control side calls ``observe(k, obs)`` and ``action(k)`` once per tick; neit
 model. The inference thread takes the newest pending observation, runs ``infer(model_input) ->
 (H, A)`` and stores the chunk stamped with that observation's tick in a :class:`ChunkBuffer`, which
 skips the actions that are already in the past. When no chunk covers tick k, ``action(k)`` holds the
-last command and says so (``source="hold"``).
+last command and says so (``source="hold"``). With ``ensemble.mode="rtc"`` each model input also
+carries the newest chunk's remaining actions and the delay the buffer measured
+(:meth:`~tvfdit.runtime.ensemble.ChunkBuffer.prefix`), for a guided continuation.
 
 A model call that raises, or returns a chunk that is not a finite (H, A) array, is counted and
 skipped: the control side holds (through the safety layer) and the thread goes on with the next
@@ -94,6 +96,7 @@ class RunnerStats:
     rejected_chunks: int = 0  # chunks that were not finite (H, A) arrays
     failed_inferences: int = 0  # model calls that raised
     last_failure: str | None = None  # the newest of those two, as text
+    delay_ticks: int = 0  # the buffer's delay estimate: ticks from an observation to its chunk
 
 
 class AsyncPolicyRunner:
@@ -234,6 +237,7 @@ class AsyncPolicyRunner:
             rejected_chunks=n["rejected"],
             failed_inferences=n["failed"],
             last_failure=self._last_failure,
+            delay_ticks=self.buffer.delay_estimate(),
         )
 
     # ---- inference thread -----------------------------------------------------------------
@@ -246,6 +250,10 @@ class AsyncPolicyRunner:
         }
         if "state" in parts:
             model_input["state"] = parts["state"]
+        if self.config.ensemble.mode == "rtc":
+            prefix = self.buffer.prefix(tick)
+            if prefix is not None:
+                model_input["previous_actions"], model_input["delay"] = prefix
         return model_input
 
     def _loop(self) -> None:

@@ -8,11 +8,23 @@ The action for tick k is the weighted average of every chunk that covers k (ACT'
 ensembling): with the covering chunks sorted oldest first, chunk i gets weight ``w_i = exp(-m * i)``
 (i = 0 the oldest), so a positive m favours the older chunks, as in ACT. ``mode="newest"`` uses
 the newest covering chunk only.
+
+``mode="rtc"`` (real-time chunking) executes the newest chunk too, but each request carries the
+newest chunk's remaining actions and the delay ``d`` the buffer measured (:meth:`ChunkBuffer.prefix`),
+and the model continues that chunk (:func:`tvfdit.flow.guided_euler_sample`): the first ``d`` actions,
+executed from the old chunk while the new one is computed, are frozen, the rest of the overlap is
+softly guided, so the switch to the new chunk does not jump.
+
+The delay is measured, not configured: a chunk stamped ``s`` that arrives when tick ``k - 1`` was
+the last executed has waited ``d = k - s`` ticks (the actions it could not act on). The estimate for
+the next request is the largest of the last ``DELAY_WINDOW`` measured delays (conservative: freezing
+one action too many costs less than guiding one the robot has already executed).
 """
 
 from __future__ import annotations
 
 import threading
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -21,8 +33,9 @@ import numpy as np
 
 from tvfdit.config import ConfigError
 
-EnsembleMode = Literal["temporal", "newest"]
-_MODES = ("temporal", "newest")
+EnsembleMode = Literal["temporal", "newest", "rtc"]
+_MODES = ("temporal", "newest", "rtc")
+DELAY_WINDOW = 8  # measured delays the estimate looks back on
 
 
 class BadChunkError(ValueError):
@@ -33,7 +46,8 @@ class BadChunkError(ValueError):
 class EnsembleConfig:
     """How the chunks that cover a tick are combined.
 
-    ``mode``: ``"temporal"`` (exp-weighted average, the paper's default) or ``"newest"``.
+    ``mode``: ``"temporal"`` (exp-weighted average, the paper's default), ``"newest"``, or ``"rtc"``
+    (the newest chunk, computed as a guided continuation of the one before).
     ``m``: the exponent of the temporal weights ``exp(-m * i)``; 0 is a plain mean.
     """
 
@@ -71,7 +85,7 @@ def ensemble_action(
     if not hits:
         return None
     rows = np.stack([a[tick - s] for s, a in hits]).astype(np.float64)  # (n, A), oldest first
-    if config.mode == "newest":
+    if config.mode != "temporal":  # newest and rtc
         return rows[-1].astype(np.float32)
     w = ensemble_weights(len(hits), config.m)
     return (w @ rows).astype(np.float32)
@@ -90,7 +104,8 @@ class ChunkBuffer:
 
     ``add`` is called when a chunk arrives, ``action(k)`` when tick k is executed. Actions for ticks
     that were already executed when a chunk arrived are skipped (counted in ``stale_actions``), and a
-    chunk that arrives entirely in the past is dropped (``stale_chunks``).
+    chunk that arrives entirely in the past is dropped (``stale_chunks``). Every chunk's delay (the
+    ticks it arrived late) is kept for :meth:`delay_estimate`.
     """
 
     def __init__(self, chunk_size: int, action_dim: int, config: EnsembleConfig = EnsembleConfig()) -> None:
@@ -106,6 +121,7 @@ class ChunkBuffer:
         self._last_executed: int | None = None
         self.stale_actions = 0
         self.stale_chunks = 0
+        self._delays: deque[int] = deque(maxlen=DELAY_WINDOW)
 
     def add(self, stamp: int, actions: np.ndarray) -> int:
         """Store a chunk (H, A) predicted from the observation of tick ``stamp``; returns #actions skipped."""
@@ -123,6 +139,7 @@ class ChunkBuffer:
         with self._lock:
             past = 0 if self._last_executed is None else self._last_executed - stamp + 1
             skipped = int(min(max(past, 0), self.chunk_size))
+            self._delays.append(skipped)
             self.stale_actions += skipped
             if skipped == self.chunk_size:
                 self.stale_chunks += 1
@@ -143,14 +160,33 @@ class ChunkBuffer:
             return None
         action = ensemble_action(hits, tick, self.config)
         assert action is not None
-        used = hits[-1:] if self.config.mode == "newest" else hits
+        used = hits if self.config.mode == "temporal" else hits[-1:]
         return BufferedAction(action, tuple(s for s, _ in used))
 
     def newest_stamp(self) -> int | None:
         with self._lock:
             return max((s for s, _ in self._chunks), default=None)
 
+    def delay_estimate(self) -> int:
+        """The delay in ticks to plan the next chunk for: the largest of the last ``DELAY_WINDOW``
+        chunks' measured delays (0 before any chunk arrived)."""
+        with self._lock:
+            return max(self._delays, default=0)
+
+    def prefix(self, tick: int) -> tuple[np.ndarray, int] | None:
+        """What a chunk requested from the observation of ``tick`` continues (``mode="rtc"``): the
+        newest chunk's actions from ``tick`` on (R, A) float32 and :meth:`delay_estimate`; None when no
+        chunk covers ``tick``."""
+        with self._lock:
+            newest = max(self._chunks, key=lambda c: c[0], default=None)
+            delay = max(self._delays, default=0)
+        if newest is None or not newest[0] <= tick < newest[0] + self.chunk_size:
+            return None
+        stamp, actions = newest
+        return actions[tick - stamp :].copy(), delay
+
     def clear(self) -> None:
         with self._lock:
             self._chunks.clear()
             self._last_executed = None
+            self._delays.clear()

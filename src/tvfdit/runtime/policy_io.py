@@ -3,7 +3,8 @@
 It knows the policy only through its contract: ``policy.config`` (cameras, n_frames, frame_stride,
 image_size, action_dim, chunk_size, state_dim) and ``policy.sample_actions(observation,
 generator=None) -> (B, H, A)`` with ``observation = {"images": {camera: uint8 (B, T, 3, H, W)},
-"prompt": list[str], "state"?: float32 (B, S)}``.
+"prompt": list[str], "state"?: float32 (B, S)}``; a model input with ``previous_actions`` (real-time
+chunking) also passes ``prefix=ChunkPrefix(...)``.
 """
 
 from __future__ import annotations
@@ -34,7 +35,8 @@ class PolicyInference:
 
     ``seed`` seeds one ``torch.Generator`` for the flow-matching noise, so two adapters built with the
     same seed give the same sequence of chunks (None: torch's global RNG). ``default_prompt``: the one
-    :meth:`warm_up` uses when given none (:func:`load_inference`: the checkpoint's).
+    :meth:`warm_up` uses when given none (:func:`load_inference`: the checkpoint's). ``max_guidance``:
+    the clip of the real-time-chunking guidance weight, for model inputs with ``previous_actions``.
     """
 
     def __init__(
@@ -43,8 +45,12 @@ class PolicyInference:
         device: str | torch.device | None = None,
         seed: int | None = 0,
         default_prompt: str = "",
+        max_guidance: float = 5.0,
     ) -> None:
+        if not (np.isfinite(max_guidance) and max_guidance >= 0):
+            raise ValueError(f"max_guidance={max_guidance!r} must be a finite number >= 0 (the paper: 5)")
         self.policy = policy
+        self.max_guidance = float(max_guidance)
         self._default_prompt = default_prompt
         self.spec = PolicySpec.from_policy(policy)
         self.device = torch.device(device) if device is not None else _policy_device(policy)
@@ -54,7 +60,9 @@ class PolicyInference:
 
     def batch(self, model_input: dict[str, Any]) -> dict[str, Any]:
         """Model input (numpy, one observation) -> the policy's observation (torch, B = 1)."""
-        obs = validate_model_input(model_input, self.spec)
+        return self._batch(validate_model_input(model_input, self.spec))
+
+    def _batch(self, obs: dict[str, Any]) -> dict[str, Any]:
         images = {}
         for cam, img in obs["images"].items():  # (T, H, W, 3) uint8
             arr = img if img.flags.writeable else img.copy()
@@ -67,11 +75,19 @@ class PolicyInference:
         return batch
 
     def __call__(self, model_input: dict[str, Any]) -> np.ndarray:
-        batch = self.batch(model_input)
-        kwargs = {}
+        obs = validate_model_input(model_input, self.spec)
+        batch = self._batch(obs)
+        kwargs: dict[str, Any] = {}
         if getattr(self.policy, "reuses_frames", False):  # InferenceEngine: encode only frames not seen yet
             kwargs["frame_ids"] = frame_ids(model_input["images"])
-        with torch.inference_mode():
+        context: Any = torch.inference_mode()
+        if "previous_actions" in obs:  # real-time chunking: continue the previous chunk
+            from tvfdit.flow import ChunkPrefix
+
+            prev = torch.from_numpy(obs["previous_actions"].copy()).unsqueeze(0).to(self.device)  # (1, R, A)
+            kwargs["prefix"] = ChunkPrefix(prev, obs["delay"], self.max_guidance)
+            context = torch.no_grad()  # the guidance differentiates through the expert
+        with context:
             actions = self.policy.sample_actions(batch, generator=self.generator, **kwargs)  # (1, H, A)
         want = (1, self.spec.chunk_size, self.spec.action_dim)
         if tuple(actions.shape) != want:
@@ -145,9 +161,14 @@ def frame_ids(images: dict[str, np.ndarray]) -> dict[str, list[bytes]]:
 
 
 def load_inference(
-    checkpoint: Any, device: str | None = None, seed: int | None = 0, dtype: str = "auto"
+    checkpoint: Any,
+    device: str | None = None,
+    seed: int | None = 0,
+    dtype: str = "auto",
+    max_guidance: float = 5.0,
 ) -> PolicyInference:
-    """A checkpoint behind the optimised inference path (frame and prompt reuse, bf16 where it pays)."""
+    """A checkpoint behind the optimised inference path (frame and prompt reuse, bf16 where it pays);
+    ``max_guidance``: the real-time-chunking guidance clip (:class:`PolicyInference`)."""
     from tvfdit.models.checkpoint_meta import read_checkpoint_meta
     from tvfdit.models.inference import InferenceEngine, InferenceOptions
     from tvfdit.models.policy import TVFDiTPolicy
@@ -155,4 +176,4 @@ def load_inference(
     prompt = read_checkpoint_meta(checkpoint).default_prompt
     policy = TVFDiTPolicy.from_pretrained(checkpoint, device=device)
     engine = InferenceEngine(policy, InferenceOptions(dtype=dtype))
-    return PolicyInference(engine, seed=seed, default_prompt=prompt)
+    return PolicyInference(engine, seed=seed, default_prompt=prompt, max_guidance=max_guidance)

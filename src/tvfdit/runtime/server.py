@@ -1,11 +1,15 @@
 """Policy server: a websocket endpoint for a robot stack in another process or machine.
 
-Protocol 2 (every message is msgpack from :mod:`tvfdit.runtime.wire`, binary frames):
+Protocol 3 (every message is msgpack from :mod:`tvfdit.runtime.wire`, binary frames):
 
 - on connect the server sends ``{"type": "metadata", cameras, n_frames, frame_stride, image_size,
-  action_dim, chunk_size, state_dim, control_hz, max_message_bytes, protocol, version, priority}``;
+  action_dim, chunk_size, state_dim, control_hz, max_message_bytes, protocol, version, priority}``
+  and what the caller adds (``tvfdit serve``: ``rtc: {"max_guidance"}``);
 - request ``{"type": "infer", "observation": <model input, see tvfdit.runtime.spec>, "id"?: int | str}``
-  -> ``{"type": "actions", "actions": float32 (H, A), "tick", "id", "timing": {...}}``;
+  -> ``{"type": "actions", "actions": float32 (H, A), "tick", "id", "timing": {...}}``. Protocol 3 adds
+  two optional observation fields for real-time chunking, ``previous_actions`` float32 (R, A) and
+  ``delay`` int (ticks): with them the chunk is a guided continuation of the previous one. A
+  protocol-2 request has neither and is answered as before;
 - ``{"type": "ping"}`` -> ``{"type": "pong"}``; ``{"type": "metadata"}`` -> the metadata again;
 - anything wrong -> ``{"type": "error", "code", "error": "<what and how to fix it>", "id", "timing"}``,
   and the connection stays open. ``code`` says whose fault it is: ``bad_request`` (the sender's: a
@@ -59,7 +63,9 @@ from tvfdit.runtime.model_worker import ModelWorker
 from tvfdit.runtime.spec import ObservationError, PolicySpec, request_bytes, validate_model_input
 from tvfdit.runtime.wire import WireError, pack, unpack
 
-PROTOCOL_VERSION = 2  # 2: request ids echoed, error codes, admission (connection cap, priority, Origin)
+# 2: request ids echoed, error codes, admission (connection cap, priority, Origin); 3: the optional
+# real-time-chunking fields previous_actions and delay (protocol-2 requests are still accepted)
+PROTOCOL_VERSION = 3
 PRIORITY_HEADER = "X-Tvfdit-Priority"
 MAX_ID_CHARS = 128
 CLOSE_TRY_AGAIN_LATER, CLOSE_POLICY_VIOLATION = 1013, 1008

@@ -6,9 +6,13 @@ the wire::
     {"images": {camera: uint8 (T, H, W, 3)},   # frames t-(T-1)s .. t, oldest first
      "prompt": str,
      "state": float32 (S,)                     # only if state_dim > 0
-     "tick": int}                              # the control tick of the newest frame (optional)
+     "tick": int,                              # the control tick of the newest frame (optional)
+     "previous_actions": float32 (R, A),       # real-time chunking (optional, with "delay"): the
+     "delay": int}                             #   previous chunk's actions from this tick on, and
+                                               #   the ticks until the new chunk can act
 
-and the output is a chunk of actions, float32 (H, A) in robot units.
+and the output is a chunk of actions, float32 (H, A) in robot units. A model input without
+``previous_actions`` asks for a chunk from scratch (every client before real-time chunking sent none).
 """
 
 from __future__ import annotations
@@ -126,7 +130,38 @@ def validate_model_input(obs: Any, spec: PolicySpec) -> dict[str, Any]:
         out["state"] = check_state(obs.get("state"), spec.state_dim)
     if "tick" in obs:
         out["tick"] = check_tick(obs["tick"])
+    if "previous_actions" in obs or "delay" in obs:
+        out["previous_actions"], out["delay"] = check_prefix(
+            obs.get("previous_actions"), obs.get("delay"), spec
+        )
     return out
+
+
+def check_prefix(actions: Any, delay: Any, spec: PolicySpec) -> tuple[np.ndarray, int]:
+    """A real-time-chunking prefix: float (R, A) actions, 1 <= R <= H, finite and within
+    ``STATE_ABS_LIMIT``, and an int delay 0 <= d <= H; returns (float32 (R, A), d)."""
+    h, a = spec.chunk_size, spec.action_dim
+    if not (isinstance(actions, np.ndarray) and actions.ndim == 2 and 1 <= actions.shape[0] <= h
+            and actions.shape[1] == a and actions.dtype.kind == "f"):  # fmt: skip
+        got = (
+            f"{actions.dtype} {actions.shape}" if isinstance(actions, np.ndarray) else type(actions).__name__
+        )
+        raise ObservationError(
+            f"observation['previous_actions'] is {got}; send the previous chunk's remaining actions as "
+            f"float (R, A) with 1 <= R <= {h} and A = {a}, together with 'delay', or leave both out"
+        )
+    with np.errstate(over="ignore"):
+        out = actions.astype(np.float32, copy=False)
+    if not np.all(np.abs(out) <= STATE_ABS_LIMIT):
+        raise ObservationError(
+            f"observation['previous_actions'] has values that are not finite or beyond +-{STATE_ABS_LIMIT:g}"
+        )
+    if isinstance(delay, bool) or not isinstance(delay, (int, np.integer)) or not 0 <= delay <= h:
+        raise ObservationError(
+            f"observation['delay'] = {delay!r} is not an int in 0..{h}; send the ticks until the new chunk "
+            "can act (with 'previous_actions'), or leave both out"
+        )
+    return out, int(delay)
 
 
 def check_state(state: Any, state_dim: int) -> np.ndarray:
@@ -162,10 +197,12 @@ def check_tick(tick: Any) -> int:
 
 
 def request_bytes(spec: PolicySpec) -> int:
-    """The size of one full infer request for ``spec`` (images, state, a prompt and msgpack framing)."""
+    """The size of one full infer request for ``spec`` (images, state, a prompt, a real-time-chunking
+    prefix and msgpack framing)."""
     h, w = spec.image_size
     images = len(spec.cameras) * spec.n_frames * h * w * 3
-    return images + 8 * spec.state_dim + MAX_PROMPT_CHARS * 4 + 1024
+    prefix = 4 * spec.chunk_size * spec.action_dim
+    return images + 8 * spec.state_dim + prefix + MAX_PROMPT_CHARS * 4 + 1024
 
 
 class FrameHistory:
