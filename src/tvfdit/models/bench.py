@@ -38,7 +38,7 @@ def _percentiles(xs: list[float]) -> dict[str, float]:
     }
 
 
-def _measure(engine, cfg, device, iters: int, warmup: int, use_ids: bool) -> dict:
+def _measure(engine, cfg, device, iters: int, warmup: int, use_ids: bool, prefix=None) -> dict:
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
@@ -46,18 +46,24 @@ def _measure(engine, cfg, device, iters: int, warmup: int, use_ids: bool) -> dic
     stream = _observations(cfg, warmup + iters + 1, device)
     gen = torch.Generator().manual_seed(0)
     for i, (obs, ids) in enumerate(stream):
+        if i == warmup + iters and prefix is not None:
+            # FlopCounterMode's backward hooks refuse torch.autograd.grad, which the guided step runs
+            flops = None
+            break
         if i == warmup + iters:  # one more chunk, counted for FLOPs (same work as a timed chunk)
             with FlopCounterMode(display=False) as counter:
-                engine.sample_actions(obs, gen, frame_ids=ids if use_ids else None)
+                engine.sample_actions(obs, gen, frame_ids=ids if use_ids else None, prefix=prefix)
             flops = counter.get_total_flops()
             break
-        engine.sample_actions(obs, gen, frame_ids=ids if use_ids else None)
+        engine.sample_actions(obs, gen, frame_ids=ids if use_ids else None, prefix=prefix)
         if i >= warmup:
             for k in timings:
                 timings[k].append(engine.last_timings[k])
-    out = {"latency": _percentiles(timings["total"]), "flops": int(flops)}
+    out = {"latency": _percentiles(timings["total"])}
     out["breakdown_p50_ms"] = {k: _percentiles(v)["p50_ms"] for k, v in timings.items() if k != "total"}
-    out["achieved_gflops"] = flops / (out["latency"]["p50_ms"] / 1e3) / 1e9
+    if flops is not None:
+        out["flops"] = int(flops)
+        out["achieved_gflops"] = flops / (out["latency"]["p50_ms"] / 1e3) / 1e9
     out["max_ms"] = max(timings["total"]) * 1e3
     return out
 
@@ -69,9 +75,15 @@ def _rss_peak_bytes() -> int:
 def bench_inference(
     preset: str = "paper", device: str = "cpu", weights: str = "random", iters: int = 10, warmup: int = 2,
     dtype: str = "auto", compile: bool = False, cuda_graphs: bool = False, skip_plain: bool = False,
+    rtc: bool = False,
 ) -> dict:  # fmt: skip
     """The report of ``tvfdit bench inference``: the machine's matmul rates, then ``iters`` timed chunks
-    (after ``warmup`` untimed ones) of the plain path (unless ``skip_plain``) and the optimised one."""
+    (after ``warmup`` untimed ones) of the plain path (unless ``skip_plain``) and the optimised one.
+
+    ``rtc``: also the optimised path continuing a previous chunk (real-time chunking: a guided step,
+    one vector-Jacobian product, per Euler step), as ``rtc``, and ``rtc_latency_ratio`` (p50, rtc over
+    the optimised path). The prefix is the previous chunk's last H - 5 actions with a delay of 5 ticks
+    (the cost does not depend on either: every step is guided)."""
     import numpy as np
     import torch
 
@@ -111,6 +123,18 @@ def bench_inference(
     result["optimised"] = _measure(fast, cfg, device, iters, warmup, use_ids=True)
     result["optimised"]["dtype"] = str(fast.dtype).replace("torch.", "")
     result["optimised"]["weight_bytes"] = sum(p.numel() * p.element_size() for p in policy.parameters())
+    if rtc:
+        from tvfdit.flow import ChunkPrefix
+
+        fast.reset()
+        d = min(5, cfg.chunk_size - 1)
+        prev = torch.zeros(1, cfg.chunk_size - d, cfg.action_dim, device=device)
+        result["rtc"] = _measure(fast, cfg, device, iters, warmup, use_ids=True, prefix=ChunkPrefix(prev, d))
+        result["rtc"]["dtype"] = result["optimised"]["dtype"]
+        result["rtc"]["weight_bytes"] = result["optimised"]["weight_bytes"]
+        result["rtc_latency_ratio"] = (
+            result["rtc"]["latency"]["p50_ms"] / result["optimised"]["latency"]["p50_ms"]
+        )
     key = "bf16" if fast.dtype == torch.bfloat16 else "fp32"
     for name in ("plain", "optimised"):
         if name in result:

@@ -41,3 +41,16 @@ def test_bench_inference_text_names_the_matmul_sizes(capsys, monkeypatch):
     out = capsys.readouterr().out
     assert re.search(r"matmul: fp32 \d+ GFLOP/s \((\d+)x\1\), bf16 \d+ GFLOP/s \((\d+)x\2;", out), out
     assert "optimised" in out and "plain " not in out
+
+
+def test_bench_inference_rtc_reports_the_guided_path_and_its_ratio(capsys, monkeypatch):
+    monkeypatch.setattr(hardware, "MATMUL_BUDGET_S", 0.5)
+    argv = ["bench", "inference", "--preset", "tiny", "--device", "cpu", "--iters", "1", "--warmup", "0",
+            "--skip-plain", "--rtc", "--json"]  # fmt: skip
+    assert main(argv) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["rtc"]["latency"]["p50_ms"] > 0 and r["rtc"]["breakdown_p50_ms"]["denoise"] > 0
+    assert "flops" not in r["rtc"]  # FlopCounterMode cannot follow torch.autograd.grad
+    assert r["rtc_latency_ratio"] == pytest.approx(
+        r["rtc"]["latency"]["p50_ms"] / r["optimised"]["latency"]["p50_ms"]
+    )
