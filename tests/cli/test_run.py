@@ -93,3 +93,34 @@ def test_run_that_mostly_held_exits_non_zero_with_a_summary(capsys):
             "1",
         ]
         assert main(argv) == 0  # the user allowed it
+
+
+def test_run_rtc_behind_a_server_sends_the_previous_chunk(capsys):
+    from tvfdit.runtime.fakes import FakeModel
+    from tvfdit.runtime.server import PolicyServer, ServerConfig, ServerThread
+    from tvfdit.runtime.spec import PolicySpec
+
+    spec = PolicySpec(image_size=(32, 32))
+    model, seen = FakeModel(spec, latency_s=0.05), []
+
+    def infer(obs):
+        seen.append(obs)
+        return model(obs)
+
+    with ServerThread(PolicyServer(infer, spec, ServerConfig(port=0))) as running:
+        argv = [
+            "run",
+            "--robot",
+            "sim",
+            "--server",
+            running.uri,
+            "--ensemble",
+            "rtc",
+            "--seconds",
+            "0.6",
+            "--json",
+        ]
+        assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["delay_ticks"] >= 1  # measured: each 50 ms chunk arrives a few 20 ms ticks late
+    assert "previous_actions" not in seen[0] and any("previous_actions" in o for o in seen[1:])

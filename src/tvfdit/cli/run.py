@@ -255,6 +255,7 @@ def _timing(stats: Any) -> dict[str, Any]:
         "lateness_ms": stats.lateness_ms,
         "overruns": stats.overruns,
         "holds": stats.runner.holds,
+        "delay_ticks": stats.runner.delay_ticks,
         "watchdog_trips": stats.safety.watchdog_trips,
         "watchdog_ticks": stats.safety.watchdog_ticks,
         "watchdog_share": stats.watchdog_share,

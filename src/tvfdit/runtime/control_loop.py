@@ -126,6 +126,7 @@ class LoopStats:
                 f"sources {dict(self.sources)}  stale observations {self.stale_observations}  "
                 f"observe errors {self.observe_errors}",
                 f"model: {r.inferences} chunks, {r.infer_ms_mean:.1f} ms mean / {r.infer_ms_max:.1f} ms max, "
+                f"delay {r.delay_ticks} ticks, "
                 f"stale actions skipped {r.stale_actions}, stale chunks {r.stale_chunks}, "
                 f"observations not inferred {r.dropped_observations}, rejected chunks {r.rejected_chunks}, "
                 f"failed calls {r.failed_inferences}",
