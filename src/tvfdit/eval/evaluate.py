@@ -238,13 +238,16 @@ def build_report(
 
 def smoothness(results: list[EpisodeResult]) -> dict[str, float]:
     """The episodes' commanded motion: the seam jump (largest joint change at a chunk switch) as the
-    mean over episodes and the largest, the mean jerk, and the share of ticks the safety limits changed."""
+    mean over episodes and the largest, the mean jerk, and the shares of ticks the safety limits changed
+    (either limit, and the rate limit alone: a clamp is mostly a gripper predicted beyond its range)."""
     seams = [r.seam_jump for r in results]
+    ticks = max(sum(r.steps for r in results), 1)
     return {
         "seam_jump_mean": float(np.mean(seams)),
         "seam_jump_max": float(np.max(seams)),
         "jerk_mean": float(np.mean([r.jerk for r in results])),
-        "safety_limited_share": sum(r.limited for r in results) / max(sum(r.steps for r in results), 1),
+        "safety_limited_share": sum(r.limited for r in results) / ticks,
+        "rate_limited_share": sum(r.rate_limited for r in results) / ticks,
     }
 
 
@@ -278,7 +281,8 @@ def render_markdown(r: dict[str, Any]) -> str:
     sm = r["smoothness"]
     lines.append(
         f"- commanded motion: seam jump {sm['seam_jump_mean']:.4f} mean / {sm['seam_jump_max']:.4f} max, "
-        f"jerk {sm['jerk_mean']:.2e}, safety-limited {sm['safety_limited_share']:.1%} of the ticks"
+        f"jerk {sm['jerk_mean']:.2e}, safety-limited {sm['safety_limited_share']:.1%} of the ticks "
+        f"(rate-limited {sm['rate_limited_share']:.1%})"
     )
     names = r.get("stage_names", {})
     lines += ["", "| top reward stage | episodes |", "|---|---|"]
