@@ -155,7 +155,14 @@ class _LineSim:
         d = aloha_description(image_size=(16, 16))
         self.description = d
         self.config = SimpleNamespace(episode_len=30)
+        self.spec = SimpleNamespace(stage_name=lambda stage: f"stage {stage}")
         self.success, self.max_reward = False, 0
+
+    def failure_cause(self):
+        return None
+
+    def task_metrics(self):
+        return {}
 
     def reset(self, seed):
         self.qpos = np.zeros(14, np.float32)
