@@ -24,6 +24,16 @@ SPEC = {
 }  # fmt: skip
 
 
+def _toml(spec: dict) -> str:
+    """The spec as TOML text (strings, numbers, booleans and lists of them are all it holds)."""
+    lines = []
+    for table, body in spec.items():
+        for entry in body if isinstance(body, list) else [body]:
+            lines.append(f"[[{table}]]" if isinstance(body, list) else f"[{table}]")
+            lines += [f"{k} = {json.dumps(v)}" for k, v in entry.items()]
+    return "\n".join(lines) + "\n"
+
+
 def test_a_two_cell_grid_runs_writes_tables_and_resumes(tmp_path, monkeypatch):
     spec = parse_spec(SPEC, "two-cells.toml")
     out = tmp_path / "exp"
@@ -49,6 +59,14 @@ def test_a_two_cell_grid_runs_writes_tables_and_resumes(tmp_path, monkeypatch):
     assert "## Methods x tasks" in md and "## Training prompt x evaluation prompt" in md
     assert (out / "success.png").read_bytes()[:4] == b"\x89PNG"
     assert json.loads((out / "results.json").read_text())["cells_done"] == 2
+    # the tables can be rewritten from the finished cells without running anything
+    from tvfdit.cli.app import main
+
+    (out / "tables.md").unlink()
+    spec_file = tmp_path / "two-cells.toml"
+    spec_file.write_text(_toml(SPEC))
+    assert main(["experiment", str(spec_file), "--out", str(out), "--tables"]) == 0
+    assert "## Methods x tasks" in (out / "tables.md").read_text()
 
     # a rerun finds both cells done and runs nothing
     def refuse(*_):

@@ -37,5 +37,15 @@ def run(args: argparse.Namespace) -> int:
         for cell in runner.cells:
             print(f"{'done' if runner.done(cell) else 'todo'}  {cell.slug}")
         return 0
+    if args.tables:
+        from tvfdit.experiment import write_outputs
+        from tvfdit.experiment.runner import ExperimentRunner
+
+        runner = ExperimentRunner(spec, args.out)
+        write_outputs(spec, args.out, runner.records(), 0.0, total_cells=len(runner.cells))
+        print(
+            f"{len(runner.records())} of {len(runner.cells)} cells done; tables in {args.out / 'tables.md'}"
+        )
+        return 0
     run_experiment(spec, args.out, progress=not args.no_progress)
     return 0

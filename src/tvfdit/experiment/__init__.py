@@ -71,7 +71,7 @@ def write_outputs(
         + f"; device {spec.device}",
         f"- encoder weights: {', '.join(weights)}; {spec.demonstrations} demonstrations per task, "
         f"{spec.steps} training steps, {spec.eval_episodes} evaluation episodes per cell, seeds {list(spec.seeds)}",
-        f"- wall time of this run: {wall / 60:.1f} min",
+        f"- wall time of this run: {wall / 60:.1f} min" if wall else "- tables of the cells finished so far",
         "",
         "![success rates](success.png)",
     ]
