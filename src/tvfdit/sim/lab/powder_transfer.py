@@ -68,14 +68,14 @@ from tvfdit.sim.waypoints import (
 
 TUBE_BORE, TUBE_WALL, TUBE_LEN = 0.012, 0.0025, 0.11  # a 50 mL tube: 29 mm outside
 HOLDER_BORE, HOLDER_HEIGHT = 0.0165, 0.035  # the holder ring's inside radius, top above the table
-N_GRANULES, GRANULE_R, GRANULE_MASS = 40, 0.0035, 0.0003
-BOWL_IN = (0.055, 0.018)  # half inside length (x) and width (y) of the bowl
+N_GRANULES, GRANULE_R, GRANULE_MASS = 30, 0.0035, 0.0003
+BOWL_IN = (0.065, 0.018)  # half inside length (x) and width (y) of the bowl
 BOWL_WALL, BOWL_FLOOR, BOWL_HEIGHT = 0.003, 0.004, 0.022  # thicknesses; rim above the table
 DISH_IN = (0.018, 0.009)  # half inside length and width of the spoon's dish
 DISH_WALL, DISH_FLOOR, DISH_RIM = 0.0025, 0.002, 0.010
 SPOON_TIP = np.array([-DISH_IN[0], 0.0, 0.0])  # the dish floor's front edge, in the spoon frame
-SPOON_GRASP = np.array([0.09, 0.0, 0.036])  # the grasp point on the handle, in the spoon frame
-HANDLE_HALF, HANDLE_X = (0.045, 0.009, 0.008), 0.088  # the handle box: 18 mm wide, like the peg
+HANDLE_HALF, HANDLE_X, HANDLE_Z = (0.045, 0.011, 0.008), 0.088, 0.028  # the handle box: 22 mm wide
+SPOON_GRASP = np.array([0.09, 0.0, 0.031])  # the grasp point on the handle, in the spoon frame
 MIN_SCOOPED = 4  # granules on the lifted spoon for stage 3
 POURED_FRACTION = 0.5  # of the scooped granules inside the tube for success
 HOLD = np.array([-0.06, 0.5, 0.15])  # the left grasp point while the tube is held
@@ -84,10 +84,10 @@ TUBE_GRASP_BELOW_MOUTH = 0.035  # the left hand holds the tube this far below it
 _OBJ = 'contype="2" conaffinity="3" condim="3" friction="1 0.005 0.0001" solref="0.005 1"'
 # where a finger holds: a pad's torsional friction (the contact patch's radius, m) keeps the held
 # object from turning about the jaws' axis (the fingers' own 0.005 lets the spoon's dish swing down)
-_HELD = _OBJ.replace('friction="1 0.005 0.0001"', 'friction="1 0.03 0.0001"')
+_HELD = _OBJ.replace('friction="1 0.005 0.0001"', 'friction="1 0.05 0.0001"')
 _GRANULE = (
     f'type="sphere" size="{GRANULE_R}" contype="2" conaffinity="2" condim="3" priority="1" '
-    'friction="0.8 0.005 0.0001" solref="0.005 1" rgba="0.95 0.8 0.2 1"'
+    'friction="0.6 0.005 0.0001" solref="0.005 1" rgba="0.95 0.8 0.2 1"'
 )
 
 
@@ -123,13 +123,13 @@ def _spoon_geoms() -> str:
     rgba = "0.75 0.75 0.78 1"
     neck_from, neck_to = (
         np.array([lx + w, 0.0, 0.006]),
-        np.array([HANDLE_X - HANDLE_HALF[0], 0.0, SPOON_GRASP[2] - HANDLE_HALF[2]]),
+        np.array([HANDLE_X - HANDLE_HALF[0], 0.0, HANDLE_Z]),
     )
     d = neck_to - neck_from
     neck_angle = np.degrees(np.arctan2(d[2], d[0]))
     neck_q = _f(quat_axis_angle((0, 1, 0), -neck_angle))
     half_len = lx + w / 2  # the floor and side walls run from the tip to the back wall's back
-    hz = SPOON_GRASP[2] - HANDLE_HALF[2]  # the handle's centre height
+    hz = HANDLE_Z
     foot_h = (hz - HANDLE_HALF[2] + fl) / 2  # a foot under the handle's end, down to the floor's bottom
     return "\n".join(
         [
@@ -172,7 +172,7 @@ def _granule_bodies() -> str:
     inertia = 0.4 * GRANULE_MASS * GRANULE_R**2
     return "\n".join(
         f'<body name="granule_{i}" pos="0 0 {-1 - i}">'
-        f'<joint name="granule_{i}_joint" type="free" damping="1e-6"/>'
+        f'<joint name="granule_{i}_joint" type="free" damping="1e-4"/>'
         f'<inertial pos="0 0 0" mass="{GRANULE_MASS}" diaginertia="{_f((inertia,) * 3)}"/>'
         f'<geom name="granule_{i}" {_GRANULE}/></body>'
         for i in range(N_GRANULES)
@@ -224,7 +224,7 @@ EXTRA_XML = """
 # ------------------------------------------------------------------------------ granules
 
 SETTLE_STEPS = 250  # 0.5 s of 2 ms physics steps: the lattice has come to rest
-_LATTICE = (7, 4, 2)  # granules along x, y, and layers of the jittered start lattice (56 slots)
+_LATTICE = (5, 4, 2)  # granules along x, y, and layers of the jittered start lattice (40 slots)
 _PITCH = 0.0082  # its spacing (> one granule's 7 mm)
 
 
@@ -389,20 +389,37 @@ CHECKS = (200, 440, 480, 500)
 EPISODE_LEN = 580
 _Q_LEFT = pitched("left", 30)  # fingers 30 degrees down, from -x: the tube's side
 _Q_RIGHT = pitched("right", 45)
-SCOOP_TILT, CARRY_TILT, POUR_TILT = 25.0, -8.0, 28.0  # spoon tilts, degrees tip down
-# the spoon's tip over the tube's mouth from the carry on: (step, tip minus the mouth's centre, tilt);
-# the granules roll off the tip towards -x, so it pours from just behind the centre, low
-POUR = (
-    (430, (0.008, 0.0, 0.025), CARRY_TILT),  # over the tube
-    (440, (0.008, 0.0, 0.025), CARRY_TILT),
-    (460, (0.008, 0.0, 0.006), CARRY_TILT),  # aimed at the mouth seen
-    *(
-        (t, (0.008, 0.0, 0.006), CARRY_TILT + (POUR_TILT - CARRY_TILT) * (t - 460) / 80)
-        for t in range(470, 541, 10)
-    ),
-    (555, (0.008, 0.0, 0.006), POUR_TILT),
-    (EPISODE_LEN, (0.05, 0.0, 0.05), POUR_TILT),  # back off
-)
+SCOOP_TILT, CARRY_TILT, POUR_TILT = 25.0, -8.0, 30.0  # spoon tilts, degrees tip down
+
+
+def _spoon_path() -> list[tuple[int, str, np.ndarray, float]]:
+    """The spoon's path after the first check: (step, ``"bowl"`` or ``"mouth"``, its tip's offset
+    from the bowl's centre or the tube mouth's, tilt in degrees tip down). A tilt turns about the
+    tip in several short moves (between two waypoints the hand goes straight, which would swing
+    the tip); the granules roll off the tip towards -x, so it pours from just behind the mouth's
+    centre, low."""
+    floor, rim = BOWL_FLOOR + 0.0035, BOWL_HEIGHT
+    enter, end = 0.012, -BOWL_IN[0] + 0.006  # the bowl's empty end (short of the granules), its far end
+    path = [
+        (240, "bowl", v(enter, 0, rim + 0.03), SCOOP_TILT),  # above the empty end, tip down
+        (265, "bowl", v(enter, 0, floor), SCOOP_TILT),  # tip at the bottom
+        (320, "bowl", v(end, 0, floor), SCOOP_TILT),  # push the granules to the far wall
+        *(
+            (t, "bowl", v(end, 0, floor + 0.002 * k), SCOOP_TILT * (1 - k / 3))
+            for k, t in ((1, 330), (2, 340), (3, 350))
+        ),
+        (380, "bowl", v(end, 0, rim + 0.04), CARRY_TILT),  # lift, tip up
+        (430, "mouth", v(0.008, 0, 0.025), CARRY_TILT),  # over the tube
+        (440, "mouth", v(0.008, 0, 0.025), CARRY_TILT),
+        (460, "mouth", v(0.008, 0, 0.006), CARRY_TILT),  # aimed at the mouth seen
+    ]
+    for t in range(470, 541, 10):  # pour
+        path.append((t, "mouth", v(0.008, 0, 0.006), CARRY_TILT + (POUR_TILT - CARRY_TILT) * (t - 460) / 80))
+    path += [
+        (555, "mouth", v(0.008, 0, 0.006), POUR_TILT),
+        (EPISODE_LEN, "mouth", v(0.05, 0, 0.05), POUR_TILT),
+    ]
+    return path
 
 
 def _tube_grasp(tube: Pose) -> Pose:
@@ -416,18 +433,6 @@ def _spoon_grasp(spoon: Pose) -> Pose:
     return _compose(spoon, (SPOON_GRASP, np.array([1.0, 0, 0, 0])))[0], quat_mul(
         _yaw(np.degrees(np.arctan2(x[1], x[0]))), _Q_RIGHT
     )
-
-
-def _turn(
-    t0: int, t1: int, tip0: np.ndarray, tilt0: float, tip1: np.ndarray, tilt1: float, hand, parts: int = 4
-):
-    """Waypoints moving the spoon's tip along a line while it tilts, in ``parts`` segments (a tilt
-    about the tip, not about the hand: the hand's straight path between two waypoints would swing it)."""
-    out = []
-    for k in range(1, parts + 1):
-        s = k / parts
-        out.append(hand(t0 + round(s * (t1 - t0)), tip0 + s * (tip1 - tip0), tilt0 + s * (tilt1 - tilt0)))
-    return out
 
 
 class PowderTransfer(LabTask):
@@ -475,13 +480,11 @@ class PowderTransfer(LabTask):
         lift_l, lift_r = grasp_l[0] + v(0, 0, 0.07), grasp_r[0] + v(0, 0, 0.06)
         # the objects in the hands (hand -> object): as planned, or as seen at the first check; the
         # hands' tracking error there (planned minus seen grasp point) is added to what follows
-        first, second = looks.get(CHECKS[0]), looks.get(CHECKS[1])
-        if first is None:
-            in_l, in_r = _compose(_inverse(grasp_l), tube0), _compose(_inverse(grasp_r), spoon0)
-            lag_l = lag_r = np.zeros(3)
-        else:
-            in_l = _held(first, "left", "tube_joint")
-            in_r = _held(first, "right", "spoon_joint")
+        first = looks.get(CHECKS[0])
+        in_l, in_r = _compose(_inverse(grasp_l), tube0), _compose(_inverse(grasp_r), spoon0)
+        lag_l = lag_r = np.zeros(3)
+        if first is not None:
+            in_l, in_r = _held(first, "left", "tube_joint", in_l), _held(first, "right", "spoon_joint", in_r)
             lag_l, lag_r = lift_l - first["left"][:3], lift_r - first["right"][:3]
 
         def hand_r(
@@ -498,24 +501,20 @@ class PowderTransfer(LabTask):
         mouth = HOLD + v(0, 0, TUBE_GRASP_BELOW_MOUTH)
         hold_l = _compose((mouth - rotate(tube_q, v(0, 0, TUBE_LEN / 2)), tube_q), _inverse(in_l))
 
-        floor, rim = BOWL_FLOOR + 0.0035, BOWL_HEIGHT
-        enter = bowl + v(0.014, 0, 0)  # the bowl's empty end
-        end = bowl + v(-BOWL_IN[0] + 0.006, 0, 0)  # short of its far wall
-        lifted = end + v(0, 0, rim + 0.04)
-
-        def aimed(t: int) -> Waypoint:
-            """The waypoint at step ``t`` of :data:`POUR`, from the looks before ``t``: the mouth
-            and the spoon in the hand as last seen, and the hand's tracking error there."""
+        def aimed(t: int, base: str, offset: np.ndarray, tilt: float) -> Waypoint:
+            """The right hand's waypoint at step ``t`` putting the spoon's tip at ``offset`` from
+            the bowl or the tube's mouth (``base``), from the looks before ``t``: the mouth and the
+            spoon in the hand as last seen, and the hand's tracking error there."""
             seen = [c for c in CHECKS[1:] if c < t and c in looks]
             mouth_t, held, lag = mouth, in_r, lag_r
             if seen:
                 c = seen[-1]
-                planned = np.asarray(aimed(c).xyz)
+                planned = np.asarray(aimed(*next(w for w in path if w[0] == c)).xyz)
                 mouth_t = _mouth(_pose(looks[c]["tube_joint"]))
-                held, lag = _held(looks[c], "right", "spoon_joint"), planned - looks[c]["right"][:3]
-            offset, tilt = next((np.asarray(o), a) for tt, o, a in POUR if tt == t)
-            return hand_r(t, mouth_t + offset, tilt, held, lag)
+                held, lag = _held(looks[c], "right", "spoon_joint", in_r), planned - looks[c]["right"][:3]
+            return hand_r(t, (bowl if base == "bowl" else mouth_t) + offset, tilt, held, lag)
 
+        path = _spoon_path()
         left = [
             wp(0, l0, lq0, 0.0),
             wp(90, grasp_l[0] + v(0, 0, 0.10) + approach["left"], _Q_LEFT, 1.0),  # above the tube
@@ -533,19 +532,17 @@ class PowderTransfer(LabTask):
             wp(155, grasp_r[0], grasp_r[1], 0.0),  # grasp
             wp(185, lift_r, grasp_r[1], 0.0),  # lift
             wp(CHECKS[0], lift_r, grasp_r[1], 0.0),
-            hand_r(240, enter + v(0, 0, rim + 0.03), SCOOP_TILT),  # above the bowl's empty end, tip down
-            hand_r(265, enter + v(0, 0, floor), SCOOP_TILT),  # tip at the bottom
-            hand_r(320, end + v(0, 0, floor), SCOOP_TILT),  # push the granules to the far wall
-            *_turn(320, 350, end + v(0, 0, floor), SCOOP_TILT, end + v(0, 0, floor + 0.006), 0.0, hand_r, 3),
-            hand_r(380, lifted, CARRY_TILT),  # lift, tip up
-            *(aimed(t) for t, _, _ in POUR),  # over the tube, aim, pour, back off
+            *(aimed(*w) for w in path),  # scoop, carry, aim, pour, back off
         ]
         return {"left": left, "right": right}
 
 
-def _held(look: dict[str, np.ndarray], side: str, joint: str) -> Pose:
-    """The pose of the object ``joint`` in the frame of ``side``'s grasp point, as seen."""
-    return _compose(_inverse(_pose(look[side])), _pose(look[joint]))
+def _held(look: dict[str, np.ndarray], side: str, joint: str, planned: Pose) -> Pose:
+    """The pose of the object ``joint`` in the frame of ``side``'s grasp point, as seen; ``planned``
+    if the hand has lost it (the plan goes on as if it held it, instead of chasing a dropped object)."""
+    held = _compose(_inverse(_pose(look[side])), _pose(look[joint]))
+    # the object's distance from the grasp point, not its offset, which turns with the hand
+    return held if abs(np.linalg.norm(held[0]) - np.linalg.norm(planned[0])) < 0.03 else planned
 
 
 TASK = PowderTransfer()
