@@ -441,7 +441,7 @@ class PowderTransfer(LabTask):
     )
     objects_xml = OBJECTS_XML
     extra_xml = EXTRA_XML
-    prompts = {
+    prompts = {  # noqa: RUF012  (LabTask's attribute: the paper's prompts, never mutated)
         "irrelevant": IRRELEVANT_PROMPT,
         "concise": "put powder into a tube.",
         "detailed": "take the tube with left hand and scoop up the powder with right hand and pour it into the tube.",
@@ -460,7 +460,7 @@ class PowderTransfer(LabTask):
             "bowl_joint": np.r_[bx, by, 0.0, up],
         }
         for i, g in enumerate(settled_granules(seed)):
-            poses[f"granule_{i}_joint"] = np.r_[g + (bx, by, 0.0), up]
+            poses[f"granule_{i}_joint"] = np.r_[g + np.array([bx, by, 0.0]), up]
         return poses
 
     def progress(self, physics: Any) -> Progress:
