@@ -7,12 +7,13 @@ Objects (metres; world frame: x to the right arm, y away from the robots' bases,
   standing upright in a heavy holder (a plate with a ring, 2 mm clearance) at a seeded place left
   of centre;
 - a spoon lying on the table right of centre (a lab scoop: a dish 36 x 18 mm inside with 10 mm
-  walls on three sides and an open tip towards -x, a neck rising to a 9 cm box handle 3 cm above
-  the dish), seeded place and a small seeded yaw;
-- a heavy rectangular bowl (90 x 36 mm inside, 20 mm walls) at a seeded place behind the spoon,
-  holding :data:`N_GRANULES` granules: rigid spheres of radius 3.5 mm, a jittered lattice in the
-  bowl's far (-x) part, settled in a small model of the bowl alone (:func:`settled_granules`), so
-  that the episode starts at rest.
+  walls on three sides and an open tip towards -x, a neck rising to a 9 cm box handle, 22 mm wide,
+  about 3 cm above the dish, a foot under its end), seeded place and a small seeded yaw;
+- a heavy rectangular bowl (130 x 36 mm inside, 18 mm walls) at a seeded place behind the spoon,
+  holding :data:`N_GRANULES` granules: rigid spheres of radius 3.5 mm (0.3 g, their free joints
+  damped so that they slide rather than roll, like a powder, and come to rest), a jittered lattice
+  in the bowl's far (-x) part, settled in a small model of the bowl alone
+  (:func:`settled_granules`), so that the episode starts at rest.
 
 Collisions: the task's bodies stand on an invisible floor box at the table's top (box contacts are
 stable, the table's mesh is excluded for them). Granules collide only with each other, the floor,
@@ -30,8 +31,9 @@ holder and holds it upright at :data:`HOLD`; the right hand (pitched 45 degrees)
 handle and lifts it. At the first check both grasps are seen, and every later pose is planned as a
 pose of the held object (the hand follows through the grasp it really has): the spoon enters the
 bowl's empty end tilted 25 degrees tip down, pushes the granules towards the far wall, levels about
-its tip, lifts tip-up and carries them over the tube; at the second check the tube's mouth is seen
-again, the spoon's tip is aimed just over it and the spoon tilts 35 degrees about its tip to pour.
+its tip, lifts tip-up and carries them over the tube (:func:`_spoon_path`); at the later checks the
+tube's mouth and the spoon in the hand are seen again, the spoon's tip is aimed just over the mouth
+and the spoon tilts to 30 degrees about its tip to pour, re-aimed twice on the way.
 """
 
 from __future__ import annotations
@@ -389,7 +391,8 @@ CHECKS = (200, 440, 480, 500)
 EPISODE_LEN = 580
 _Q_LEFT = pitched("left", 30)  # fingers 30 degrees down, from -x: the tube's side
 _Q_RIGHT = pitched("right", 45)
-SCOOP_TILT, CARRY_TILT, POUR_TILT = 25.0, -8.0, 30.0  # spoon tilts, degrees tip down
+SCOOP_TILT, CARRY_TILT, POUR_TILT = 25.0, -8.0, 30.0  # spoon tilts, degrees tip down (the hand
+# pitches 45 + tilt: 90 is the wrist's singularity, past which the mocap scene's weld blows up)
 
 
 def _spoon_path() -> list[tuple[int, str, np.ndarray, float]]:
