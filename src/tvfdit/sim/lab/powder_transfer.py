@@ -71,10 +71,10 @@ from tvfdit.sim.waypoints import (
 TUBE_BORE, TUBE_WALL, TUBE_LEN = 0.012, 0.0025, 0.11  # a 50 mL tube: 29 mm outside
 HOLDER_BORE, HOLDER_HEIGHT = 0.0165, 0.035  # the holder ring's inside radius, top above the table
 N_GRANULES, GRANULE_R, GRANULE_MASS = 30, 0.0035, 0.0003
-BOWL_IN = (0.065, 0.018)  # half inside length (x) and width (y) of the bowl
+BOWL_IN = (0.065, 0.026)  # half inside length (x) and width (y) of the bowl: 130 x 52 mm
 BOWL_WALL, BOWL_FLOOR, BOWL_HEIGHT = 0.003, 0.004, 0.022  # thicknesses; rim above the table
-DISH_IN = (0.018, 0.009)  # half inside length and width of the spoon's dish
-DISH_WALL, DISH_FLOOR, DISH_RIM = 0.0025, 0.002, 0.010
+DISH_IN = (0.018, 0.013)  # half inside length and width of the spoon's dish: 36 x 26 mm
+DISH_WALL, DISH_FLOOR, DISH_RIM = 0.0025, 0.002, 0.014
 SPOON_TIP = np.array([-DISH_IN[0], 0.0, 0.0])  # the dish floor's front edge, in the spoon frame
 HANDLE_HALF, HANDLE_X, HANDLE_Z = (0.045, 0.011, 0.008), 0.088, 0.028  # the handle box: 22 mm wide
 SPOON_GRASP = np.array([0.09, 0.0, 0.031])  # the grasp point on the handle, in the spoon frame
@@ -227,7 +227,7 @@ EXTRA_XML = """
 
 SETTLE_STEPS = 250  # 0.5 s of 2 ms physics steps: the lattice has come to rest
 _LATTICE = (5, 4, 2)  # granules along x, y, and layers of the jittered start lattice (40 slots)
-_PITCH = 0.0082  # its spacing (> one granule's 7 mm)
+_PITCH = (0.0082, 0.0076)  # its spacing in x and y (> one granule's 7 mm; 4 across fit the dish)
 
 
 @cache
@@ -251,13 +251,13 @@ def settled_granules(seed: int) -> np.ndarray:
     x0 = -BOWL_IN[0] + GRANULE_R + 0.001  # against the far wall
     centres = np.stack(
         [
-            x0 + slots[:, 0] * _PITCH,
-            (slots[:, 1] - (ny - 1) / 2) * _PITCH,
-            BOWL_FLOOR + GRANULE_R + 0.0005 + slots[:, 2] * _PITCH,
+            x0 + slots[:, 0] * _PITCH[0],
+            (slots[:, 1] - (ny - 1) / 2) * _PITCH[1],
+            BOWL_FLOOR + GRANULE_R + 0.0005 + slots[:, 2] * _PITCH[0],
         ],
         -1,
     )
-    centres[:, :2] += rng.uniform(-0.0004, 0.0004, (N_GRANULES, 2))  # gaps of 1.2 mm: never overlapping
+    centres[:, :2] += rng.uniform(-0.0002, 0.0002, (N_GRANULES, 2))  # gaps >= 0.2 mm: never overlapping
     model = _settle_model()
     data = mujoco.MjData(model)
     data.qpos.reshape(N_GRANULES, 7)[:] = np.concatenate(
@@ -387,8 +387,9 @@ class PowderProgress(Progress):
 # ------------------------------------------------------------------------------ the plan
 
 # both objects in hand; the spoon over the tube, before pouring; twice while it tilts
-CHECKS = (200, 440, 480, 500)
-EPISODE_LEN = 580
+ABOVE_BOWL = 255  # the check with the spoon held still above the bowl
+CHECKS = (200, ABOVE_BOWL, 455, 495, 515)
+EPISODE_LEN = 595
 _Q_LEFT = pitched("left", 30)  # fingers 30 degrees down, from -x: the tube's side
 _Q_RIGHT = pitched("right", 45)
 SCOOP_TILT, CARRY_TILT, POUR_TILT = 25.0, -8.0, 30.0  # spoon tilts, degrees tip down (the hand
@@ -397,29 +398,34 @@ SCOOP_TILT, CARRY_TILT, POUR_TILT = 25.0, -8.0, 30.0  # spoon tilts, degrees tip
 
 def _spoon_path() -> list[tuple[int, str, np.ndarray, float]]:
     """The spoon's path after the first check: (step, ``"bowl"`` or ``"mouth"``, its tip's offset
-    from the bowl's centre or the tube mouth's, tilt in degrees tip down). A tilt turns about the
-    tip in several short moves (between two waypoints the hand goes straight, which would swing
-    the tip); the granules roll off the tip towards -x, so it pours from just behind the mouth's
-    centre, low."""
-    floor, rim = BOWL_FLOOR + 0.0035, BOWL_HEIGHT
-    enter, end = 0.012, -BOWL_IN[0] + 0.006  # the bowl's empty end (short of the granules), its far end
+    from the bowl's centre or the tube mouth's, tilt in degrees tip down). It waits above the
+    bowl until the hand has settled (the check at :data:`ABOVE_BOWL` sees where the spoon really
+    is and re-aims the scoop at the bowl's centreline). A tilt turns about the tip in several
+    short moves (between two waypoints the hand goes straight, which would swing the tip); the
+    granules roll off the tip towards -x, so it pours from just behind the mouth's centre, low."""
+    floor, rim = BOWL_FLOOR + 0.0015, BOWL_HEIGHT
+    enter, end = -0.016, -BOWL_IN[0] + 0.0015  # just short of the granules (slow, so low), the far end
+    a = ABOVE_BOWL
     path = [
         (240, "bowl", v(enter, 0, rim + 0.03), SCOOP_TILT),  # above the empty end, tip down
-        (265, "bowl", v(enter, 0, floor), SCOOP_TILT),  # tip at the bottom
-        (320, "bowl", v(end, 0, floor), SCOOP_TILT),  # push the granules to the far wall
-        *(
-            (t, "bowl", v(end, 0, floor + 0.002 * k), SCOOP_TILT * (1 - k / 3))
-            for k, t in ((1, 330), (2, 340), (3, 350))
+        (a, "bowl", v(enter, 0, rim + 0.03), SCOOP_TILT),  # settled: seen and re-aimed
+        (a + 20, "bowl", v(enter, 0, floor), SCOOP_TILT),  # tip at the bottom
+        (a + 75, "bowl", v(end, 0, floor), SCOOP_TILT),  # push the granules to the far wall
+        *(  # turn tip up about the tip against the far wall, quickly: a dish sloping tip down spills
+            (a + 75 + 10 * k, "bowl", v(end - 0.001, 0, floor + 0.003 * k), SCOOP_TILT + (CARRY_TILT - SCOOP_TILT) * k / 2)
+            for k in (1, 2)
         ),
-        (380, "bowl", v(end, 0, rim + 0.04), CARRY_TILT),  # lift, tip up
-        (430, "mouth", v(0.008, 0, 0.025), CARRY_TILT),  # over the tube
-        (440, "mouth", v(0.008, 0, 0.025), CARRY_TILT),
-        (460, "mouth", v(0.008, 0, 0.006), CARRY_TILT),  # aimed at the mouth seen
+        (a + 105, "bowl", v(end, 0, floor + 0.008), CARRY_TILT),
+        (a + 135, "bowl", v(end, 0, rim + 0.04), CARRY_TILT),  # lift, tip up
+        (a + 185, "mouth", v(0.008, 0, 0.025), CARRY_TILT),  # over the tube
+        (CHECKS[2], "mouth", v(0.008, 0, 0.025), CARRY_TILT),
+        (CHECKS[2] + 20, "mouth", v(0.008, 0, 0.006), CARRY_TILT),  # aimed at the mouth seen
     ]
-    for t in range(470, 541, 10):  # pour
-        path.append((t, "mouth", v(0.008, 0, 0.006), CARRY_TILT + (POUR_TILT - CARRY_TILT) * (t - 460) / 80))
+    for t in range(CHECKS[2] + 30, CHECKS[2] + 101, 10):  # pour
+        k = (t - CHECKS[2] - 20) / 80
+        path.append((t, "mouth", v(0.008, 0, 0.006), CARRY_TILT + (POUR_TILT - CARRY_TILT) * k))
     path += [
-        (555, "mouth", v(0.008, 0, 0.006), POUR_TILT),
+        (CHECKS[2] + 115, "mouth", v(0.008, 0, 0.006), POUR_TILT),
         (EPISODE_LEN, "mouth", v(0.05, 0, 0.05), POUR_TILT),
     ]
     return path
@@ -520,8 +526,9 @@ class PowderTransfer(LabTask):
         path = _spoon_path()
         left = [
             wp(0, l0, lq0, 0.0),
-            wp(90, grasp_l[0] + v(0, 0, 0.10) + approach["left"], _Q_LEFT, 1.0),  # above the tube
-            wp(130, grasp_l[0], _Q_LEFT, 1.0),  # fingers around it
+            wp(85, grasp_l[0] + v(0, 0, 0.10) + approach["left"], _Q_LEFT, 1.0),  # above the tube (noisy)
+            wp(105, grasp_l[0] + v(0, 0, 0.10), _Q_LEFT, 1.0),  # corrected: right above it
+            wp(135, grasp_l[0], _Q_LEFT, 1.0),  # straight down: fingers around it
             wp(155, grasp_l[0], _Q_LEFT, 0.0),  # grasp
             wp(185, lift_l, _Q_LEFT, 0.0),  # out of the holder
             wp(CHECKS[0], lift_l, _Q_LEFT, 0.0),
@@ -530,8 +537,9 @@ class PowderTransfer(LabTask):
         ]
         right = [
             wp(0, r0, rq0, 0.0),
-            wp(90, grasp_r[0] + v(0, 0, 0.09) + approach["right"], grasp_r[1], 1.0),  # above the handle
-            wp(130, grasp_r[0], grasp_r[1], 1.0),
+            wp(85, grasp_r[0] + v(0, 0, 0.09) + approach["right"], grasp_r[1], 1.0),  # above the handle
+            wp(105, grasp_r[0] + v(0, 0, 0.09), grasp_r[1], 1.0),  # corrected
+            wp(135, grasp_r[0], grasp_r[1], 1.0),  # straight down
             wp(155, grasp_r[0], grasp_r[1], 0.0),  # grasp
             wp(185, lift_r, grasp_r[1], 0.0),  # lift
             wp(CHECKS[0], lift_r, grasp_r[1], 0.0),
