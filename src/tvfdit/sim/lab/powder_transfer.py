@@ -70,7 +70,7 @@ from tvfdit.sim.waypoints import (
 
 TUBE_BORE, TUBE_WALL, TUBE_LEN = 0.012, 0.0025, 0.11  # a 50 mL tube: 29 mm outside
 HOLDER_BORE, HOLDER_HEIGHT = 0.0165, 0.035  # the holder ring's inside radius, top above the table
-N_GRANULES, GRANULE_R, GRANULE_MASS = 30, 0.0035, 0.0003
+N_GRANULES, GRANULE_R, GRANULE_MASS = 40, 0.0035, 0.0003
 BOWL_IN = (0.065, 0.026)  # half inside length (x) and width (y) of the bowl: 130 x 52 mm
 BOWL_WALL, BOWL_FLOOR, BOWL_HEIGHT = 0.003, 0.004, 0.022  # thicknesses; rim above the table
 DISH_IN = (0.018, 0.013)  # half inside length and width of the spoon's dish: 36 x 26 mm
@@ -412,7 +412,7 @@ def _spoon_path() -> list[tuple[int, str, np.ndarray, float]]:
         (a + 20, "bowl", v(enter, 0, floor), SCOOP_TILT),  # tip at the bottom
         (a + 75, "bowl", v(end, 0, floor), SCOOP_TILT),  # push the granules to the far wall
         *(  # turn tip up about the tip against the far wall, quickly: a dish sloping tip down spills
-            (a + 75 + 10 * k, "bowl", v(end - 0.001, 0, floor + 0.003 * k), SCOOP_TILT + (CARRY_TILT - SCOOP_TILT) * k / 2)
+            (a + 75 + 10 * k, "bowl", v(end - 0.001, 0, floor + 0.002 * (k - 1)), SCOOP_TILT + (CARRY_TILT - SCOOP_TILT) * k / 2)
             for k in (1, 2)
         ),
         (a + 105, "bowl", v(end, 0, floor + 0.008), CARRY_TILT),
