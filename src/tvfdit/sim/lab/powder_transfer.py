@@ -6,11 +6,12 @@ Objects (metres; world frame: x to the right arm, y away from the robots' bases,
 - a wide-mouth test tube (a 50 mL centrifuge tube: bore radius 12 mm, 2.5 mm wall, 11 cm long),
   standing upright in a heavy holder (a plate with a ring, 2 mm clearance) at a seeded place left
   of centre;
-- a spoon lying on the table right of centre (a lab scoop: a dish 36 x 18 mm inside with 10 mm
+- a spoon lying on the table right of centre (a lab scoop: a dish 36 x 26 mm inside with 14 mm
   walls on three sides and an open tip towards -x, a neck rising to a 9 cm box handle, 22 mm wide,
   about 3 cm above the dish, a foot under its end), seeded place and a small seeded yaw;
-- a heavy rectangular bowl (130 x 36 mm inside, 18 mm walls) at a seeded place behind the spoon,
-  holding :data:`N_GRANULES` granules: rigid spheres of radius 3.5 mm (0.3 g, their free joints
+- a heavy rectangular bowl (130 x 52 mm inside, 18 mm walls: 10 mm on either side of the spoon's
+  dish, so that it cannot clip a wall) at a seeded place behind the spoon, holding
+  :data:`N_GRANULES` granules: rigid spheres of radius 3.5 mm (0.3 g, their free joints
   damped so that they slide rather than roll, like a powder, and come to rest), a jittered lattice
   in the bowl's far (-x) part, settled in a small model of the bowl alone
   (:func:`settled_granules`), so that the episode starts at rest.
@@ -26,14 +27,17 @@ holder), spoon grasped (both right fingers on it, lifted), granules on the spoon
 3 cm of the tube's axis, above its mouth), poured (at least :data:`POURED_FRACTION` of the most
 granules seen on the lifted spoon are inside the tube's bore, below its rim).
 
-Plan: the left hand (fingers pitched 30 degrees down, from -x) grasps the tube, lifts it out of the
-holder and holds it upright at :data:`HOLD`; the right hand (pitched 45 degrees) grasps the spoon's
-handle and lifts it. At the first check both grasps are seen, and every later pose is planned as a
-pose of the held object (the hand follows through the grasp it really has): the spoon enters the
-bowl's empty end tilted 25 degrees tip down, pushes the granules towards the far wall, levels about
-its tip, lifts tip-up and carries them over the tube (:func:`_spoon_path`); at the later checks the
-tube's mouth and the spoon in the hand are seen again, the spoon's tip is aimed just over the mouth
-and the spoon tilts to 30 degrees about its tip to pour, re-aimed twice on the way.
+Plan: each hand comes down straight on its grasp from 9-10 cm above it (the approach point before
+that carries the demo's approach noise). The left hand (fingers pitched 30 degrees down, from -x)
+grasps the tube, lifts it out of the holder and holds it upright at :data:`HOLD`; the right hand
+(pitched 45 degrees) grasps the spoon's handle and lifts it. At the first check both grasps are
+seen, and every later pose is planned as a pose of the held object (the hand follows through the
+grasp it really has): the spoon goes over the bowl tilted 25 degrees tip down and waits there until
+the hand has settled; a second check sees it and re-aims the scoop at the bowl's centreline; the tip
+goes down just short of the granules, pushes them slowly to the far wall, turns tip up about its tip
+against that wall, lifts and carries them over the tube (:func:`_spoon_path`); at the later checks
+the tube's mouth and the spoon in the hand are seen again, the spoon's tip is aimed just over the
+mouth and the spoon tilts to 30 degrees about its tip to pour, re-aimed twice on the way.
 """
 
 from __future__ import annotations
@@ -527,9 +531,9 @@ class PowderTransfer(LabTask):
         left = [
             wp(0, l0, lq0, 0.0),
             wp(85, grasp_l[0] + v(0, 0, 0.10) + approach["left"], _Q_LEFT, 1.0),  # above the tube (noisy)
-            wp(105, grasp_l[0] + v(0, 0, 0.10), _Q_LEFT, 1.0),  # corrected: right above it
-            wp(135, grasp_l[0], _Q_LEFT, 1.0),  # straight down: fingers around it
-            wp(155, grasp_l[0], _Q_LEFT, 0.0),  # grasp
+            wp(100, grasp_l[0] + v(0, 0, 0.10), _Q_LEFT, 1.0),  # corrected: right above it
+            wp(140, grasp_l[0], _Q_LEFT, 1.0),  # straight down: fingers around it
+            wp(158, grasp_l[0], _Q_LEFT, 0.0),  # grasp
             wp(185, lift_l, _Q_LEFT, 0.0),  # out of the holder
             wp(CHECKS[0], lift_l, _Q_LEFT, 0.0),
             wp(250, hold_l[0] + lag_l, hold_l[1], 0.0),  # upright at the hold point
@@ -538,9 +542,9 @@ class PowderTransfer(LabTask):
         right = [
             wp(0, r0, rq0, 0.0),
             wp(85, grasp_r[0] + v(0, 0, 0.09) + approach["right"], grasp_r[1], 1.0),  # above the handle
-            wp(105, grasp_r[0] + v(0, 0, 0.09), grasp_r[1], 1.0),  # corrected
-            wp(135, grasp_r[0], grasp_r[1], 1.0),  # straight down
-            wp(155, grasp_r[0], grasp_r[1], 0.0),  # grasp
+            wp(100, grasp_r[0] + v(0, 0, 0.09), grasp_r[1], 1.0),  # corrected
+            wp(140, grasp_r[0], grasp_r[1], 1.0),  # straight down
+            wp(158, grasp_r[0], grasp_r[1], 0.0),  # grasp
             wp(185, lift_r, grasp_r[1], 0.0),  # lift
             wp(CHECKS[0], lift_r, grasp_r[1], 0.0),
             *(aimed(*w) for w in path),  # scoop, carry, aim, pour, back off
