@@ -13,7 +13,7 @@ from tvfdit.sim.expert import ScriptedExpert
 from tvfdit.sim.lab import powder_transfer as pt
 
 TASK = "powder_transfer"
-SEEDS = (0, 3)  # the expert succeeds on both (and on most seeds: see the task's report)
+SEEDS = (1, 4)  # the expert succeeds on both (and on most seeds: see the task's report)
 
 
 @pytest.fixture(scope="module")

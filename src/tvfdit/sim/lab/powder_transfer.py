@@ -391,7 +391,7 @@ class PowderProgress(Progress):
 # ------------------------------------------------------------------------------ the plan
 
 # both objects in hand; the spoon over the tube, before pouring; twice while it tilts
-ABOVE_BOWL = 255  # the check with the spoon held still above the bowl
+ABOVE_BOWL = 262  # the check with the spoon held still above the bowl
 CHECKS = (200, ABOVE_BOWL, 455, 495, 515)
 EPISODE_LEN = 595
 _Q_LEFT = pitched("left", 30)  # fingers 30 degrees down, from -x: the tube's side
@@ -411,12 +411,17 @@ def _spoon_path() -> list[tuple[int, str, np.ndarray, float]]:
     enter, end = -0.016, -BOWL_IN[0] + 0.0015  # just short of the granules (slow, so low), the far end
     a = ABOVE_BOWL
     path = [
-        (240, "bowl", v(enter, 0, rim + 0.03), SCOOP_TILT),  # above the empty end, tip down
+        (250, "bowl", v(enter, 0, rim + 0.03), SCOOP_TILT),  # over the bowl, tip down, slowly
         (a, "bowl", v(enter, 0, rim + 0.03), SCOOP_TILT),  # settled: seen and re-aimed
         (a + 20, "bowl", v(enter, 0, floor), SCOOP_TILT),  # tip at the bottom
         (a + 75, "bowl", v(end, 0, floor), SCOOP_TILT),  # push the granules to the far wall
         *(  # turn tip up about the tip against the far wall, quickly: a dish sloping tip down spills
-            (a + 75 + 10 * k, "bowl", v(end - 0.001, 0, floor + 0.002 * (k - 1)), SCOOP_TILT + (CARRY_TILT - SCOOP_TILT) * k / 2)
+            (
+                a + 75 + 10 * k,
+                "bowl",
+                v(end - 0.001, 0, floor + 0.002 * (k - 1)),
+                SCOOP_TILT + (CARRY_TILT - SCOOP_TILT) * k / 2,
+            )
             for k in (1, 2)
         ),
         (a + 105, "bowl", v(end, 0, floor + 0.008), CARRY_TILT),
