@@ -390,7 +390,7 @@ class PowderProgress(Progress):
 
 # ------------------------------------------------------------------------------ the plan
 
-# both objects in hand; the spoon over the tube, before pouring; twice while it tilts
+# both objects in hand; the spoon settled above the bowl; over the tube, before pouring; twice while it tilts
 ABOVE_BOWL = 262  # the check with the spoon held still above the bowl
 CHECKS = (200, ABOVE_BOWL, 455, 495, 515)
 EPISODE_LEN = 595
