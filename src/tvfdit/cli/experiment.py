@@ -22,6 +22,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--list", action="store_true", help="list the grid's cells and which are done; run nothing"
     )
+    p.add_argument("--tables", action="store_true",
+                   help="write tables.md, results.json and the chart from the cells finished so far; run "
+                        "nothing (while a run goes on, or after one was stopped)")  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
