@@ -45,6 +45,12 @@ from tvfdit.sim.meshes import VISUAL_MESH_MM, SceneXML, light_visual_model  # no
 
 CONTROL_DT = 0.02  # s per control step (50 Hz); the physics runs 10 sub-steps of 2 ms
 MAX_REWARD = 4  # the generic tasks' top stage; a lab task's is len(its stages)
+# The lab scenes draw dozens of spheres, capsules and cylinders (granules, tubes, sockets), which
+# MuJoCo tessellates at 28 x 16 facets by default; at 8 x 4, side by side in one process, three
+# 224 px cameras rendered tube_arrangement in 10.6 ms instead of 15.9 and powder_transfer in 6.3
+# instead of 9.6 (render p50, AMD EPYC; docs/benchmarks.md). Only the images change: the physics
+# uses the exact primitives.
+LAB_FACETS = (8, 4)  # slices, stacks
 
 
 @dataclass(frozen=True)
@@ -305,6 +311,7 @@ def make_environment(
     if spec.lab:
         lab = lab_task(task)
         physics = load_physics(lab.scene_xml(mocap), visual_mesh_mm)
+        physics.model.vis.quality.numslices, physics.model.vis.quality.numstacks = LAB_FACETS
         dm_task = lab.dm_task(mocap)
     else:
         physics = load_physics(spec.mocap_xml if mocap else spec.joint_xml, visual_mesh_mm)
