@@ -35,6 +35,11 @@ def quat_axis_angle(axis: tuple[float, float, float], degrees: float) -> np.ndar
     return np.concatenate([[np.cos(half)], np.sin(half) * axis_arr / np.linalg.norm(axis_arr)])
 
 
+def turn_about_z(degrees: float) -> np.ndarray:
+    """A turn of ``degrees`` about the world's vertical (z)."""
+    return quat_axis_angle((0, 0, 1), degrees)
+
+
 def slerp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
     """Spherical interpolation from ``q0`` (s=0) to ``q1`` (s=1) along the shorter arc."""
     d = float(np.dot(q0, q1))

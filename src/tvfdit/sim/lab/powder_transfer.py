@@ -66,6 +66,7 @@ from tvfdit.sim.waypoints import (
     quat_mul,
     rotate,
     rotation_between,
+    turn_about_z,
     v,
     wp,
 )
@@ -274,10 +275,6 @@ def settled_granules(seed: int) -> np.ndarray:
 # ------------------------------------------------------------------------------ poses
 
 
-def _yaw(degrees: float) -> np.ndarray:
-    return quat_axis_angle((0, 0, 1), degrees)
-
-
 def _compose(a: Pose, b: Pose) -> Pose:
     """Pose ``b`` given in frame ``a``, in the world: (p_a + R_a p_b, q_a q_b)."""
     return a[0] + rotate(a[1], b[0]), quat_mul(a[1], b[1])
@@ -449,7 +446,7 @@ def _spoon_grasp(spoon: Pose) -> Pose:
     """The right hand's grasp on the handle, turned with the spoon's yaw."""
     x = rotate(spoon[1], v(1, 0, 0))
     return _compose(spoon, (SPOON_GRASP, np.array([1.0, 0, 0, 0])))[0], quat_mul(
-        _yaw(np.degrees(np.arctan2(x[1], x[0]))), _Q_RIGHT
+        turn_about_z(np.degrees(np.arctan2(x[1], x[0]))), _Q_RIGHT
     )
 
 
@@ -474,7 +471,7 @@ class PowderTransfer(LabTask):
         poses = {
             "holder_joint": np.r_[hx, hy, 0.0, up],
             "tube_joint": np.r_[hx, hy, 0.006 + TUBE_LEN / 2 + 0.0015, up],
-            "spoon_joint": np.r_[sx, sy, DISH_FLOOR, _yaw(yaw)],
+            "spoon_joint": np.r_[sx, sy, DISH_FLOOR, turn_about_z(yaw)],
             "bowl_joint": np.r_[bx, by, 0.0, up],
         }
         for i, g in enumerate(settled_granules(seed)):

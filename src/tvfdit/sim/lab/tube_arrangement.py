@@ -77,6 +77,7 @@ from tvfdit.sim.waypoints import (
     quat_mul,
     rotate,
     rotation_between,
+    turn_about_z,
     v,
     wp,
 )
@@ -201,7 +202,7 @@ def _objects_xml() -> str:
 
 def _yaw_quat(yaw: float) -> np.ndarray:
     """A tube lying on its side with its cap towards (cos yaw, sin yaw, 0)."""
-    return quat_mul(quat_axis_angle((0, 0, 1), np.rad2deg(yaw)), quat_axis_angle((0, 1, 0), 90))
+    return quat_mul(turn_about_z(np.rad2deg(yaw)), quat_axis_angle((0, 1, 0), 90))
 
 
 def tube_axis(quat: np.ndarray) -> np.ndarray:
@@ -375,7 +376,7 @@ EPISODE_LEN = 500
 
 
 def _yawed(q: np.ndarray, yaw_deg: float) -> np.ndarray:
-    return quat_mul(quat_axis_angle((0, 0, 1), yaw_deg), q)
+    return quat_mul(turn_about_z(yaw_deg), q)
 
 
 class TubeArrangementTask(LabTask):

@@ -42,10 +42,20 @@ from tvfdit.sim.lab.base import (
     GeomSets,
     LabTask,
     Progress,
+    _f,
     body_pose,
     tube_geoms,
 )
-from tvfdit.sim.waypoints import Pose, Waypoint, pitched, quat_axis_angle, quat_mul, rotate, rotation_between
+from tvfdit.sim.waypoints import (
+    Pose,
+    Waypoint,
+    pitched,
+    quat_axis_angle,
+    quat_mul,
+    rotate,
+    rotation_between,
+    turn_about_z,
+)
 from tvfdit.sim.waypoints import v as _v
 from tvfdit.sim.waypoints import wp as _wp
 
@@ -133,7 +143,7 @@ def _rack_geoms() -> str:
         )
     d = CHAMFER / np.sqrt(2)  # the half diagonal of the chamfer's square section
     for i in range(4):
-        yaw = _yaw(90 * i)
+        yaw = turn_about_z(90 * i)
         pos = rotate(yaw, _v(HOLE + CHAMFER, 0, RACK_H - CHAMFER))
         quat = quat_mul(yaw, quat_axis_angle((0, 1, 0), 45))
         out.append(
@@ -141,14 +151,6 @@ def _rack_geoms() -> str:
             f'quat="{_f(quat)}" {rgba} {_GEOM}/>'
         )
     return "\n            ".join(out)
-
-
-def _f(values) -> str:
-    return " ".join(f"{v:.6g}" for v in values)
-
-
-def _yaw(degrees: float) -> np.ndarray:
-    return quat_axis_angle((0, 0, 1), degrees)
 
 
 def _zaxis(quat: np.ndarray) -> np.ndarray:
@@ -321,9 +323,9 @@ class TubeCleaning(LabTask):
         # the brush's tip clear of the rack (its corners reach out sqrt(2) half-widths) by 1 cm
         bx = max(bx, rx + np.sqrt(2) * RACK_HALF + 0.01 + TIP * np.cos(np.deg2rad(byaw)))
         return {
-            "rack_joint": np.r_[rx, ry, 0.0, _yaw(ryaw)],
+            "rack_joint": np.r_[rx, ry, 0.0, turn_about_z(ryaw)],
             "tube_joint": np.r_[rx, ry, TUBE_IN_RACK_Z, 1.0, 0, 0, 0],
-            "brush_joint": np.r_[bx, by, HANDLE[2], _yaw(byaw)],
+            "brush_joint": np.r_[bx, by, HANDLE[2], turn_about_z(byaw)],
         }
 
     def progress(self, physics: Any) -> Progress:
