@@ -10,7 +10,7 @@ import pytest
 pytest.importorskip("gym_aloha")
 
 from tvfdit.sim.aloha import AlohaSim, SimConfig
-from tvfdit.sim.meshes import HIDDEN_GROUP, cluster_vertices, drawn_faces
+from tvfdit.sim.meshes import HIDDEN_GROUP, box_mesh, cluster_vertices, drawn_faces
 
 
 def test_cluster_vertices_by_hand() -> None:
@@ -31,6 +31,56 @@ def test_cluster_vertices_by_hand() -> None:
     np.testing.assert_allclose(v[f], verts[[[0, 1, 2], [0, 2, 3]]])
     with pytest.raises(ValueError, match="cell=0"):
         cluster_vertices(verts, faces, cell=0)
+
+
+def test_box_mesh_by_hand() -> None:
+    # a 2 x 4 x 6 box at the origin, and the same turned 90 degrees about z and moved
+    turn = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    verts, faces = box_mesh([[1, 2, 3], [1, 2, 3]], [[0, 0, 0], [10, 0, 0]], [np.eye(3), turn])
+    assert verts.shape == (48, 3) and faces.shape == (24, 3) and faces.dtype == np.int32
+    a, b = verts[:24], verts[24:]
+    np.testing.assert_allclose(a.min(0), [-1, -2, -3]), np.testing.assert_allclose(a.max(0), [1, 2, 3])
+    np.testing.assert_allclose(b.min(0), [8, -1, -3]), np.testing.assert_allclose(b.max(0), [12, 1, 3])
+    tri = verts[faces]  # (24, 3, 3)
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    centre = np.repeat([[0, 0, 0], [10, 0, 0]], 12, axis=0)
+    outward = tri.mean(1) - centre
+    assert (np.einsum("ij,ij->i", normal, outward) > 0).all()  # counter-clockwise seen from outside
+    # each triangle's normal is one of its box's axes: flat faces; twice a box's area per axis pair
+    unit = normal / np.linalg.norm(normal, axis=1, keepdims=True)
+    assert np.allclose(np.abs(unit).max(1), 1.0)
+    area = 0.5 * np.linalg.norm(normal, axis=1)[:12].sum()
+    assert area == pytest.approx(2 * (2 * 4 + 2 * 6 + 4 * 6))
+    assert len(np.unique(faces)) == 48  # every face its own four vertices
+
+
+def test_small_boxes_of_a_body_are_drawn_as_one_mesh() -> None:
+    import mujoco
+
+    sim = AlohaSim(SimConfig("tube_arrangement", cameras=()), seed=0)
+    try:
+        m, d = sim.physics.model.ptr, sim.physics.data.ptr
+        ring = [m.geom(f"rack/hole1/wall{i}") for i in range(12)]
+        assert all(g.group == HIDDEN_GROUP and g.contype != 0 for g in ring)  # hidden, still colliding
+        twin = m.geom("rack/hole1/wall0/boxes")
+        assert twin.type == mujoco.mjtGeom.mjGEOM_MESH and twin.contype == twin.conaffinity == 0
+        assert twin.group < HIDDEN_GROUP and twin.bodyid == ring[0].bodyid
+        # the twin's vertices, placed in the world, span the ring's boxes exactly
+        mesh = int(twin.dataid[0])
+        va, vn = m.mesh_vertadr[mesh], m.mesh_vertnum[mesh]
+        world = d.geom_xpos[twin.id] + m.mesh_vert[va : va + vn] @ d.geom_xmat[twin.id].reshape(3, 3).T
+        corners = []
+        for g in ring:
+            signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)])
+            corners.append(
+                d.geom_xpos[g.id] + (signs * m.geom_size[g.id]) @ d.geom_xmat[g.id].reshape(3, 3).T
+            )
+        corners = np.concatenate(corners)
+        np.testing.assert_allclose(world.min(0), corners.min(0), atol=1e-6)
+        np.testing.assert_allclose(world.max(0), corners.max(0), atol=1e-6)
+        assert m.geom("tray/floor").group < HIDDEN_GROUP  # a large box is drawn as it is
+    finally:
+        sim.close()
 
 
 def test_light_meshes_keep_the_physics_and_almost_the_images() -> None:

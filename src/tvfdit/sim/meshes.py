@@ -10,6 +10,14 @@ do not draw. The twin collides with nothing (``contype = conaffinity = 0``) and 
 physics is the original's to the bit; only the images change, by well under one grey level on
 average at 2 mm.
 
+Many small boxes cost more than their triangles: the renderer spends ~0.03 ms per drawn geom and
+camera on this software path, so a lab rack of 61 boxes took 6 ms of a 20 ms frame. The boxes of
+one body that share their colour, material and group (:data:`MIN_BOXES` or more) are therefore drawn
+as one mesh of all their faces (:func:`box_mesh`; exact: the same triangles), and the boxes move to
+the hidden group, colliding as before. Boxes with a face larger than :data:`BATCH_MAX_FACE` each
+way stay as they are: MuJoCo lights a box through a grid of quads on each face, a mesh only at
+its corners, and a tray's floor would shade differently.
+
 Vertex clustering rather than quadric decimation: quadric simplifiers (``fast-simplification``)
 stall at ~5400 of the gripper's 9000 faces (its thin shells and holes block edge collapses), while
 merging on a 2 mm grid takes them to 840 and every mesh's error is bounded by the cell.
@@ -29,6 +37,8 @@ if TYPE_CHECKING:
 VISUAL_MESH_MM = 2.0  # the default grid of the drawn meshes (millimetres); 0 draws the originals
 HIDDEN_GROUP = 3  # cameras draw geom groups 0-2 by default
 MIN_FACES = 200  # meshes with fewer triangles are drawn as they are
+MIN_BOXES = 4  # a body's boxes of one look are drawn as one mesh from this many on
+BATCH_MAX_FACE = 0.04  # (m) boxes with a face larger than this each way are drawn as they are
 
 
 def check_visual_mesh_mm(value: float, owner: str = "") -> None:
@@ -64,6 +74,79 @@ def cluster_vertices(verts: np.ndarray, faces: np.ndarray, cell: float) -> tuple
     return centres[used], tri.reshape(-1, 3).astype(np.int32)
 
 
+def box_mesh(
+    sizes: np.ndarray, positions: np.ndarray, rotations: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """One triangle mesh of N boxes: ``sizes`` (N, 3) half sizes, ``positions`` (N, 3) and
+    ``rotations`` (N, 3, 3) their frames -> (24N, 3) float64 vertices, (12N, 3) int32 faces, every
+    triangle wound counter-clockwise seen from outside its box. Each face has its own four vertices,
+    so that the renderer's vertex normals are the face's (a box drawn flat, as MuJoCo draws one)."""
+    sizes, positions = np.asarray(sizes, dtype=np.float64), np.asarray(positions, dtype=np.float64)
+    rotations = np.asarray(rotations, dtype=np.float64)
+    corners = np.array([[x, y, z] for z in (-1, 1) for y in (-1, 1) for x in (-1, 1)], dtype=np.float64)
+    # the six faces as corner quads (bit 0: +x, bit 1: +y, bit 2: +z), counter-clockwise from outside
+    quads = np.array([[0, 4, 6, 2], [1, 3, 7, 5], [0, 1, 5, 4], [2, 6, 7, 3], [0, 2, 3, 1], [4, 5, 7, 6]])
+    local = corners[quads.ravel()][None] * sizes[:, None, :]  # (N, 24, 3): four vertices per face
+    verts = np.einsum("nij,nkj->nki", rotations, local) + positions[:, None, :]
+    quad = 4 * np.arange(6)[:, None]
+    tris = np.concatenate([quad + np.array([0, 1, 2]), quad + np.array([0, 2, 3])])  # (12, 3)
+    faces = tris[None] + 24 * np.arange(len(sizes))[:, None, None]
+    return verts.reshape(-1, 3), faces.reshape(-1, 3).astype(np.int32)
+
+
+def _batch_boxes(original: mujoco.MjModel, spec: mujoco.MjSpec) -> None:
+    """Draw the boxes of each body that share colour, material and group as one mesh (module text)."""
+    import mujoco
+
+    batches: dict[tuple, list[int]] = {}
+    for g in range(original.ngeom):
+        if (
+            original.geom_type[g] != mujoco.mjtGeom.mjGEOM_BOX
+            or original.geom_group[g] >= HIDDEN_GROUP
+            or original.geom_rgba[g, 3] == 0
+            or not original.geom(g).name
+            or np.sort(original.geom_size[g])[1] * 2 > BATCH_MAX_FACE
+        ):
+            continue
+        key = (
+            int(original.geom_bodyid[g]),
+            int(original.geom_group[g]),
+            int(original.geom_matid[g]),
+            tuple(np.round(original.geom_rgba[g], 6)),
+        )
+        batches.setdefault(key, []).append(g)
+    for (_body, group, matid, _rgba), geoms in batches.items():
+        if len(geoms) < MIN_BOXES:
+            continue
+        rotations = np.empty((len(geoms), 9))
+        for i, g in enumerate(geoms):
+            mujoco.mju_quat2Mat(rotations[i], original.geom_quat[g])
+        verts, faces = box_mesh(
+            original.geom_size[geoms], original.geom_pos[geoms], rotations.reshape(-1, 3, 3)
+        )
+        first = original.geom(geoms[0]).name
+        mesh = spec.add_mesh()
+        mesh.name = f"{first}/boxes"
+        mesh.uservert = verts.astype(np.float32).ravel().tolist()
+        mesh.userface = faces.ravel().tolist()
+        # the vertices are in the body's frame: the twin sits at the body's origin (MuJoCo re-centres
+        # the mesh and moves the geom's frame to match)
+        parent = spec.geom(first).parent
+        drawn = parent.add_geom()
+        drawn.name = f"{first}/boxes"
+        drawn.type = mujoco.mjtGeom.mjGEOM_MESH
+        drawn.meshname = mesh.name
+        drawn.pos, drawn.quat = np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0])
+        drawn.contype = drawn.conaffinity = 0
+        drawn.density = 0.0
+        drawn.group = group
+        drawn.rgba = original.geom_rgba[geoms[0]].copy()
+        if matid >= 0:
+            drawn.material = original.mat(matid).name
+        for g in geoms:
+            spec.geom(original.geom(g).name).group = HIDDEN_GROUP
+
+
 @dataclass(frozen=True)
 class SceneXML:
     """A scene given as MJCF text rather than a file (the lab tasks compose theirs); its includes
@@ -77,7 +160,8 @@ def light_visual_model(
     xml_path: str | Path | SceneXML, visual_mesh_mm: float = VISUAL_MESH_MM
 ) -> mujoco.MjModel:
     """The model of ``xml_path`` (a file, or :class:`SceneXML` text) with light drawn twins of its
-    fine meshes (see the module text); ``visual_mesh_mm = 0`` compiles the scene as it is."""
+    fine meshes and its boxes batched into meshes (see the module text); ``visual_mesh_mm = 0``
+    compiles the scene as it is."""
     import mujoco
 
     check_visual_mesh_mm(visual_mesh_mm)
@@ -126,6 +210,7 @@ def light_visual_model(
         if original.geom_matid[g] >= 0:
             drawn.material = original.mat(int(original.geom_matid[g])).name
         source.group = HIDDEN_GROUP
+    _batch_boxes(original, spec)
     return spec.compile()
 
 

@@ -77,8 +77,12 @@ def tube_geoms(
     """MJCF geoms of an open tube along the body's z axis, centred on the body origin: ``segments``
     wall boxes in a ring (MuJoCo has no hollow primitive, and a mesh's collision is its convex hull,
     which would fill the bore) and a closed bottom disc. Its bore keeps a circle of ``inner_radius``
-    free; geoms are named ``{prefix}/wall{i}`` and ``{prefix}/bottom``."""
+    free; geoms are named ``{prefix}/wall{i}`` and ``{prefix}/bottom`` (the walls stand on the
+    bottom)."""
     half = length / 2
+    # with a bottom the walls stand on it: only the disc touches what the tube stands on (a standing
+    # tube makes a few contacts, not a dozen boxes' corners on the floor)
+    wall_half, wall_z = ((length - wall) / 2, wall / 2) if bottom else (half, 0.0)
     # boxes whose inner faces are tangent to the bore's circle; their width covers the ring's gaps
     width = 2 * (inner_radius + wall) * np.tan(np.pi / segments) * 1.05
     centre = inner_radius + wall / 2
@@ -86,9 +90,9 @@ def tube_geoms(
     for i in range(segments):
         a = 2 * np.pi * i / segments
         quat = (np.cos(a / 2), 0.0, 0.0, np.sin(a / 2))
-        pos = (centre * np.cos(a), centre * np.sin(a), 0.0)
+        pos = (centre * np.cos(a), centre * np.sin(a), wall_z)
         out.append(
-            f'<geom name="{prefix}/wall{i}" type="box" size="{_f((wall / 2, width / 2, half))}" '
+            f'<geom name="{prefix}/wall{i}" type="box" size="{_f((wall / 2, width / 2, wall_half))}" '
             f'pos="{_f(pos)}" quat="{_f(quat)}" rgba="{rgba}" {attrs}/>'
         )
     if bottom:

@@ -121,14 +121,15 @@ def _objects_xml() -> str:
 
 
 def _rack_geoms() -> str:
-    """The rack's geoms: a floor, four walls around the hole and, along the hole's top edges, four
+    """The rack's geoms: a floor, four walls on it around the hole and, along the hole's top edges, four
     boxes turned 45 degrees whose faces make a chamfer :data:`CHAMFER` wide (a funnel into the hole)."""
     w = (RACK_HALF - HOLE) / 2  # half thickness of a wall
-    h = (RACK_H - CHAMFER) / 2  # half height of a wall
+    h = (RACK_H - CHAMFER - FLOOR) / 2  # half height of a wall, standing on the floor
     rgba = 'rgba="0.3 0.5 0.8 1"'
+    # the floor spans the whole footprint and alone touches the table (4 contacts, not 20)
     out = [
-        f'<geom name="rack/floor" type="box" size="{_f((HOLE, HOLE, FLOOR / 2))}" pos="0 0 {FLOOR / 2:.6g}" '
-        f"{rgba} {_GEOM}/>"
+        f'<geom name="rack/floor" type="box" size="{_f((RACK_HALF, RACK_HALF, FLOOR / 2))}" '
+        f'pos="0 0 {FLOOR / 2:.6g}" {rgba} {_GEOM}/>'
     ]
     for i, (x, y, sx, sy) in enumerate(
         (
@@ -139,7 +140,8 @@ def _rack_geoms() -> str:
         )
     ):
         out.append(
-            f'<geom name="rack/wall{i}" type="box" size="{_f((sx, sy, h))}" pos="{_f((x, y, h))}" {rgba} {_GEOM}/>'
+            f'<geom name="rack/wall{i}" type="box" size="{_f((sx, sy, h))}" pos="{_f((x, y, FLOOR + h))}" '
+            f"{rgba} {_GEOM}/>"
         )
     d = CHAMFER / np.sqrt(2)  # the half diagonal of the chamfer's square section
     for i in range(4):
