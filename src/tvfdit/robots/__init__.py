@@ -1,0 +1,1 @@
+"""Hardware robots: the CobotMagic (AgileX Piper) driver and its cameras."""

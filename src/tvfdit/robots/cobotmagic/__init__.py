@@ -1,0 +1,1 @@
+"""The CobotMagic: four AgileX Piper arms over CAN through the official SDK (``tvfdit[cobotmagic]``)."""
