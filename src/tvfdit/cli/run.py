@@ -31,11 +31,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     run.add_argument(
         "--robot",
-        choices=("sim", "aloha", "replay"),
+        choices=("sim", "aloha", "replay", "cobotmagic", "cobotmagic-emulated"),
         default="sim",
         help="sim: a kinematic stand-in (no physics, synthetic images); aloha: the MuJoCo ALOHA scene "
-        "of --task (tvfdit[sim]); replay: a recorded episode",
+        "of --task (tvfdit[sim]); replay: a recorded episode; cobotmagic: the CobotMagic's two follower "
+        "arms over CAN (tvfdit[cobotmagic], --config robot.toml); cobotmagic-emulated: the same driver "
+        "and SDK on four emulated Piper arms and synthetic cameras",
     )
+    run.add_argument("--config", type=Path, default=None, metavar="ROBOT_TOML",
+                     help="--robot cobotmagic: the robot's ports, home pose, calibration and cameras "
+                     "(default for cobotmagic-emulated: the shipped robot.example.toml)")  # fmt: skip
     run.add_argument("--task", default="transfer_cube", help="the --robot aloha scene's task")
     run.add_argument("--fovy", default=None, metavar="CAMERA=DEGREES[,...]",
                      help="--robot aloha: camera fields of view (default: as the checkpoint's data was recorded)")  # fmt: skip
@@ -73,6 +78,8 @@ def _make_robot(args: argparse.Namespace, spec: Any) -> Any:
                 "tvfdit run --robot replay needs --episode FILE.npz (write one with Episode.save)"
             )
         return ReplayRobot(Episode.load(args.episode))
+    if args.robot in ("cobotmagic", "cobotmagic-emulated"):
+        return _cobotmagic(args, spec)
     if args.robot == "aloha":
         from tvfdit.sim.aloha import AlohaSim, SimConfig, parse_fovy
 
@@ -94,6 +101,33 @@ def _make_robot(args: argparse.Namespace, spec: Any) -> Any:
     robot = KinematicSimRobot(desc)
     robot.reset(seed=args.seed)
     return robot
+
+
+def _cobotmagic(args: argparse.Namespace, spec: Any) -> Any:
+    """The CobotMagic's followers (enabled and homed), or the emulated ones."""
+    from tvfdit.config import ConfigError
+    from tvfdit.robots.cobotmagic.config import EXAMPLE, load_config
+    from tvfdit.robots.cobotmagic.driver import CobotMagic, CobotMagicError
+
+    if args.config is None and args.robot == "cobotmagic":
+        raise SystemExit(f"tvfdit run --robot cobotmagic needs --config robot.toml (start from {EXAMPLE})")
+    try:
+        config = load_config(args.config or EXAMPLE)
+        if args.robot == "cobotmagic-emulated":
+            from tvfdit.robots.cobotmagic.emulator import SyntheticCameras, emulated_cobotmagic
+
+            print(
+                "robot: CobotMagic on emulated Piper arms (piper_sdk on a virtual CAN bus, synthetic cameras)"
+            )
+            return emulated_cobotmagic(config, SyntheticCameras(spec.cameras, spec.image_size))
+        from tvfdit.robots.cameras import CameraSet
+
+        cameras = CameraSet.from_config(config.cameras, image_size=spec.image_size).start()
+        print(f"robot: CobotMagic (followers on {config.can['left_follower']}, {config.can['right_follower']}; "
+              f"cameras {list(cameras.names)}); e-stop: Ctrl-C or the e key")  # fmt: skip
+        return CobotMagic.connect(config, cameras, leaders=False)
+    except (ConfigError, CobotMagicError) as exc:
+        raise SystemExit(f"error: {exc}") from None
 
 
 def run_command(args: argparse.Namespace) -> int:
@@ -122,12 +156,18 @@ def _run(args: argparse.Namespace) -> int:
     except PolicyError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    except _robot_errors() as exc:  # the CobotMagic's e-stop or a hardware fault ends the run
+        from tvfdit.robots.cobotmagic.driver import EStopActive
+
+        print(f"error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 130 if isinstance(exc, EStopActive) else 1
     finally:
         if client is not None:
             client.close()
         if hasattr(robot, "close"):  # the sim's GL contexts
             robot.close()
-    return _report(stats, _robot_outcome(args, robot), args)
+    code = _report(stats, _robot_outcome(args, robot), args)
+    return 130 if args.robot in ("cobotmagic", "cobotmagic-emulated") and robot.estopped else code
 
 
 def _policy(args: argparse.Namespace) -> tuple[Any, Any, Any]:
@@ -193,6 +233,12 @@ def _fitted_spec(args: argparse.Namespace, spec: Any, d: Any) -> Any:
     return spec
 
 
+def _robot_errors() -> tuple[type[BaseException], ...]:
+    from tvfdit.robots.cobotmagic.driver import CobotMagicError
+
+    return (CobotMagicError,)
+
+
 def _drive(robot: Any, infer: Any, spec: Any, args: argparse.Namespace) -> Any:
     """The control loop's stats after ``--seconds`` (a replay: the recording's length)."""
     from tvfdit.runtime.async_runner import AsyncPolicyRunner, RunnerConfig
@@ -206,7 +252,15 @@ def _drive(robot: Any, infer: Any, spec: Any, args: argparse.Namespace) -> Any:
     config = ControlConfig(rate_hz=args.rate, realtime_priority=args.realtime_priority)
     loop = ControlLoop(robot, runner, config=config)
     max_ticks = len(robot.episode) if isinstance(robot, ReplayRobot) else None
-    return loop.run(max_ticks=max_ticks, duration_s=args.seconds)
+    if args.robot not in ("cobotmagic", "cobotmagic-emulated"):
+        return loop.run(max_ticks=max_ticks, duration_s=args.seconds)
+    from tvfdit.robots.cobotmagic.estop import EStopTrigger
+
+    with EStopTrigger(robot.estop, on_estop=loop.stop) as trigger:  # Ctrl-C or a key: stop and hold
+        stats = loop.run(max_ticks=max_ticks, duration_s=args.seconds)
+    if trigger.reason is not None:
+        print(f"emergency stop ({trigger.reason}): the arms hold their position; rerun to reset and home")
+    return stats
 
 
 def _robot_outcome(args: argparse.Namespace, robot: Any) -> dict[str, Any]:

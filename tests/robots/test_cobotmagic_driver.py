@@ -1,0 +1,169 @@
+"""The CobotMagic driver on emulated Pipers: the real piper_sdk on python-can's virtual bus, an
+emulated firmware behind it (tvfdit.robots.cobotmagic.emulator)."""
+
+import dataclasses
+import time
+
+import numpy as np
+import pytest
+
+from tvfdit.robots.cobotmagic.config import EXAMPLE, load_config
+from tvfdit.robots.cobotmagic.driver import (
+    ArmNotEnabledError,
+    CanPortError,
+    EStopActive,
+    FeedbackTimeout,
+    PiperArm,
+    check_can_port,
+)
+from tvfdit.robots.cobotmagic.emulator import (
+    PiperEmulator,
+    SyntheticCameras,
+    emulated_cobotmagic,
+    unique_channel,
+)
+from tvfdit.robots.cobotmagic.piper import MILLIDEG_PER_RAD
+
+CONFIG = load_config(EXAMPLE)
+HOME = np.asarray(CONFIG.home, np.float32)
+
+
+@pytest.fixture
+def robot():
+    r = emulated_cobotmagic(CONFIG, SyntheticCameras(image_size=(32, 32)), start=CONFIG.home)
+    yield r
+    r.close()
+
+
+def emulator_q(robot, arm="left_follower"):
+    return robot.emulators[arm].joints_rad()
+
+
+def test_observe_reads_both_followers_at_50_hz_or_more_with_timestamps(robot):
+    obs = robot.observe()
+    assert obs["qpos"].shape == (14,) and obs["qpos"].dtype == np.float32
+    np.testing.assert_allclose(obs["qpos"][:6], HOME[:6], atol=1e-3)
+    assert set(obs["images"]) == {"top", "left_wrist", "right_wrist"} and obs["images"]["top"].shape == (
+        32,
+        32,
+        3,
+    )
+    stamps = set()
+    t_end = time.time() + 1.0
+    while time.time() < t_end:
+        stamps.add(robot.observe()["t_feedback"])
+        time.sleep(0.002)
+    assert len(stamps) >= 50  # fresh feedback at >= 50 Hz (the emulator sends at 200 Hz, if the CPU lets it)
+    assert sorted(stamps) == sorted(stamps, key=float) and np.diff(sorted(stamps)).max() < 0.1
+    assert max(stamps) > time.time() - 0.05
+
+
+def test_act_moves_the_arm_through_the_sdk_frames(robot):
+    target = HOME.copy()
+    target[0], target[6], target[7 + 3] = 0.3, 1.0, -0.2
+    for _ in range(30):
+        robot.act(target)
+        time.sleep(0.02)
+    time.sleep(0.2)
+    q = robot.observe()["qpos"]
+    np.testing.assert_allclose(q, target, atol=0.01)
+    np.testing.assert_allclose(emulator_q(robot)[0], 0.3, atol=0.01)  # the firmware's own state
+    assert robot.emulators["left_follower"].gripper == pytest.approx(70000, abs=700)
+
+
+def test_watchdog_fires_when_feedback_stops(robot):
+    robot.observe()
+    robot.emulators["right_follower"].feedback_paused.set()
+    time.sleep(CONFIG.feedback_timeout_s + 0.05)
+    with pytest.raises(
+        FeedbackTimeout, match=r"follower arm on 'can_right@emulated\d+'.*feedback_timeout_s = 0.1"
+    ):
+        robot.observe()
+    robot.emulators["right_follower"].feedback_paused.clear()
+    time.sleep(0.05)
+    assert robot.observe()["qpos"].shape == (14,)  # it recovers with the feedback
+
+
+def test_emergency_stop_holds_at_once_and_refuses_commands_until_reset(robot):
+    target = HOME.copy()
+    target[0] = 1.5
+    for _ in range(10):  # moving at the 3 rad/s bound
+        robot.act(target)
+        time.sleep(0.02)
+    robot.estop()
+    q_stop = emulator_q(robot)[0]
+    time.sleep(0.3)
+    q_after = emulator_q(robot)[0]
+    assert 0.2 < q_stop < 1.0 and abs(q_after - q_stop) < 0.03  # stopped within ~a tick, not at 1.5
+    assert all(robot.emulators["left_follower"].enabled)  # holding: the motors stay on
+    with pytest.raises(EStopActive, match="reset"):
+        robot.act(target)
+    time.sleep(0.2)
+    assert abs(emulator_q(robot)[0] - q_after) < 1e-3  # still holding
+    robot.reset()  # re-enable and home
+    np.testing.assert_allclose(robot.observe()["qpos"][:6], HOME[:6], atol=0.03)
+    robot.act(HOME)
+
+
+def test_damped_emergency_stop_uses_the_firmware_stop():
+    config = dataclasses.replace(CONFIG, estop="damped")
+    r = emulated_cobotmagic(config, start=config.home)
+    try:
+        r.estop()
+        time.sleep(0.05)
+        emu = r.emulators["left_follower"]
+        assert emu.estopped and [c.values[0] for c in emu.commands if c.can_id == 0x150] == [0x01]
+        with pytest.raises(EStopActive):
+            r.act(HOME)
+        r.reset()  # EmergencyStop(0x02), then enable again
+        assert not emu.estopped and all(emu.enabled)
+        assert r.arms["left_follower"].sdk.GetArmStatus().arm_status.arm_status == 0x00
+    finally:
+        r.close()
+
+
+def test_teleop_follows_the_leaders(robot):
+    for _ in range(60):
+        action = robot.teleop_step()
+        time.sleep(0.02)
+    assert action.shape == (14,)
+    leader = robot.leader_action()
+    assert np.abs(leader - action).max() < 0.05  # the leaders' sine moves on slowly
+    time.sleep(0.2)
+    np.testing.assert_allclose(robot.observe()["qpos"], action, atol=0.01)  # the followers got there
+
+
+def test_a_missing_can_port_says_how_to_bring_it_up(tmp_path):
+    (tmp_path / "can0").mkdir()
+    (tmp_path / "can0" / "operstate").write_text("down\n")
+    with pytest.raises(CanPortError) as err:
+        check_can_port("can1", tmp_path)
+    msg = str(err.value)
+    assert "'can1' does not exist (CAN ports here: ['can0'])" in msg
+    assert "sudo ip link set can1 up type can bitrate 1000000" in msg and "can_activate.sh" in msg
+    with pytest.raises(
+        CanPortError, match="'can0' is 'down', not up; bring it up with: sudo ip link set can0 up"
+    ):
+        check_can_port("can0", tmp_path)
+    with pytest.raises(CanPortError, match="'tvfdit_nocan' does not exist"):
+        PiperArm("tvfdit_nocan", CONFIG.gripper["left_follower"]).connect()
+
+
+class NeverEnables(PiperEmulator):
+    def _handle(self, can_id, d, t):
+        if can_id != 0x471:
+            super()._handle(can_id, d, t)
+
+
+def test_an_arm_that_does_not_enable_is_reported():
+    channel = unique_channel("can_x")
+    emu = NeverEnables(channel, start_mdeg=(0, 10000, -10000, 0, 0, 0))
+    arm = PiperArm(channel, CONFIG.gripper["left_follower"], bustype="virtual", enable_timeout_s=0.3)
+    try:
+        arm.connect()
+        np.testing.assert_allclose(arm.read().q[1], 10000 / MILLIDEG_PER_RAD, rtol=1e-6)
+        with pytest.raises(ArmNotEnabledError, match=r"motors \[1, 2, 3, 4, 5, 6\] not enabled after 0.3 s"):
+            arm.enable()
+    finally:
+        arm.close()
+        emu.close()
