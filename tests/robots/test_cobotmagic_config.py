@@ -1,8 +1,7 @@
 """robot.toml: the shipped example parses to the values it states; bad files name the key and the fix."""
 
-import tomllib
-
 import pytest
+import tomllib
 
 from tvfdit.config import ConfigError
 from tvfdit.robots.cobotmagic.config import EXAMPLE, load_config, parse_config
@@ -79,5 +78,5 @@ def test_estop_mode_and_speed_are_checked():
 
 
 def test_a_missing_file_points_at_the_example(tmp_path):
-    with pytest.raises(ConfigError, match="robot.example.toml"):
+    with pytest.raises(ConfigError, match=r"robot\.example\.toml"):
         load_config(tmp_path / "robot.toml")

@@ -107,7 +107,7 @@ def _cobotmagic(args: argparse.Namespace, spec: Any) -> Any:
     """The CobotMagic's followers (enabled and homed), or the emulated ones."""
     from tvfdit.config import ConfigError
     from tvfdit.robots.cobotmagic.config import EXAMPLE, load_config
-    from tvfdit.robots.cobotmagic.driver import CobotMagic, CobotMagicError
+    from tvfdit.robots.cobotmagic.driver import CobotMagic, CobotMagicError, check_can_port
 
     if args.config is None and args.robot == "cobotmagic":
         raise SystemExit(f"tvfdit run --robot cobotmagic needs --config robot.toml (start from {EXAMPLE})")
@@ -120,12 +120,18 @@ def _cobotmagic(args: argparse.Namespace, spec: Any) -> Any:
                 "robot: CobotMagic on emulated Piper arms (piper_sdk on a virtual CAN bus, synthetic cameras)"
             )
             return emulated_cobotmagic(config, SyntheticCameras(spec.cameras, spec.image_size))
+        for arm in ("left_follower", "right_follower"):  # the CAN ports before the cameras start
+            check_can_port(config.can[arm])
         from tvfdit.robots.cameras import CameraSet
 
         cameras = CameraSet.from_config(config.cameras, image_size=spec.image_size).start()
         print(f"robot: CobotMagic (followers on {config.can['left_follower']}, {config.can['right_follower']}; "
               f"cameras {list(cameras.names)}); e-stop: Ctrl-C or the e key")  # fmt: skip
-        return CobotMagic.connect(config, cameras, leaders=False)
+        try:
+            return CobotMagic.connect(config, cameras, leaders=False)
+        except BaseException:
+            cameras.close()
+            raise
     except (ConfigError, CobotMagicError) as exc:
         raise SystemExit(f"error: {exc}") from None
 

@@ -112,6 +112,7 @@ class PiperArm:
         self.speed_percent, self.feedback_timeout_s = speed_percent, feedback_timeout_s
         self.enable_timeout_s = enable_timeout_s
         self.sdk: Any = None
+        self.last_sent: tuple[list[int], int] | None = None  # (joints mdeg, gripper um) of the last command
         self._tx = threading.Lock()  # one command group at a time (the SDK shares one tx message)
 
     # ---- connection -----------------------------------------------------------------------
@@ -206,7 +207,8 @@ class PiperArm:
             with self._tx:
                 sdk.EnableArm(7)
             time.sleep(0.02)
-        um = sdk.GetArmGripperMsgs().gripper_state.grippers_angle
+        # the gripper's target: the last one sent (no jump), else its measured stroke
+        um = self.last_sent[1] if self.last_sent else sdk.GetArmGripperMsgs().gripper_state.grippers_angle
         with self._tx:
             sdk.GripperCtrl(int(um), GRIPPER_EFFORT, 0x01, 0)
             sdk.MotionCtrl_2(0x01, 0x01, self.speed_percent, 0x00)
@@ -225,6 +227,7 @@ class PiperArm:
             sdk.MotionCtrl_2(0x01, 0x01, self.speed_percent, 0x00)
             sdk.JointCtrl(*joints)
             sdk.GripperCtrl(um, GRIPPER_EFFORT, 0x01, 0)
+            self.last_sent = (joints, um)
 
     def emergency_stop(self) -> None:
         with self._tx:
@@ -270,6 +273,7 @@ class CobotMagic:
         self._safety_config = watchdog
         self._estopped = False
         self._tick = 0
+        self._last_sent: np.ndarray | None = None  # (14,) the last command sent, in policy units
         self._lock = threading.Lock()  # act / estop: one command at a time
 
     @classmethod
@@ -349,9 +353,28 @@ class CobotMagic:
         safe = self.safety.step(self._tick, target, qpos, observation_age_s=age)
         self._tick += 1
         if safe.command is not None:
-            for arm, q in zip(self.followers, (safe.command[:7], safe.command[7:])):
-                arm.command(q)
+            self._command(safe.command)
         return safe.command
+
+    def _command(self, command: np.ndarray) -> None:
+        for arm, q in zip(self.followers, (command[:7], command[7:])):
+            arm.command(q)
+        self._last_sent = command.copy()
+
+    def _layer(self, description: Any) -> SafetyLayer:
+        """A safety layer whose first rate limit is against the last command sent, so the commands
+        stay rate-continuous across homing, e-stop and reset, if the arms are within one tick's
+        ``max_delta`` of it; otherwise (an arm that sank after a "damped" e-stop) against the
+        measured position, as a fresh layer does."""
+        layer = SafetyLayer(description, self._safety_config)
+        if self._last_sent is not None:
+            try:
+                qpos, _ = self.follower_state()
+            except FeedbackTimeout:
+                return layer
+            if np.all(np.abs(qpos - self._last_sent) <= np.asarray(self.description.max_delta)):
+                layer.step(0, None, self._last_sent)  # a hold at the last command: the reference
+        return layer
 
     def act(self, action: np.ndarray) -> None:
         """Command both followers (clamped and rate-limited); :class:`EStopActive` after :meth:`estop`."""
@@ -405,7 +428,7 @@ class CobotMagic:
                 arm.enable()
             self._estopped = False
             self._home()
-            self.safety = SafetyLayer(self.description, self._safety_config)
+            self.safety = self._layer(self.description)
 
     def _home(self) -> None:
         """Ramp from the measured position to ``config.home`` at the homing speed, at 50 Hz."""
@@ -421,8 +444,7 @@ class CobotMagic:
             qpos, stamp = self.follower_state()
             cmd = slow.step(tick, target, qpos, observation_age_s=time.time() - stamp).command
             if cmd is not None:
-                for arm, q in zip(self.followers, (cmd[:7], cmd[7:])):
-                    arm.command(q)
+                self._command(cmd)
             joints = np.r_[0:6, 7:13]
             if (
                 cmd is not None
