@@ -167,3 +167,11 @@ def test_an_arm_that_does_not_enable_is_reported():
     finally:
         arm.close()
         emu.close()
+
+
+def test_a_follower_that_loses_its_enable_is_reported(robot):
+    robot.observe()
+    robot.emulators["left_follower"].enabled[2] = False  # a driver fault in the firmware
+    time.sleep(0.1)  # the six low-speed frames come round-robin at 200 Hz
+    with pytest.raises(ArmNotEnabledError, match=r"motors \[3\] are no longer enabled"):
+        robot.observe()

@@ -165,8 +165,11 @@ def _run(args: argparse.Namespace) -> int:
     except _robot_errors() as exc:  # the CobotMagic's e-stop or a hardware fault ends the run
         from tvfdit.robots.cobotmagic.driver import EStopActive
 
+        if isinstance(exc, EStopActive):  # the loop's next command met the latched e-stop
+            print(_ESTOPPED)
+            return 130
         print(f"error: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 130 if isinstance(exc, EStopActive) else 1
+        return 1
     finally:
         if client is not None:
             client.close()
@@ -239,6 +242,9 @@ def _fitted_spec(args: argparse.Namespace, spec: Any, d: Any) -> Any:
     return spec
 
 
+_ESTOPPED = "emergency stop: the arms hold their position; a new run resets and homes them"
+
+
 def _robot_errors() -> tuple[type[BaseException], ...]:
     from tvfdit.robots.cobotmagic.driver import CobotMagicError
 
@@ -265,7 +271,7 @@ def _drive(robot: Any, infer: Any, spec: Any, args: argparse.Namespace) -> Any:
     with EStopTrigger(robot.estop, on_estop=loop.stop) as trigger:  # Ctrl-C or a key: stop and hold
         stats = loop.run(max_ticks=max_ticks, duration_s=args.seconds)
     if trigger.reason is not None:
-        print(f"emergency stop ({trigger.reason}): the arms hold their position; rerun to reset and home")
+        print(_ESTOPPED)
     return stats
 
 

@@ -169,9 +169,11 @@ class PiperArm:
         age = (time.time() if now is None else now) - state.stamp
         if state.stamp == 0.0 or not age <= self.feedback_timeout_s:
             what = "no feedback yet" if state.stamp == 0.0 else f"the newest feedback is {age:.3f} s old"
+            hint = (" (a leader sends its joints only once set up as the teaching arm: the SDK's "
+                    "demo piper_set_master.py)" if self.role == "leader" else "")  # fmt: skip
             raise FeedbackTimeout(
                 f"{self.role} arm on {self.port!r}: {what} (> safety.feedback_timeout_s = "
-                f"{self.feedback_timeout_s} s); check its power and CAN cable (candump {self.port})"
+                f"{self.feedback_timeout_s} s); check its power and CAN cable (candump {self.port}){hint}"
             )
         return state
 
@@ -241,13 +243,15 @@ class PiperArm:
 
 class Cameras(Protocol):
     """What :class:`CobotMagic` needs of a camera set (``tvfdit.robots.cameras.CameraSet``):
-    ``names`` (the policy's cameras), ``image_size`` (H, W) and ``read() -> {name: frame}`` where a
-    frame has ``image`` uint8 (H, W, 3)."""
+    ``names`` (the policy's cameras), ``image_size`` (H, W), ``read() -> {name: frame}`` where a
+    frame has ``image`` uint8 (H, W, 3), and ``close()``."""
 
     names: tuple[str, ...]
     image_size: tuple[int, int]
 
     def read(self) -> Mapping[str, Any]: ...
+
+    def close(self) -> None: ...
 
 
 class CobotMagic:
@@ -274,6 +278,7 @@ class CobotMagic:
         self._estopped = False
         self._tick = 0
         self._last_sent: np.ndarray | None = None  # (14,) the last command sent, in policy units
+        self._running = False  # enabled and homed by reset()
         self._lock = threading.Lock()  # act / estop: one command at a time
 
     @classmethod
@@ -324,8 +329,17 @@ class CobotMagic:
 
     def observe(self) -> dict[str, Any]:
         """``{"images", "qpos" (14,), "t_feedback"}``; raises :class:`FeedbackTimeout` when an arm's
-        feedback stopped (the control loop counts it and its watchdog holds)."""
+        feedback stopped, :class:`ArmNotEnabledError` when a follower's motor lost its enable (the
+        control loop counts either and its watchdog holds)."""
         qpos, stamp = self.follower_state()
+        if self._running:
+            for arm in self.followers:
+                off = [i + 1 for i, on in enumerate(arm.enabled()) if not on]
+                if off:
+                    raise ArmNotEnabledError(
+                        f"follower arm on {arm.port!r}: motors {off} are no longer enabled (a fault, or its "
+                        "e-stop button); the commands do nothing until it is reset"
+                    )
         images = {} if self.cameras is None else {n: f.image for n, f in self.cameras.read().items()}
         return {"images": images, "qpos": qpos, "t_feedback": stamp}
 
@@ -429,6 +443,7 @@ class CobotMagic:
             self._estopped = False
             self._home()
             self.safety = self._layer(self.description)
+            self._running = True
 
     def _home(self) -> None:
         """Ramp from the measured position to ``config.home`` at the homing speed, at 50 Hz."""
@@ -466,5 +481,5 @@ class CobotMagic:
         """Disconnect every arm (the followers keep their last target; disable them first to release)."""
         for arm in self.arms.values():
             arm.close()
-        if self.cameras is not None and hasattr(self.cameras, "close"):
+        if self.cameras is not None:
             self.cameras.close()

@@ -305,6 +305,9 @@ class SyntheticCameras:
             out[name] = SyntheticFrame(img, time.perf_counter(), self.seq)
         return out
 
+    def close(self) -> None:
+        """Nothing to release."""
+
 
 def emulated_cobotmagic(
     config: CobotMagicConfig | None = None,

@@ -19,8 +19,9 @@ KEYS = ("e", " ", "\x1b")
 
 
 class EStopTrigger:
-    """While active, SIGINT or a key in :data:`KEYS` calls ``estop()`` once (in a thread), then
-    ``on_estop()`` if given (e.g. to end the control loop). :attr:`reason` says what triggered."""
+    """While active, SIGINT or a key in :data:`KEYS` calls ``on_estop()`` if given (e.g. to end the
+    control loop: it must return at once) and ``estop()``, once, in a thread. :attr:`reason` says
+    what triggered."""
 
     def __init__(self, estop: Callable[[], None], on_estop: Callable[[], None] | None = None,
                  keys: bool = True) -> None:  # fmt: skip
@@ -44,11 +45,11 @@ class EStopTrigger:
         if self._closing.is_set() and self.reason is None:
             return
         try:
+            if self.on_estop is not None:
+                self.on_estop()  # first: a loop told to end is less likely to be mid-command
             self.estop()
         finally:
             self.done.set()
-            if self.on_estop is not None:
-                self.on_estop()
 
     def _keys(self, fd: int) -> None:
         import select

@@ -1,0 +1,77 @@
+"""E-stop triggers: SIGINT calls the e-stop (in a thread) and ends a ``tvfdit run`` on the emulated
+CobotMagic with the arms holding."""
+
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+
+from tvfdit.robots.cobotmagic.estop import EStopTrigger
+
+
+def test_sigint_calls_the_estop_once_in_a_thread_and_the_handler_is_restored():
+    calls, ended = [], []
+    before = signal.getsignal(signal.SIGINT)
+    with EStopTrigger(
+        lambda: calls.append(threading.current_thread().name), on_estop=lambda: ended.append(1)
+    ) as t:
+        os.kill(os.getpid(), signal.SIGINT)
+        assert t.done.wait(2.0)
+        os.kill(os.getpid(), signal.SIGINT)  # a second Ctrl-C changes nothing
+        time.sleep(0.05)
+    assert calls == ["tvfdit-estop"] and ended == [1] and t.reason == "SIGINT"
+    assert signal.getsignal(signal.SIGINT) is before
+
+
+def test_no_trigger_no_estop():
+    calls = []
+    with EStopTrigger(lambda: calls.append(1)) as t:
+        pass
+    assert calls == [] and t.reason is None
+
+
+def _sigint_once_armed(handler_before):
+    """Send SIGINT once ``tvfdit run`` has installed its e-stop handler (never before: that would
+    interrupt the test itself)."""
+    deadline = time.monotonic() + 20
+    while signal.getsignal(signal.SIGINT) is handler_before and time.monotonic() < deadline:
+        time.sleep(0.01)
+    time.sleep(0.3)  # a few ticks of motion first
+    if signal.getsignal(signal.SIGINT) is not handler_before:
+        os.kill(os.getpid(), signal.SIGINT)
+
+
+def test_sigint_stops_a_run_on_the_emulated_cobotmagic_and_the_arms_hold(tmp_path, capsys, monkeypatch):
+    from tvfdit.cli import main
+    from tvfdit.robots.cobotmagic import emulator
+    from tvfdit.robots.cobotmagic.config import EXAMPLE, load_config
+    from tvfdit.runtime.robot import Episode
+
+    home = np.asarray(load_config(EXAMPLE).home, np.float32)
+    n = 500  # 10 s at 50 Hz: the e-stop comes long before the end
+    actions = home + np.linspace(0, 1, n, dtype=np.float32)[:, None] * np.r_[1.0, [0.0] * 13].astype(
+        np.float32
+    )
+    Episode(actions).save(tmp_path / "ep.npz")
+    built = []
+    factory = emulator.emulated_cobotmagic
+    monkeypatch.setattr(
+        emulator,
+        "emulated_cobotmagic",
+        lambda *a, **k: built.append(factory(*a, start=tuple(home), **k)) or built[-1],
+    )
+    threading.Thread(target=_sigint_once_armed, args=(signal.getsignal(signal.SIGINT),), daemon=True).start()
+    t0 = time.monotonic()
+    code = main(
+        ["run", "--robot", "cobotmagic-emulated", "--playback", str(tmp_path / "ep.npz"), "--seconds", "10"]
+    )
+    assert code == 130 and time.monotonic() - t0 < 8
+    assert "emergency stop: the arms hold their position" in capsys.readouterr().out
+    emu = built[0].emulators["left_follower"]
+    assert all(emu.enabled) and not emu.estopped  # "hold": motors on, no firmware stop
+    frames = [c.values[0] for c in emu.commands if c.can_id == 0x155]
+    assert frames[-1] > frames[0] + 1000  # it was moving (joint 1 ramps up)
+    assert abs(frames[-1] - frames[-2]) < 20  # the e-stop's and stop()'s holds: one position
+    assert abs(emu.q[0] - frames[-1]) < 100  # where the arm is: it did not go on to the last target
