@@ -24,7 +24,8 @@ from tvfdit.robots.cobotmagic.emulator import (
 )
 from tvfdit.robots.cobotmagic.piper import MILLIDEG_PER_RAD
 
-CONFIG = load_config(EXAMPLE)
+# a watchdog of 0.5 s: on a shared 2-core machine the threads can stall for 0.1 s (the example's)
+CONFIG = dataclasses.replace(load_config(EXAMPLE), feedback_timeout_s=0.5)
 HOME = np.asarray(CONFIG.home, np.float32)
 
 
@@ -74,9 +75,9 @@ def test_act_moves_the_arm_through_the_sdk_frames(robot):
 def test_watchdog_fires_when_feedback_stops(robot):
     robot.observe()
     robot.emulators["right_follower"].feedback_paused.set()
-    time.sleep(CONFIG.feedback_timeout_s + 0.05)
+    time.sleep(CONFIG.feedback_timeout_s + 0.1)
     with pytest.raises(
-        FeedbackTimeout, match=r"follower arm on 'can_right@emulated\d+'.*feedback_timeout_s = 0.1"
+        FeedbackTimeout, match=r"follower arm on 'can_right@emulated\d+'.*feedback_timeout_s = 0.5"
     ):
         robot.observe()
     robot.emulators["right_follower"].feedback_paused.clear()

@@ -3,6 +3,7 @@ commands, dropped feedback frames, feedback that stops, random delays. Every com
 reaches the (emulated) arms' bus stays inside the Piper's limits and moves each joint at most one
 tick's ``max_delta`` from the previous frame."""
 
+import dataclasses
 import math
 import time
 
@@ -12,7 +13,7 @@ from tvfdit.robots.cobotmagic.config import EXAMPLE, load_config
 from tvfdit.robots.cobotmagic.emulator import emulated_cobotmagic
 from tvfdit.robots.cobotmagic.piper import GRIPPER_MAX_SPEED, JOINT_MAX_SPEED, millideg_limits
 
-CONFIG = load_config(EXAMPLE)
+CONFIG = dataclasses.replace(load_config(EXAMPLE), feedback_timeout_s=0.05)  # stopped feedback trips it
 
 
 def random_command(rng: np.random.Generator, home: np.ndarray) -> object:

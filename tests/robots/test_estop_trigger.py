@@ -5,6 +5,7 @@ import os
 import signal
 import threading
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -60,7 +61,9 @@ def test_sigint_stops_a_run_on_the_emulated_cobotmagic_and_the_arms_hold(tmp_pat
     monkeypatch.setattr(
         emulator,
         "emulated_cobotmagic",
-        lambda *a, **k: built.append(factory(*a, start=tuple(home), **k)) or built[-1],
+        lambda c, *a, **k: (
+            built.append(factory(replace(c, feedback_timeout_s=0.5), *a, start=tuple(home), **k)) or built[-1]
+        ),
     )
     threading.Thread(target=_sigint_once_armed, args=(signal.getsignal(signal.SIGINT),), daemon=True).start()
     t0 = time.monotonic()
