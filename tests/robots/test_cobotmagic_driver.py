@@ -2,6 +2,7 @@
 emulated firmware behind it (tvfdit.robots.cobotmagic.emulator)."""
 
 import dataclasses
+import threading
 import time
 
 import numpy as np
@@ -176,3 +177,18 @@ def test_a_follower_that_loses_its_enable_is_reported(robot):
     time.sleep(0.1)  # the six low-speed frames come round-robin at 200 Hz
     with pytest.raises(ArmNotEnabledError, match=r"motors \[3\] are no longer enabled"):
         robot.observe()
+
+
+def test_estop_during_homing_ends_it_at_once():
+    r = emulated_cobotmagic(CONFIG, home=False)  # from the Piper's zero pose, 0.3 rad from home
+    try:
+        with pytest.raises(ArmNotEnabledError, match="call reset"):
+            r.act(HOME)  # not enabled and homed yet
+        threading.Timer(0.25, r.estop).start()
+        with pytest.raises(EStopActive, match="during homing"):
+            r.reset()  # 0.5 rad/s: homing takes about 0.6 s
+        q = emulator_q(r)[1]
+        time.sleep(0.2)
+        assert 0.03 < q < 0.17 and abs(emulator_q(r)[1] - q) < 0.02  # stopped on the way, holding
+    finally:
+        r.close()

@@ -33,14 +33,16 @@ def test_no_trigger_no_estop():
     assert calls == [] and t.reason is None
 
 
-def _sigint_once_armed(handler_before):
-    """Send SIGINT once ``tvfdit run`` has installed its e-stop handler (never before: that would
-    interrupt the test itself)."""
+def _sigint_once_moving(handler_before, built, at_kill):
+    """Send SIGINT once the emulated left arm has moved 1.5 degrees under ``tvfdit run`` (never
+    while the default handler is there: that would interrupt the test itself)."""
     deadline = time.monotonic() + 20
-    while signal.getsignal(signal.SIGINT) is handler_before and time.monotonic() < deadline:
-        time.sleep(0.01)
-    time.sleep(0.3)  # a few ticks of motion first
+    while time.monotonic() < deadline:
+        if built and built[0]._running and built[0].emulators["left_follower"].q[0] > 1500:
+            break
+        time.sleep(0.005)
     if signal.getsignal(signal.SIGINT) is not handler_before:
+        at_kill.append(built[0].emulators["left_follower"].q[0])
         os.kill(os.getpid(), signal.SIGINT)
 
 
@@ -65,7 +67,9 @@ def test_sigint_stops_a_run_on_the_emulated_cobotmagic_and_the_arms_hold(tmp_pat
             built.append(factory(replace(c, feedback_timeout_s=0.5), *a, start=tuple(home), **k)) or built[-1]
         ),
     )
-    threading.Thread(target=_sigint_once_armed, args=(signal.getsignal(signal.SIGINT),), daemon=True).start()
+    at_kill = []
+    handler = signal.getsignal(signal.SIGINT)
+    threading.Thread(target=_sigint_once_moving, args=(handler, built, at_kill), daemon=True).start()
     t0 = time.monotonic()
     code = main(
         ["run", "--robot", "cobotmagic-emulated", "--playback", str(tmp_path / "ep.npz"), "--seconds", "10"]
@@ -75,6 +79,6 @@ def test_sigint_stops_a_run_on_the_emulated_cobotmagic_and_the_arms_hold(tmp_pat
     emu = built[0].emulators["left_follower"]
     assert all(emu.enabled) and not emu.estopped  # "hold": motors on, no firmware stop
     frames = [c.values[0] for c in emu.commands if c.can_id == 0x155]
-    assert frames[-1] > frames[0] + 1000  # it was moving (joint 1 ramps up)
-    assert abs(frames[-1] - frames[-2]) < 20  # the e-stop's and stop()'s holds: one position
-    assert abs(emu.q[0] - frames[-1]) < 100  # where the arm is: it did not go on to the last target
+    # the hold is where the arm was at the e-stop, give or take 0.1 s of the 0.1 rad/s ramp
+    assert at_kill and abs(frames[-1] - at_kill[0]) < 600
+    assert abs(emu.q[0] - frames[-1]) < 100  # and the arm is there

@@ -119,7 +119,9 @@ def _cobotmagic(args: argparse.Namespace, spec: Any) -> Any:
             print(
                 "robot: CobotMagic on emulated Piper arms (piper_sdk on a virtual CAN bus, synthetic cameras)"
             )
-            return emulated_cobotmagic(config, SyntheticCameras(spec.cameras, spec.image_size))
+            return _home(
+                emulated_cobotmagic(config, SyntheticCameras(spec.cameras, spec.image_size), home=False)
+            )
         for arm in ("left_follower", "right_follower"):  # the CAN ports before the cameras start
             check_can_port(config.can[arm])
         from tvfdit.robots.cameras import CameraSet
@@ -128,12 +130,31 @@ def _cobotmagic(args: argparse.Namespace, spec: Any) -> Any:
         print(f"robot: CobotMagic (followers on {config.can['left_follower']}, {config.can['right_follower']}; "
               f"cameras {list(cameras.names)}); e-stop: Ctrl-C or the e key")  # fmt: skip
         try:
-            return CobotMagic.connect(config, cameras, leaders=False)
+            robot = CobotMagic.connect(config, cameras, leaders=False, home=False)
         except BaseException:
             cameras.close()
             raise
+        return _home(robot)
     except (ConfigError, CobotMagicError) as exc:
         raise SystemExit(f"error: {exc}") from None
+
+
+def _home(robot: Any) -> Any:
+    """Enable and home the followers, Ctrl-C or the e key stopping it; the robot, or SystemExit
+    (the robot closed)."""
+    from tvfdit.robots.cobotmagic.driver import EStopActive
+    from tvfdit.robots.cobotmagic.estop import EStopTrigger
+
+    try:
+        with EStopTrigger(robot.estop):
+            robot.reset()
+    except BaseException as exc:
+        robot.close()
+        if isinstance(exc, EStopActive):
+            print(_ESTOPPED)
+            raise SystemExit(130) from None
+        raise
+    return robot
 
 
 def run_command(args: argparse.Namespace) -> int:

@@ -283,9 +283,10 @@ class CobotMagic:
 
     @classmethod
     def connect(
-        cls, config: CobotMagicConfig, cameras: Cameras | None = None, leaders: bool = True
+        cls, config: CobotMagicConfig, cameras: Cameras | None = None, leaders: bool = True, home: bool = True
     ) -> CobotMagic:
-        """Open the CAN ports of the followers (and the leaders) and enable and home the followers."""
+        """Open the CAN ports of the followers (and the leaders); with ``home``, :meth:`reset`: enable
+        and home the followers."""
         names = FOLLOWERS + (LEADERS if leaders else ())
         arms: dict[str, PiperArm] = {}
         try:
@@ -299,7 +300,12 @@ class CobotMagic:
                 arm.close()
             raise
         robot = cls(config, arms, cameras)
-        robot.reset()
+        if home:
+            try:
+                robot.reset()
+            except BaseException:
+                robot.close()
+                raise
         return robot
 
     @classmethod
@@ -395,6 +401,8 @@ class CobotMagic:
         with self._lock:
             if self._estopped:
                 raise EStopActive("emergency stop is latched: the arms hold; call reset() to go on")
+            if not self._running:
+                raise ArmNotEnabledError("the followers are not enabled and homed yet: call reset() first")
             self._send(action)
 
     def teleop_step(self) -> np.ndarray:
@@ -434,28 +442,30 @@ class CobotMagic:
     def reset(self, seed: int | None = None) -> None:
         """Clear the e-stop, enable the followers and home them at ``home.max_speed``."""
         with self._lock:
+            self._running = False
             if self._estopped and self.config.estop == "damped":
                 for arm in self.followers:
                     arm.resume()
                 time.sleep(0.05)
+            self._estopped = False  # an estop() from here on ends the homing
             for arm in self.followers:
                 arm.enable()
-            self._estopped = False
             self._home()
             self.safety = self._layer(self.description)
             self._running = True
 
     def _home(self) -> None:
-        """Ramp from the measured position to ``config.home`` at the homing speed, at 50 Hz."""
+        """Ramp from the measured position to ``config.home`` at the homing speed, at 50 Hz; an
+        :meth:`estop` ends it within a tick (:class:`EStopActive`)."""
         c, hz = self.config, self.description.control_hz
         speeds = (c.homing_speed,) * 6 + (1.0,)
-        slow = SafetyLayer(
-            dataclasses.replace(self.description, max_velocity=speeds * 2), self._safety_config
-        )
+        slow = self._layer(dataclasses.replace(self.description, max_velocity=speeds * 2))
         target = np.asarray(c.home, dtype=np.float32)
         deadline = time.monotonic() + c.homing_timeout_s
         tick, next_t = 0, time.monotonic()
         while True:
+            if self._estopped:  # estop() waits for the lock: end the homing at once
+                raise EStopActive("emergency stop during homing: the arms hold; call reset() to go on")
             qpos, stamp = self.follower_state()
             cmd = slow.step(tick, target, qpos, observation_age_s=time.time() - stamp).command
             if cmd is not None:
