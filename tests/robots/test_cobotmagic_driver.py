@@ -28,11 +28,14 @@ from tvfdit.robots.cobotmagic.piper import MILLIDEG_PER_RAD
 # a watchdog of 0.5 s: on a shared 2-core machine the threads can stall for 0.1 s (the example's)
 CONFIG = dataclasses.replace(load_config(EXAMPLE), feedback_timeout_s=0.5)
 HOME = np.asarray(CONFIG.home, np.float32)
+RATE = (
+    100.0  # Hz of the emulated firmware: half the real 200 Hz, half the CPU (4 arms at 200 Hz: 0.4-0.8 core)
+)
 
 
 @pytest.fixture
 def robot():
-    r = emulated_cobotmagic(CONFIG, SyntheticCameras(image_size=(32, 32)), start=CONFIG.home)
+    r = emulated_cobotmagic(CONFIG, SyntheticCameras(image_size=(32, 32)), start=CONFIG.home, rate_hz=RATE)
     yield r
     r.close()
 
@@ -55,7 +58,7 @@ def test_observe_reads_both_followers_at_50_hz_or_more_with_timestamps(robot):
     while time.time() < t_end:
         stamps.add(robot.observe()["t_feedback"])
         time.sleep(0.002)
-    assert len(stamps) >= 50  # fresh feedback at >= 50 Hz (the emulator sends at 200 Hz, if the CPU lets it)
+    assert len(stamps) >= 50  # fresh feedback at >= 50 Hz (the emulator sends at RATE, if the CPU lets it)
     assert sorted(stamps) == sorted(stamps, key=float) and np.diff(sorted(stamps)).max() < 0.1
     assert max(stamps) > time.time() - 0.05
 
@@ -109,7 +112,7 @@ def test_emergency_stop_holds_at_once_and_refuses_commands_until_reset(robot):
 
 def test_damped_emergency_stop_uses_the_firmware_stop():
     config = dataclasses.replace(CONFIG, estop="damped")
-    r = emulated_cobotmagic(config, start=config.home)
+    r = emulated_cobotmagic(config, start=config.home, rate_hz=RATE)
     try:
         r.estop()
         time.sleep(0.05)
@@ -180,7 +183,7 @@ def test_a_follower_that_loses_its_enable_is_reported(robot):
 
 
 def test_estop_during_homing_ends_it_at_once():
-    r = emulated_cobotmagic(CONFIG, home=False)  # from the Piper's zero pose, 0.3 rad from home
+    r = emulated_cobotmagic(CONFIG, home=False, rate_hz=RATE)  # from the Piper's zero pose, 0.3 rad from home
     try:
         with pytest.raises(ArmNotEnabledError, match="call reset"):
             r.act(HOME)  # not enabled and homed yet

@@ -36,7 +36,9 @@ def random_command(rng: np.random.Generator, home: np.ndarray) -> object:
 
 def test_random_faults_never_put_a_frame_outside_the_limits_or_rate_bounds():
     rng = np.random.default_rng(7)
-    robot = emulated_cobotmagic(CONFIG, start=CONFIG.home, drop_prob=0.2, jitter_s=0.004, seed=3)
+    robot = emulated_cobotmagic(
+        CONFIG, start=CONFIG.home, drop_prob=0.2, jitter_s=0.004, seed=3, rate_hz=100.0
+    )
     home = np.asarray(CONFIG.home, np.float32)
     refused = 0
     try:

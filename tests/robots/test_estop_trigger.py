@@ -64,7 +64,10 @@ def test_sigint_stops_a_run_on_the_emulated_cobotmagic_and_the_arms_hold(tmp_pat
         emulator,
         "emulated_cobotmagic",
         lambda c, *a, **k: (
-            built.append(factory(replace(c, feedback_timeout_s=0.5), *a, start=tuple(home), **k)) or built[-1]
+            built.append(
+                factory(replace(c, feedback_timeout_s=0.5), *a, start=tuple(home), rate_hz=100.0, **k)
+            )
+            or built[-1]
         ),
     )
     at_kill = []

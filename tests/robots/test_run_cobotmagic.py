@@ -22,7 +22,7 @@ def test_run_drives_the_emulated_arms_from_a_served_policy(capsys, monkeypatch):
 
     def keep(*args, **kw):  # the robot the command builds, to look at its emulators afterwards
         config = dataclasses.replace(args[0], feedback_timeout_s=0.5)  # a 2-core machine shared with others
-        built.append(factory(config, *args[1:], start=config.home, **kw))
+        built.append(factory(config, *args[1:], start=config.home, rate_hz=100.0, **kw))
         return built[-1]
 
     monkeypatch.setattr(emulator, "emulated_cobotmagic", keep)
