@@ -368,7 +368,11 @@ def emulated_cobotmagic(
     robot = EmulatedCobotMagic(cfg, arms, cameras)
     robot.emulators = emulators
     if home:
-        robot.reset()
+        try:
+            robot.reset()
+        except BaseException:
+            robot.close()
+            raise
     return robot
 
 
