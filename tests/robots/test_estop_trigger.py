@@ -26,6 +26,22 @@ def test_sigint_calls_the_estop_once_in_a_thread_and_the_handler_is_restored():
     assert signal.getsignal(signal.SIGINT) is before
 
 
+def test_a_key_calls_the_estop_other_keys_do_not():
+    calls = []
+    read, write = os.pipe()
+    try:
+        with EStopTrigger(lambda: calls.append(1), key_fd=read) as t:
+            os.write(write, b"xq")
+            time.sleep(0.3)
+            assert calls == []  # not an e-stop key
+            os.write(write, b"E")
+            assert t.done.wait(2.0)
+        assert calls == [1] and t.reason == "key 'e'"
+    finally:
+        os.close(read)
+        os.close(write)
+
+
 def test_no_trigger_no_estop():
     calls = []
     with EStopTrigger(lambda: calls.append(1)) as t:

@@ -21,11 +21,12 @@ KEYS = ("e", " ", "\x1b")
 class EStopTrigger:
     """While active, SIGINT or a key in :data:`KEYS` calls ``on_estop()`` if given (e.g. to end the
     control loop: it must return at once) and ``estop()``, once, in a thread. :attr:`reason` says
-    what triggered."""
+    what triggered. The keys are read from the terminal on stdin, or from ``key_fd`` if given (a
+    pipe, a foot pedal's device)."""
 
     def __init__(self, estop: Callable[[], None], on_estop: Callable[[], None] | None = None,
-                 keys: bool = True) -> None:  # fmt: skip
-        self.estop, self.on_estop, self.keys = estop, on_estop, keys
+                 keys: bool = True, key_fd: int | None = None) -> None:  # fmt: skip
+        self.estop, self.on_estop, self.keys, self.key_fd = estop, on_estop, keys, key_fd
         self.reason: str | None = None
         self.done = threading.Event()
         self._fired = threading.Event()
@@ -68,13 +69,15 @@ class EStopTrigger:
         self._threads.append(worker)
         if threading.current_thread() is threading.main_thread():
             self._old_handler = signal.signal(signal.SIGINT, lambda *_: self.trigger("SIGINT"))
-        if self.keys and sys.stdin is not None and sys.stdin.isatty():
+        fd = self.key_fd
+        if fd is None and self.keys and sys.stdin is not None and sys.stdin.isatty():
             import termios
             import tty
 
             fd = sys.stdin.fileno()
             self._old_tty = (fd, termios.tcgetattr(fd))
             tty.setcbreak(fd)
+        if fd is not None:
             reader = threading.Thread(target=self._keys, args=(fd,), name="tvfdit-estop-keys", daemon=True)
             reader.start()
             self._threads.append(reader)
