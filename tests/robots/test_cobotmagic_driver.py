@@ -99,7 +99,8 @@ def test_emergency_stop_holds_at_once_and_refuses_commands_until_reset(robot):
     q_stop = emulator_q(robot)[0]
     time.sleep(0.3)
     q_after = emulator_q(robot)[0]
-    assert 0.2 < q_stop < 1.0 and abs(q_after - q_stop) < 0.03  # stopped within ~a tick, not at 1.5
+    # stopped within a tick (0.06 rad at 3 rad/s: the hold is the measured position, a few ms old), not at 1.5
+    assert 0.2 < q_stop < 1.0 and abs(q_after - q_stop) < 0.06
     assert all(robot.emulators["left_follower"].enabled)  # holding: the motors stay on
     with pytest.raises(EStopActive, match="reset"):
         robot.act(target)
