@@ -196,3 +196,17 @@ def test_estop_during_homing_ends_it_at_once():
         assert 0.03 < q < 0.17 and abs(emulator_q(r)[1] - q) < 0.02  # stopped on the way, holding
     finally:
         r.close()
+
+
+def test_the_rate_bound_is_per_tick_of_the_control_rate():
+    r = emulated_cobotmagic(CONFIG, start=CONFIG.home, control_hz=25.0, rate_hz=RATE)
+    try:
+        assert r.description.max_delta[0] == pytest.approx(3.0 / 25)
+        target = HOME.copy()
+        target[0] = 2.0
+        r.act(target)
+        time.sleep(0.05)
+        sent = [c.values[0] for c in r.emulators["left_follower"].commands if c.can_id == 0x155][-1]
+        assert sent == round(0.12 * MILLIDEG_PER_RAD)  # home's joint 1 is 0: one 25 Hz tick at 3 rad/s
+    finally:
+        r.close()

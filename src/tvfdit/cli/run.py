@@ -111,6 +111,7 @@ def _cobotmagic(args: argparse.Namespace, spec: Any) -> Any:
 
     if args.config is None and args.robot == "cobotmagic":
         raise SystemExit(f"tvfdit run --robot cobotmagic needs --config robot.toml (start from {EXAMPLE})")
+    hz = args.rate or 50.0  # the safety layer's max_delta is per tick of this rate
     try:
         config = load_config(args.config or EXAMPLE)
         if args.robot == "cobotmagic-emulated":
@@ -119,9 +120,8 @@ def _cobotmagic(args: argparse.Namespace, spec: Any) -> Any:
             print(
                 "robot: CobotMagic on emulated Piper arms (piper_sdk on a virtual CAN bus, synthetic cameras)"
             )
-            return _home(
-                emulated_cobotmagic(config, SyntheticCameras(spec.cameras, spec.image_size), home=False)
-            )
+            cameras = SyntheticCameras(spec.cameras, spec.image_size)
+            return _home(emulated_cobotmagic(config, cameras, home=False, control_hz=hz))
         for arm in ("left_follower", "right_follower"):  # the CAN ports before the cameras start
             check_can_port(config.can[arm])
         from tvfdit.robots.cameras import CameraSet
@@ -130,7 +130,8 @@ def _cobotmagic(args: argparse.Namespace, spec: Any) -> Any:
         print(f"robot: CobotMagic (followers on {config.can['left_follower']}, {config.can['right_follower']}; "
               f"cameras {list(cameras.names)}); e-stop: Ctrl-C or the e key")  # fmt: skip
         try:
-            robot = CobotMagic.connect(config, cameras, leaders=False, home=False)
+            cameras.wait_ready()  # every camera delivers before the arms move
+            robot = CobotMagic.connect(config, cameras, leaders=False, home=False, control_hz=hz)
         except BaseException:
             cameras.close()
             raise

@@ -283,7 +283,12 @@ class CobotMagic:
 
     @classmethod
     def connect(
-        cls, config: CobotMagicConfig, cameras: Cameras | None = None, leaders: bool = True, home: bool = True
+        cls,
+        config: CobotMagicConfig,
+        cameras: Cameras | None = None,
+        leaders: bool = True,
+        home: bool = True,
+        control_hz: float = 50.0,
     ) -> CobotMagic:
         """Open the CAN ports of the followers (and the leaders); with ``home``, :meth:`reset`: enable
         and home the followers."""
@@ -299,7 +304,7 @@ class CobotMagic:
             for arm in arms.values():
                 arm.close()
             raise
-        robot = cls(config, arms, cameras)
+        robot = cls(config, arms, cameras, control_hz)
         if home:
             try:
                 robot.reset()

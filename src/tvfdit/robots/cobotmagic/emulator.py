@@ -316,6 +316,7 @@ def emulated_cobotmagic(
     leader_trajectories: dict[str, Callable[[float], np.ndarray]] | None = None,
     start: tuple[float, ...] | None = None,
     home: bool = True,
+    control_hz: float = 50.0,
     rate_hz: float = 200.0,
     drop_prob: float = 0.0,
     jitter_s: float = 0.0,
@@ -327,7 +328,8 @@ def emulated_cobotmagic(
     ``leader_trajectories``: ``{"left_leader": f, "right_leader": g}``, each ``t (s) -> (7,)`` in
     policy units (default: slow sines). ``start`` (14,): the followers' start pose (default: the
     Piper's zero pose). ``home``: enable and home the followers (``reset()``), as
-    ``CobotMagic.connect`` does. The emulators are at ``robot.emulators[arm]``; ``robot.close()``
+    ``CobotMagic.connect`` does. ``control_hz``: the rate ``act()`` is called at (the safety layer's
+    ``max_delta`` is per call). ``rate_hz``: the emulated firmware's cycle. The emulators are at ``robot.emulators[arm]``; ``robot.close()``
     stops them.
     """
 
@@ -365,7 +367,7 @@ def emulated_cobotmagic(
         for emu in emulators.values():
             emu.close()
         raise
-    robot = EmulatedCobotMagic(cfg, arms, cameras)
+    robot = EmulatedCobotMagic(cfg, arms, cameras, control_hz)
     robot.emulators = emulators
     if home:
         try:
