@@ -121,9 +121,17 @@ def test_damped_emergency_stop_uses_the_firmware_stop():
         assert emu.estopped and [c.values[0] for c in emu.commands if c.can_id == 0x150] == [0x01]
         with pytest.raises(EStopActive):
             r.act(HOME)
-        r.reset()  # EmergencyStop(0x02), then enable again
+        emu.q[1] -= 0.15 * MILLIDEG_PER_RAD  # the arm sank after the firmware's stop (not emulated)
+        time.sleep(0.05)
+        n = len(emu.commands)
+        r.reset()  # EmergencyStop(0x02), then enable again, then home from where the arm is
         assert not emu.estopped and all(emu.enabled)
         assert r.arms["left_follower"].sdk.GetArmStatus().arm_status.arm_status == 0x00
+        homing = [c.values[1] for c in list(emu.commands)[n:] if c.can_id == 0x155]  # joint 2
+        sank = (HOME[1] - 0.15) * MILLIDEG_PER_RAD
+        step = 0.5 / 50 * MILLIDEG_PER_RAD  # home.max_speed 0.5 rad/s per 50 Hz tick
+        assert abs(homing[0] - sank) <= step + 1  # from the sunk position, not back at once
+        assert abs(homing[-1] - HOME[1] * MILLIDEG_PER_RAD) < 1 and len(homing) > 12  # ramped home
     finally:
         r.close()
 
