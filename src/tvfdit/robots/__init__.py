@@ -1,0 +1,1 @@
+"""Real robots: the CobotMagic (AgileX Piper) driver, cameras, the leader-follower recorder."""

@@ -1,0 +1,453 @@
+"""Leader-follower recording at 50 Hz straight into a LeRobotDataset v3 (``tvfdit record``).
+
+A :class:`TeleopSource` is a robot whose followers follow its leaders: the CobotMagic
+(:mod:`tvfdit.robots.cobotmagic`), or the simulator with a scripted leader
+(:mod:`tvfdit.robots.sim_teleop`). Every tick, on deadlines ``t0 + k / fps`` (drift-free, as
+:mod:`tvfdit.runtime.control_loop` schedules; a tick that ends after the next deadline skips the slots
+it missed and counts them), the recorder
+
+1. ``observe()``: the followers' measured joints -> ``observation.state``, the cameras' newest frames
+   -> ``observation.images.cam_high`` / ``cam_left_wrist`` / ``cam_right_wrist``;
+2. ``teleop_step()``: reads the leaders, commands the followers to them, returns the leaders' joints
+   -> ``action`` (as the CobotMagic's own collection does).
+
+The followers follow the leaders all the time; ticks are recorded only while an episode runs. Keys
+drive the episodes (:mod:`tvfdit.robots.record_ui`).
+
+Whole or nothing: a kept episode goes at once (in a background thread, the loop keeps ticking) to the
+staging folder ``<dataset>.staging/`` as one ``.npz``, written atomically (temporary file + rename).
+When the run ends, for whatever reason short of the process being killed, the dataset is (re)built
+from every staged episode; a killed run's episodes are built in by the next run. The LeRobotDataset
+writer cannot append to an encoded dataset, so the staging folder stays as the dataset's source: a
+rerun with the same ``--dataset`` records more episodes and rebuilds the dataset with the old ones
+first. (Settings that must agree between runs, in ``manifest.json``: fps, image size, cameras,
+joints, robot.) Delete the staging folder once the dataset is final.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import shutil
+import threading
+import time
+import zipfile
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from tvfdit.config import ConfigError
+from tvfdit.fsio import atomic_write, write_json
+from tvfdit.robots.record_ui import CameraLine, Display, KeyReader, Phase, Session, format_status
+from tvfdit.runtime.robot import RobotDescription
+
+# policy camera -> dataset key: the data layer's mapping (tvfdit.data.windows.ALOHA_CAMERAS)
+CAMERA_KEYS = {
+    "top": "observation.images.cam_high",
+    "left_wrist": "observation.images.cam_left_wrist",
+    "right_wrist": "observation.images.cam_right_wrist",
+}
+STAGING_VERSION = 1
+
+
+@runtime_checkable
+class TeleopSource(Protocol):
+    """A robot whose followers follow its leaders. ``observe()`` as :class:`tvfdit.runtime.robot.Robot`'s
+    (followers' ``qpos`` (A,) and ``images`` {policy camera: uint8 (H, W, 3)}; None: nothing new);
+    ``teleop_step()`` reads the leaders, commands the followers and returns the leaders' joints (A,)."""
+
+    description: RobotDescription
+
+    def observe(self) -> dict[str, Any] | None: ...
+
+    def teleop_step(self) -> np.ndarray: ...
+
+    def reset(self, seed: int | None = None) -> None: ...
+
+    def stop(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    """``episodes`` to keep in this run into ``dataset``; ``task`` is the text every episode stores
+    (its prompt). ``max_episode_s``: an episode stops by itself after this long (None: only by key;
+    required with ``auto``). ``auto``: no keys, every episode starts at once, stops at the cap and is
+    kept. ``seed``: episode ``i`` of the dataset resets the source with ``seed + i``. ``realtime``:
+    sleep to the tick deadlines (False: tick as fast as the source allows, for a simulator)."""
+
+    dataset: Path
+    task: str
+    episodes: int
+    max_episode_s: float | None = None
+    auto: bool = False
+    seed: int = 0
+    realtime: bool = True
+    display: bool = True
+    spin_s: float = 0.0003
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "dataset", Path(self.dataset))
+        if self.episodes < 1:
+            raise ConfigError(f"RecorderConfig.episodes={self.episodes} must be >= 1")
+        if not self.task.strip():
+            raise ConfigError("RecorderConfig.task is empty; pass the task's prompt (--task 'pick up ...')")
+        if self.max_episode_s is not None and not self.max_episode_s > 0:
+            raise ConfigError(f"RecorderConfig.max_episode_s={self.max_episode_s} must be > 0 seconds")
+        if self.auto and self.max_episode_s is None:
+            raise ConfigError("RecorderConfig: auto mode (--no-keys) needs an episode length (max_episode_s)")
+
+    @property
+    def staging(self) -> Path:
+        return self.dataset.with_name(self.dataset.name + ".staging")
+
+
+@dataclass
+class EpisodeTiming:
+    """One episode's timing: ticks recorded, slots missed, period error p50 / p99 (ms)."""
+
+    index: int
+    ticks: int
+    missed: int
+    period_error_p50_ms: float
+    period_error_p99_ms: float
+    repeated_frames: dict[str, int]  # ticks whose camera frame was the previous tick's (not new)
+
+
+@dataclass
+class RecordSummary:
+    """What a run did: episodes kept / discarded in it, all episodes now in the dataset, the tick period
+    errors (s) of every recorded tick and the cameras' last status."""
+
+    dataset: Path
+    kept: list[int] = field(default_factory=list)
+    discarded: int = 0
+    total_episodes: int = 0
+    period_errors_s: list[float] = field(default_factory=list)
+    missed: int = 0
+    ticks: int = 0
+    episodes: list[EpisodeTiming] = field(default_factory=list)
+    cameras: list[Any] = field(default_factory=list)
+
+
+# ---------------------------------------------------------------------------------- staging
+
+
+def _manifest(d: RobotDescription, fps: float) -> dict[str, Any]:
+    return {
+        "version": STAGING_VERSION,
+        "robot": d.name,
+        "fps": fps,
+        "joint_names": list(d.joint_names),
+        "cameras": list(d.cameras),
+        "image_size": list(d.image_size),
+    }
+
+
+def open_staging(config: RecorderConfig, manifest: dict[str, Any]) -> list[int]:
+    """Create or reopen the staging folder; the episode indices staged already (sorted)."""
+    from tvfdit.data.lerobot_v3_write import check_output
+
+    staging = config.staging
+    if config.dataset.exists() and any(config.dataset.iterdir()) and not staging.is_dir():
+        raise FileExistsError(
+            f"{config.dataset} holds a dataset but not its staging folder {staging.name}, the episodes a "
+            "rerun appends to (an encoded dataset cannot be appended to); choose another --dataset"
+        )
+    check_output(config.dataset, overwrite=True, inputs=[staging])
+    staging.mkdir(parents=True, exist_ok=True)
+    path = staging / "manifest.json"
+    if path.exists():
+        old = json.loads(path.read_text())
+        if old != manifest:
+            diff = {k: (old.get(k), v) for k, v in manifest.items() if old.get(k) != v}
+            raise ConfigError(
+                f"cannot append to {config.dataset}: it was recorded with other settings {diff} "
+                "(staged, now); record with the same robot config or into another --dataset"
+            )
+    else:
+        write_json(path, manifest)
+    return staged_episodes(staging)
+
+
+def staged_episodes(staging: Path) -> list[int]:
+    return sorted(int(p.stem.split("_")[1]) for p in staging.glob("episode_*.npz"))
+
+
+def _savez_fast(f: Any, arrays: dict[str, np.ndarray]) -> None:
+    """An ``.npz`` at zlib level 1 (``np.load`` reads it): ~3x faster to write than the default."""
+    with zipfile.ZipFile(f, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as z:
+        for name, array in arrays.items():
+            with z.open(f"{name}.npy", "w", force_zip64=True) as entry:
+                np.lib.format.write_array(entry, np.asanyarray(array), allow_pickle=False)
+
+
+def stage_episode(staging: Path, index: int, arrays: dict[str, np.ndarray]) -> Path:
+    path = staging / f"episode_{index:06d}.npz"
+    atomic_write(path, lambda f: _savez_fast(f, arrays))
+    return path
+
+
+def write_dataset(config: RecorderConfig, description: RobotDescription, fps: int) -> int:
+    """Build ``config.dataset`` from every staged episode (replacing the one there); returns their number."""
+    from tvfdit.data.lerobot_v3_write import LeRobotV3Writer, vector_feature, video_feature
+
+    staging = config.staging
+    indices = staged_episodes(staging)
+    if not indices:
+        return 0
+    h, w = description.image_size
+    a = description.action_dim
+    features = {CAMERA_KEYS[c]: video_feature(h, w) for c in description.cameras}
+    features["observation.state"] = vector_feature(a, description.joint_names)
+    features["action"] = vector_feature(a, description.joint_names)
+    timing = []
+    with LeRobotV3Writer(
+        config.dataset, fps=fps, features=features, robot_type=description.name, overwrite=True,
+        inputs=[staging],
+    ) as writer:  # fmt: skip
+        for i in indices:
+            with np.load(staging / f"episode_{i:06d}.npz", allow_pickle=False) as f:
+                data = {CAMERA_KEYS[c]: f[f"image.{c}"] for c in description.cameras}
+                data["observation.state"] = f["state"]
+                data["action"] = f["action"]
+                writer.add_episode(data, task=str(f["task"]))
+                timing.append(json.loads(str(f["timing"])))
+    info_path = config.dataset / "meta" / "info.json"
+    info = json.loads(info_path.read_text())
+    info["tvfdit"] = {"source": "tvfdit record", "staging": staging.name, "episodes": timing}
+    write_json(info_path, info, indent=4)
+    return len(indices)
+
+
+# ---------------------------------------------------------------------------------- recording
+
+
+class _Episode:
+    """The ticks of the episode being recorded (in memory until kept)."""
+
+    def __init__(self, index: int, cameras: tuple[str, ...]) -> None:
+        self.index = index
+        self.images: dict[str, list[np.ndarray]] = {c: [] for c in cameras}
+        self.state: list[np.ndarray] = []
+        self.action: list[np.ndarray] = []
+        self.t: list[float] = []
+        self.period_error: list[float] = []
+        self.missed = 0
+
+    def __len__(self) -> int:
+        return len(self.action)
+
+    def add(self, obs: dict[str, Any], action: np.ndarray, t: float, period_error: float) -> None:
+        for c, frames in self.images.items():
+            img = obs["images"].get(c)
+            if img is None:
+                raise KeyError(f"the observation lacks camera {c!r}; it has {sorted(obs['images'])}")
+            frames.append(img)
+        self.state.append(np.asarray(obs["qpos"], dtype=np.float32))
+        self.action.append(np.asarray(action, dtype=np.float32))
+        self.t.append(t)
+        self.period_error.append(period_error)
+
+    def timing(self) -> EpisodeTiming:
+        from tvfdit.robots.record_ui import percentiles_ms
+
+        p50, p99 = percentiles_ms(self.period_error[1:])
+        # a camera hands out the same array again when it has no new frame (latest-frame semantics)
+        repeated = {c: sum(a is b for a, b in itertools.pairwise(v)) for c, v in self.images.items()}
+        return EpisodeTiming(self.index, len(self), self.missed, p50, p99, repeated)
+
+    def arrays(self, task: str) -> dict[str, np.ndarray]:
+        out = {f"image.{c}": np.stack(v) for c, v in self.images.items()}
+        out["state"], out["action"] = np.stack(self.state), np.stack(self.action)
+        out["t"] = np.asarray(self.t, dtype=np.float64)
+        out["period_error"] = np.asarray(self.period_error, dtype=np.float64)
+        out["task"] = np.asarray(task)
+        out["timing"] = np.asarray(json.dumps(self.timing().__dict__))
+        return out
+
+
+class Recorder:
+    """Runs one recording session of ``source`` (see the module's docstring). ``keys``: a function
+    returning the keys typed since its last call (default: the terminal, unless ``config.auto``);
+    ``cameras``: a :class:`tvfdit.robots.cameras.CameraSet` whose rates the display shows;
+    ``on_tick(k, phase)``: a hook after each tick (tests, benchmarks)."""
+
+    def __init__(
+        self,
+        source: TeleopSource,
+        config: RecorderConfig,
+        *,
+        keys: Callable[[], list[str]] | None = None,
+        cameras: Any | None = None,
+        on_tick: Callable[[int, Phase], None] | None = None,
+        display: Display | None = None,
+    ) -> None:
+        self.source, self.config = source, config
+        self.description = source.description
+        self.fps = float(self.description.control_hz)
+        self.keys, self.cameras, self.on_tick = keys, cameras, on_tick
+        self.display = display if display is not None else (Display() if config.display else None)
+        self.cap_ticks = None if config.max_episode_s is None else round(config.max_episode_s * self.fps)
+        if self.fps != round(self.fps):
+            raise ConfigError(
+                f"the robot's control rate {self.fps} Hz must be whole (a dataset's fps is an int)"
+            )
+
+    def run(self) -> RecordSummary:
+        c, d = self.config, self.description
+        staged = open_staging(c, _manifest(d, self.fps))
+        summary = RecordSummary(c.dataset)
+        session = Session(c.episodes, auto=c.auto)
+        next_index = staged[-1] + 1 if staged else 0
+        writers: list[threading.Thread] = []
+        errors: list[BaseException] = []
+        reader = None
+        try:
+            if self.keys is None and not c.auto:
+                reader = KeyReader().__enter__()
+                self.keys = reader.poll
+            self._loop(session, summary, next_index, writers, errors)
+        finally:
+            if reader is not None:
+                reader.__exit__(None, None, None)
+            try:
+                self.source.stop()
+            finally:
+                for t in writers:
+                    t.join()
+                summary.total_episodes = write_dataset(c, d, round(self.fps))
+                if summary.total_episodes == 0 and not any(c.staging.glob("episode_*")):
+                    shutil.rmtree(c.staging, ignore_errors=True)
+        if errors:
+            raise RuntimeError(f"staging an episode failed: {errors[0]}") from errors[0]
+        summary.discarded = session.discarded
+        return summary
+
+    def _loop(
+        self,
+        session: Session,
+        summary: RecordSummary,
+        next_index: int,
+        writers: list[threading.Thread],
+        errors: list[BaseException],
+    ) -> None:
+        c, period = self.config, 1.0 / self.fps
+        episode: _Episode | None = None
+        recent: deque[float] = deque(maxlen=int(2 * self.fps))
+        t0 = time.perf_counter()
+        k, last_start, ep_start = 0, None, t0
+        while session.phase is not Phase.DONE:
+            deadline = t0 + k * period
+            if c.realtime:
+                self._sleep_until(deadline)
+            start = time.perf_counter()
+            error = 0.0 if last_start is None else (start - last_start) - period
+            if not c.realtime:
+                error = 0.0
+            last_start = start
+            if k > 0:
+                recent.append(error)
+            actions = session.poll()
+            for key in self.keys() if self.keys is not None else ():
+                actions += session.key(key)
+            for a in actions:
+                if a == "start":
+                    self.source.reset(c.seed + next_index)
+                    episode, ep_start = _Episode(next_index, self.description.cameras), time.perf_counter()
+                elif a == "keep" and episode is not None:
+                    self._keep(episode, summary, writers, errors)
+                    next_index += 1
+                    episode = None
+                elif a == "discard":
+                    episode = None
+                    self._message(f"episode discarded ({session.discarded} so far)")
+            if session.phase is Phase.DONE:
+                break
+            obs = self.source.observe()
+            action = self.source.teleop_step()
+            if session.phase is Phase.RECORDING and episode is not None:
+                if obs is None:
+                    episode.missed += 1
+                else:
+                    episode.add(obs, action, start - ep_start, error)
+                    summary.period_errors_s.append(error)
+                    summary.ticks += 1
+                if self.cap_ticks is not None and len(episode) + episode.missed >= self.cap_ticks:
+                    for a in session.at_cap():
+                        if a == "keep":
+                            self._keep(episode, summary, writers, errors)
+                            next_index += 1
+                            episode = None
+            if self.on_tick is not None:
+                self.on_tick(k, session.phase)
+            if self.display is not None and self.display.due(start):
+                self._show(session, episode, next_index, start - ep_start, recent)
+            k += 1
+            if c.realtime:
+                now = time.perf_counter()
+                behind = int((now - t0) / period)
+                if behind > k:  # finished after later deadlines: those slots are gone
+                    if episode is not None and session.phase is Phase.RECORDING:
+                        episode.missed += behind - k
+                    summary.missed += behind - k
+                    k = behind
+            else:
+                t0 = time.perf_counter() - k * period
+        if self.cameras is not None:
+            summary.cameras = self.cameras.status()
+
+    def _keep(
+        self, episode: _Episode, summary: RecordSummary, writers: list[threading.Thread], errors: list
+    ) -> None:
+        if len(episode) == 0:
+            self._message("episode has no ticks: nothing kept")
+            return
+        arrays = episode.arrays(self.config.task)
+        timing = episode.timing()
+        summary.kept.append(episode.index)
+        summary.episodes.append(timing)
+
+        def stage() -> None:
+            try:
+                stage_episode(self.config.staging, episode.index, arrays)
+            except BaseException as e:  # reported when the run ends
+                errors.append(e)
+
+        t = threading.Thread(target=stage, name=f"stage-episode-{episode.index}")
+        t.start()
+        writers.append(t)
+        self._message(
+            f"episode {episode.index} kept: {len(episode)} ticks ({len(episode) / self.fps:.1f} s), "
+            f"missed {episode.missed}, period error p50 {timing.period_error_p50_ms:.2f} "
+            f"p99 {timing.period_error_p99_ms:.2f} ms"
+        )
+
+    def _message(self, text: str) -> None:
+        if self.display is not None:
+            self.display.message(text)
+
+    def _show(self, session: Session, episode: _Episode | None, next_index: int, seconds: float,
+              recent: deque[float]) -> None:  # fmt: skip
+        cams = []
+        if self.cameras is not None:
+            cams = [CameraLine(s.policy_name, s.fps, s.dropped, s.state) for s in self.cameras.status()]
+        n = episode.index if episode is not None else next_index
+        secs = max(seconds, 0.0) if session.phase is Phase.RECORDING else 0.0
+        lines = format_status(
+            session.phase, n, session.kept, session.wanted, secs, self.fps, list(recent),
+            episode.missed if episode is not None else 0, cams,
+        )  # fmt: skip
+        self.display.show(lines, time.perf_counter())
+
+    def _sleep_until(self, deadline: float) -> None:
+        spin = self.config.spin_s
+        while True:
+            remaining = deadline - time.perf_counter()
+            if remaining <= 0:
+                return
+            if remaining > spin:
+                time.sleep(remaining - spin)
