@@ -27,6 +27,7 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "tvfdit.cli.demo",
     "tvfdit.cli.experiment",
     "tvfdit.cli.sim",
+    "tvfdit.cli.record",
     "tvfdit.cli.bench",
 )
 # (module, class): the project's errors whose message names the problem and its fix
@@ -42,6 +43,7 @@ USER_ERRORS: tuple[tuple[str, str], ...] = (
     ("tvfdit.errors", "ObservationError"),
     ("tvfdit.runtime.wire", "WireError"),
     ("tvfdit.client", "ServerError"),
+    ("tvfdit.robots.cameras", "CameraError"),
 )
 
 

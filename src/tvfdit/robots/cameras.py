@@ -412,3 +412,13 @@ def _describe(bad: list[CameraStatus]) -> str:
         + ". Its frames are not used (never repeated); check the camera's cable, "
         "power and driver, then record again"
     )
+
+
+def generated_tables(fps: float = 30.0, width: int = 640, height: int = 480) -> dict[str, dict[str, Any]]:
+    """``[cameras.<name>]`` tables of three ``generated`` cameras, one per policy camera (the emulated
+    robot's and the benchmark's cameras)."""
+    names = {"top": "cam_high", "left_wrist": "cam_left_wrist", "right_wrist": "cam_right_wrist"}
+    return {
+        names[p]: {"source": "generated", "policy_name": p, "fps": fps, "width": width, "height": height}
+        for p in POLICY_CAMERAS
+    }

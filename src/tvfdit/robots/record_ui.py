@@ -168,10 +168,12 @@ def format_status(
     period_errors_s: Sequence[float],
     missed: int,
     cameras: Sequence[CameraLine] = (),
+    *,
+    keys: bool = True,
 ) -> list[str]:
     """The display's lines: phase, episode (the next one's number when idle) and kept/wanted, time in
-    the episode, tick rate, tick period error p50 / p99 (recent ticks) and missed ticks, then one
-    camera per entry with its rate, drops and state."""
+    the episode, measured tick rate, tick period error p50 / p99 (recent ticks) and missed ticks, then
+    one camera per entry with its rate, drops and state, then the keys (``keys``)."""
     p50, p99 = percentiles_ms(period_errors_s)
     lines = [
         f"[{phase.value.upper():>9}] episode {episode}  kept {kept}/{wanted}  {seconds:6.1f} s  "
@@ -181,7 +183,8 @@ def format_status(
                      for c in cameras)  # fmt: skip
     if cams:
         lines.append(f"  cameras: {cams}")
-    lines.append(f"  keys: {KEYS_HELP}")
+    if keys:
+        lines.append(f"  keys: {KEYS_HELP}")
     return lines
 
 

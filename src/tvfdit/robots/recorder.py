@@ -291,6 +291,7 @@ class Recorder:
         self.fps = float(self.description.control_hz)
         self.keys, self.cameras, self.on_tick = keys, cameras, on_tick
         self.display = display if display is not None else (Display() if config.display else None)
+        self.summary: RecordSummary | None = None  # also there when run() raised
         self.cap_ticks = None if config.max_episode_s is None else round(config.max_episode_s * self.fps)
         if self.fps != round(self.fps):
             raise ConfigError(
@@ -300,7 +301,7 @@ class Recorder:
     def run(self) -> RecordSummary:
         c, d = self.config, self.description
         staged = open_staging(c, _manifest(d, self.fps))
-        summary = RecordSummary(c.dataset)
+        summary = self.summary = RecordSummary(c.dataset)
         session = Session(c.episodes, auto=c.auto)
         next_index = staged[-1] + 1 if staged else 0
         writers: list[threading.Thread] = []
@@ -337,7 +338,8 @@ class Recorder:
     ) -> None:
         c, period = self.config, 1.0 / self.fps
         episode: _Episode | None = None
-        recent: deque[float] = deque(maxlen=int(2 * self.fps))
+        recent: deque[float] = deque(maxlen=int(2 * self.fps))  # the last 2 s of period errors
+        starts: deque[float] = deque(maxlen=int(self.fps))  # the last second's tick starts
         t0 = time.perf_counter()
         k, last_start, ep_start = 0, None, t0
         while session.phase is not Phase.DONE:
@@ -346,9 +348,8 @@ class Recorder:
                 self._sleep_until(deadline)
             start = time.perf_counter()
             error = 0.0 if last_start is None else (start - last_start) - period
-            if not c.realtime:
-                error = 0.0
             last_start = start
+            starts.append(start)
             if k > 0:
                 recent.append(error)
             actions = session.poll()
@@ -385,7 +386,8 @@ class Recorder:
             if self.on_tick is not None:
                 self.on_tick(k, session.phase)
             if self.display is not None and self.display.due(start):
-                self._show(session, episode, next_index, start - ep_start, recent)
+                rate = (len(starts) - 1) / (starts[-1] - starts[0]) if len(starts) > 1 else 0.0
+                self._show(session, episode, next_index, start - ep_start, recent, rate)
             k += 1
             if c.realtime:
                 now = time.perf_counter()
@@ -431,15 +433,15 @@ class Recorder:
             self.display.message(text)
 
     def _show(self, session: Session, episode: _Episode | None, next_index: int, seconds: float,
-              recent: deque[float]) -> None:  # fmt: skip
+              recent: deque[float], rate: float) -> None:  # fmt: skip
         cams = []
         if self.cameras is not None:
             cams = [CameraLine(s.policy_name, s.fps, s.dropped, s.state) for s in self.cameras.status()]
         n = episode.index if episode is not None else next_index
         secs = max(seconds, 0.0) if session.phase is Phase.RECORDING else 0.0
         lines = format_status(
-            session.phase, n, session.kept, session.wanted, secs, self.fps, list(recent),
-            episode.missed if episode is not None else 0, cams,
+            session.phase, n, session.kept, session.wanted, secs, rate, list(recent),
+            episode.missed if episode is not None else 0, cams, keys=not self.config.auto,
         )  # fmt: skip
         self.display.show(lines, time.perf_counter())
 
