@@ -1,0 +1,165 @@
+"""The recorder: a 10 s recording at 50 Hz reads back with the followers' joints as the state and the
+leaders' as the action; keys keep and discard; a run that fails or is killed mid-episode keeps the
+finished episodes, and a rerun appends."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tvfdit.config import ConfigError
+from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
+from tvfdit.robots.record_ui import Phase
+from tvfdit.robots.recorder import CAMERA_KEYS, Recorder, RecorderConfig, staged_episodes
+
+from .teleop_fakes import FakeTeleop, InjectedFault
+
+HERE = Path(__file__).parent
+
+
+def _config(root: Path, episodes: int, seconds: float, **kw) -> RecorderConfig:
+    kw = {"auto": True, "realtime": False, "display": False, **kw}
+    return RecorderConfig(root / "ds", "pick up the tube", episodes, max_episode_s=seconds, **kw)
+
+
+def test_camera_keys_are_the_data_layers():
+    from tvfdit.data.windows import ALOHA_CAMERAS
+
+    assert dict(ALOHA_CAMERAS) == CAMERA_KEYS
+
+
+def test_ten_seconds_at_50_hz_with_three_cameras_read_back(tmp_path):
+    cv2 = pytest.importorskip("cv2")
+    del cv2
+    from tvfdit.robots.cameras import CameraSet, generated_tables
+
+    with CameraSet.from_config(generated_tables(fps=30.0, width=64, height=48), (16, 16)) as cams:
+        cams.wait_ready()
+        source = FakeTeleop(size=16, cameras=cams)
+        config = _config(tmp_path, 1, 10.0, realtime=True)
+        summary = Recorder(source, config, cameras=cams).run()
+    timing = summary.episodes[0]
+    assert timing.ticks + timing.missed == 500  # 10 s of 50 Hz slots
+    assert summary.total_episodes == 1 and source.stopped
+    ds = LeRobotV3Dataset(config.dataset)
+    assert ds.fps == 50 and ds.num_episodes == 1 and ds.num_frames == timing.ticks
+    assert set(ds.camera_keys) == set(CAMERA_KEYS.values())
+    log = source.logs[1]
+    assert len(log) == timing.ticks
+    np.testing.assert_array_equal(ds.episode_column("observation.state", 0), np.stack([q for q, _ in log]))
+    np.testing.assert_array_equal(ds.episode_column("action", 0), np.stack([a for _, a in log]))
+    assert ds.frame_task(0, 0) == "pick up the tube"
+    # 30 fps cameras at 50 Hz: about 2 ticks in 5 see no new frame, and then the frame is the same one
+    for cam, repeated in timing.repeated_frames.items():
+        assert 0.15 * timing.ticks < repeated < 0.65 * timing.ticks, (cam, repeated)
+    frames = ds.frames("observation.images.cam_high", 0, range(timing.ticks))
+    assert frames.shape == (timing.ticks, 16, 16, 3)
+    info = json.loads((config.dataset / "meta" / "info.json").read_text())
+    assert info["tvfdit"]["episodes"][0]["ticks"] == timing.ticks
+    assert np.isfinite(timing.period_error_p99_ms) and timing.period_error_p50_ms < 20.0
+
+
+def test_images_state_and_action_per_tick(tmp_path):
+    source = FakeTeleop(size=16)
+    config = _config(tmp_path, 2, 0.4)
+    summary = Recorder(source, config).run()
+    assert summary.kept == [0, 1] and summary.total_episodes == 2
+    ds = LeRobotV3Dataset(config.dataset)
+    assert [ds.episode(e).length for e in (0, 1)] == [20, 20]
+    for ep in (0, 1):
+        log = source.logs[ep + 1]
+        np.testing.assert_array_equal(ds.episode_column("action", ep), np.stack([a for _, a in log]))
+        np.testing.assert_array_equal(
+            ds.episode_column("observation.state", ep), np.stack([q for q, _ in log])
+        )
+        grey = ds.frames("observation.images.cam_left_wrist", ep, range(20)).astype(int).mean((1, 2, 3))
+        np.testing.assert_allclose(grey, (40 + 5 * np.arange(20)) % 200 + 20, atol=3)
+    # the episodes differ (the fake's leader is phase-shifted per reset) and the seeds are seed + index
+    assert not np.allclose(ds.episode_column("action", 0), ds.episode_column("action", 1))
+    assert source.seed == 1
+
+
+def test_keys_start_stop_discard_keep(tmp_path):
+    script = {0: " ", 10: " ", 12: "d", 13: " ", 30: "k"}
+    tick = [0]
+
+    def keys() -> list[str]:
+        k = script.get(tick[0], "")
+        tick[0] += 1
+        return list(k)
+
+    phases = []
+    source = FakeTeleop()
+    config = _config(tmp_path, 1, None, auto=False)
+    summary = Recorder(source, config, keys=keys, on_tick=lambda k, p: phases.append(p)).run()
+    assert summary.discarded == 1 and summary.kept == [0]
+    ds = LeRobotV3Dataset(config.dataset)
+    assert ds.num_episodes == 1 and ds.episode(0).length == 17  # ticks 13..29
+    np.testing.assert_array_equal(ds.episode_column("action", 0), np.stack([a for _, a in source.logs[2]]))
+    assert phases[:2] == [Phase.RECORDING, Phase.RECORDING] and phases[10] == Phase.REVIEW
+    assert phases[12] == Phase.IDLE and phases[13] == Phase.RECORDING
+
+
+def test_a_fault_mid_episode_keeps_the_finished_ones_and_a_rerun_appends(tmp_path):
+    config = _config(tmp_path, 3, 0.2)
+    rec = Recorder(FakeTeleop(fail_at=(2, 4)), config)  # the second episode fails at its tick 4
+    with pytest.raises(InjectedFault):
+        rec.run()
+    assert rec.summary.total_episodes == 1
+    first = LeRobotV3Dataset(config.dataset)
+    assert first.num_episodes == 1 and first.episode(0).length == 10
+    before = first.episode_column("action", 0).copy()
+    assert staged_episodes(config.staging) == [0]
+
+    rerun = FakeTeleop()
+    summary = Recorder(rerun, _config(tmp_path, 2, 0.1)).run()
+    assert summary.kept == [1, 2] and summary.total_episodes == 3
+    ds = LeRobotV3Dataset(config.dataset)
+    assert [ds.episode(e).length for e in range(3)] == [10, 5, 5]
+    np.testing.assert_array_equal(ds.episode_column("action", 0), before)
+    np.testing.assert_array_equal(ds.episode_column("action", 2), np.stack([a for _, a in rerun.logs[2]]))
+    assert rerun.seed == 2  # the appended episodes continue the dataset's seeds
+
+
+def test_a_killed_recording_keeps_the_staged_episode(tmp_path):
+    staged = tmp_path / "ds.staging" / "episode_000000.npz"
+    code = textwrap.dedent(f"""
+        import sys; sys.path.insert(0, {str(HERE)!r})
+        from pathlib import Path
+        from teleop_fakes import FakeTeleop
+        from tvfdit.robots.recorder import Recorder, RecorderConfig
+        c = RecorderConfig(Path({str(tmp_path)!r}) / "ds", "t", 2, max_episode_s=0.2, auto=True, realtime=False, display=False)
+        Recorder(FakeTeleop(fail_at=(2, 3), kill_when=Path({str(staged)!r})), c).run()
+    """)
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == -9, p.stderr  # SIGKILL mid-episode: no cleanup ran
+    assert staged.exists() and not (tmp_path / "ds").exists()
+    summary = Recorder(FakeTeleop(), _config(tmp_path, 1, 0.2)).run()
+    assert summary.kept == [1] and summary.total_episodes == 2
+    assert LeRobotV3Dataset(tmp_path / "ds").num_episodes == 2
+
+
+def test_appending_with_other_settings_or_without_the_staging_folder_is_refused(tmp_path):
+    Recorder(FakeTeleop(size=16), _config(tmp_path, 1, 0.1)).run()
+    with pytest.raises(ConfigError, match=r"cannot append .*'image_size': \(\[16, 16\], \[32, 32\]\)"):
+        Recorder(FakeTeleop(size=32), _config(tmp_path, 1, 0.1)).run()
+    import shutil
+
+    shutil.rmtree(tmp_path / "ds.staging")
+    with pytest.raises(FileExistsError, match="holds a dataset but not its staging folder"):
+        Recorder(FakeTeleop(size=16), _config(tmp_path, 1, 0.1)).run()
+
+
+def test_config_is_checked(tmp_path):
+    with pytest.raises(ConfigError, match=r"auto mode .* needs an episode length"):
+        RecorderConfig(tmp_path / "ds", "t", 1, auto=True)
+    with pytest.raises(ConfigError, match="task is empty"):
+        RecorderConfig(tmp_path / "ds", " ", 1)
+    with pytest.raises(ConfigError, match="episodes=0"):
+        RecorderConfig(tmp_path / "ds", "t", 0)
