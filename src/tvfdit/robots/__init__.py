@@ -1,1 +1,1 @@
-"""Real robots: the CobotMagic (AgileX Piper) driver, cameras, the leader-follower recorder."""
+"""Hardware robots: the CobotMagic (AgileX Piper) driver, its cameras, and the leader-follower recorder."""
