@@ -89,9 +89,14 @@ def _cobotmagic_source(args: argparse.Namespace) -> tuple[Any, str, float | None
         raise ConfigError(
             f"{args.config} has no [cameras.<name>] tables; add one per camera (see {EXAMPLE.name})"
         )
-    cameras = CameraSet.from_config(tables, (args.image_size, args.image_size))
-    cls = driver.CobotMagic
-    robot = cls.emulated(config, cameras=cameras) if emulated else cls(config, cameras=cameras)
+    cameras = CameraSet.from_config(tables, (args.image_size, args.image_size)).start()
+    try:
+        cameras.wait_ready()
+        cls = driver.CobotMagic
+        robot = cls.emulated(config, cameras=cameras) if emulated else cls.connect(config, cameras=cameras)
+    except BaseException:
+        cameras.close()
+        raise
     return robot, args.task, args.episode_seconds, cameras
 
 
@@ -107,7 +112,7 @@ def record_command(args: argparse.Namespace) -> int:
         config = RecorderConfig(
             dataset=args.dataset, task=prompt, episodes=args.episodes, max_episode_s=seconds,
             auto=args.no_keys, seed=args.seed, realtime=args.robot != "sim" or args.realtime,
-            display=not args.no_display,
+            display=not args.no_display, reset_episodes=args.robot == "sim",
         )  # fmt: skip
     except ValueError as err:
         raise ConfigError(str(err)) from err
@@ -124,10 +129,7 @@ def record_command(args: argparse.Namespace) -> int:
         )
         return 130
     finally:
-        if cameras is not None:
-            cameras.close()
-        if args.robot == "sim":
-            source.close()
+        source.close()  # the CobotMagic's closes its cameras too
     from tvfdit.robots.record_ui import percentiles_ms
 
     p50, p99 = percentiles_ms(summary.period_errors_s)

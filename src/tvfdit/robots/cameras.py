@@ -330,10 +330,10 @@ class CameraSet:
                 if raw is None:
                     continue
                 t = time.perf_counter()
-                same = previous is not None and previous.shape == raw.shape and np.array_equal(previous, raw)
-                previous = raw
                 if raw.shape[:2] != (h, w):
                     raw = cv2.resize(raw, (w, h), interpolation=cv2.INTER_AREA)
+                same = previous is not None and np.array_equal(previous, raw)  # at the policy's size: cheap
+                previous = raw
                 with self._lock:
                     last = slot.frame
                     if last is not None:

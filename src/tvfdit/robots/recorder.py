@@ -77,7 +77,9 @@ class RecorderConfig:
     (its prompt). ``max_episode_s``: an episode stops by itself after this long (None: only by key;
     required with ``auto``). ``auto``: no keys, every episode starts at once, stops at the cap and is
     kept. ``seed``: episode ``i`` of the dataset resets the source with ``seed + i``. ``realtime``:
-    sleep to the tick deadlines (False: tick as fast as the source allows, for a simulator)."""
+    sleep to the tick deadlines (False: tick as fast as the source allows, for a simulator).
+    ``reset_episodes``: ``source.reset(seed + i)`` at each episode's start (the sim: a new scene; off for
+    the CobotMagic, whose reset homes the followers away from where the leaders hold them)."""
 
     dataset: Path
     task: str
@@ -87,6 +89,7 @@ class RecorderConfig:
     seed: int = 0
     realtime: bool = True
     display: bool = True
+    reset_episodes: bool = True
     spin_s: float = 0.0003
 
     def __post_init__(self) -> None:
@@ -131,6 +134,8 @@ class RecordSummary:
     ticks: int = 0
     episodes: list[EpisodeTiming] = field(default_factory=list)
     cameras: list[Any] = field(default_factory=list)
+    stage_s: float = 0.0  # staging the kept episodes (background threads, summed)
+    write_s: float = 0.0  # building the dataset from the staged episodes at the end
 
 
 # ---------------------------------------------------------------------------------- staging
@@ -320,7 +325,9 @@ class Recorder:
             finally:
                 for t in writers:
                     t.join()
+                t0 = time.perf_counter()
                 summary.total_episodes = write_dataset(c, d, round(self.fps))
+                summary.write_s = time.perf_counter() - t0
                 if summary.total_episodes == 0 and not any(c.staging.glob("episode_*")):
                     shutil.rmtree(c.staging, ignore_errors=True)
         if errors:
@@ -357,7 +364,8 @@ class Recorder:
                 actions += session.key(key)
             for a in actions:
                 if a == "start":
-                    self.source.reset(c.seed + next_index)
+                    if c.reset_episodes:
+                        self.source.reset(c.seed + next_index)
                     episode, ep_start = _Episode(next_index, self.description.cameras), time.perf_counter()
                 elif a == "keep" and episode is not None:
                     self._keep(episode, summary, writers, errors)
@@ -414,10 +422,12 @@ class Recorder:
         summary.episodes.append(timing)
 
         def stage() -> None:
+            t0 = time.perf_counter()
             try:
                 stage_episode(self.config.staging, episode.index, arrays)
             except BaseException as e:  # reported when the run ends
                 errors.append(e)
+            summary.stage_s += time.perf_counter() - t0
 
         t = threading.Thread(target=stage, name=f"stage-episode-{episode.index}")
         t.start()

@@ -1,12 +1,13 @@
 """``tvfdit bench BENCH``: one module per benchmark; the measuring is in the domain packages
-(``models.bench``, ``train.bench``, ``runtime.bench``, ``runtime.bench_server``, ``sim.bench``)."""
+(``models.bench``, ``train.bench``, ``runtime.bench``, ``runtime.bench_server``, ``sim.bench``,
+``robots.bench``)."""
 
 from __future__ import annotations
 
 import argparse
 import importlib
 
-BENCHES: tuple[str, ...] = ("inference", "train", "runtime", "server", "sim")
+BENCHES: tuple[str, ...] = ("inference", "train", "runtime", "server", "sim", "robot")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
