@@ -100,38 +100,43 @@ def _cobotmagic_source(args: argparse.Namespace) -> tuple[Any, str, float | None
     return robot, args.task, args.episode_seconds, cameras
 
 
+def _kept(recorder: Any, config: Any) -> str:
+    s = recorder.summary
+    n = s.total_episodes if s is not None else 0
+    return f"{config.dataset} holds the {n} episodes kept (not the one in progress, if any; a rerun appends)"
+
+
 def record_command(args: argparse.Namespace) -> int:
     from tvfdit.config import ConfigError
     from tvfdit.data.errors import UnsafeOutputError
+    from tvfdit.robots.record_ui import percentiles_ms
     from tvfdit.robots.recorder import Recorder, RecorderConfig
 
     make = _sim_source if args.robot == "sim" else _cobotmagic_source
     source, prompt, default_s, cameras = make(args)
-    seconds = args.episode_seconds if args.episode_seconds is not None else default_s
     try:
-        config = RecorderConfig(
-            dataset=args.dataset, task=prompt, episodes=args.episodes, max_episode_s=seconds,
-            auto=args.no_keys, seed=args.seed, realtime=args.robot != "sim" or args.realtime,
-            display=not args.no_display, reset_episodes=args.robot == "sim",
-        )  # fmt: skip
-    except ValueError as err:
-        raise ConfigError(str(err)) from err
-    recorder = Recorder(source, config, cameras=cameras)
-    try:
-        summary = recorder.run()
-    except (FileExistsError, UnsafeOutputError) as err:
-        raise ConfigError(str(err)) from err
-    except KeyboardInterrupt:
-        s = recorder.summary
-        n = s.total_episodes if s is not None else 0
-        print(
-            f"\ninterrupted; {config.dataset} holds the {n} kept episodes (a rerun appends)", file=sys.stderr
-        )
-        return 130
+        seconds = args.episode_seconds if args.episode_seconds is not None else default_s
+        try:
+            config = RecorderConfig(
+                dataset=args.dataset, task=prompt, episodes=args.episodes, max_episode_s=seconds,
+                auto=args.no_keys, seed=args.seed, realtime=args.robot != "sim" or args.realtime,
+                display=not args.no_display, reset_episodes=args.robot == "sim",
+            )  # fmt: skip
+        except ValueError as err:
+            raise ConfigError(str(err)) from err
+        recorder = Recorder(source, config, cameras=cameras)
+        try:
+            summary = recorder.run()
+        except (FileExistsError, UnsafeOutputError) as err:
+            raise ConfigError(str(err)) from err
+        except KeyboardInterrupt:
+            print(f"\ninterrupted; {_kept(recorder, config)}", file=sys.stderr)
+            return 130
+        except Exception:  # a camera, an arm or the bus failed: what was kept is written; say so
+            print(f"\nthe recording stopped; {_kept(recorder, config)}", file=sys.stderr)
+            raise
     finally:
         source.close()  # the CobotMagic's closes its cameras too
-    from tvfdit.robots.record_ui import percentiles_ms
-
     p50, p99 = percentiles_ms(summary.period_errors_s)
     timing = (
         f"tick period error p50 {p50:.2f} p99 {p99:.2f} ms, {summary.missed} slots missed"

@@ -114,7 +114,9 @@ class KeyReader:
         import tty
 
         if not self.stream.isatty():
-            raise RuntimeError(
+            from tvfdit.config import ConfigError
+
+            raise ConfigError(
                 "the recorder reads its keys from a terminal, and stdin is not one; run it in a terminal, "
                 "or pass --no-keys to start, stop and keep every episode automatically"
             )

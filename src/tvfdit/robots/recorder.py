@@ -182,15 +182,30 @@ def staged_episodes(staging: Path) -> list[int]:
     return sorted(int(p.stem.split("_")[1]) for p in staging.glob("episode_*.npz"))
 
 
-def _savez_fast(f: Any, arrays: dict[str, np.ndarray]) -> None:
+def _write_npy(entry: Any, value: np.ndarray | list[np.ndarray]) -> None:
+    """One ``.npy`` entry; a list of equal frames is written as their stack, frame by frame (no copy
+    of the whole episode in memory, and zlib, which releases the GIL, does most of the work)."""
+    if not isinstance(value, list):
+        np.lib.format.write_array(entry, np.asanyarray(value), allow_pickle=False)
+        return
+    first = value[0]
+    header = {"descr": np.lib.format.dtype_to_descr(first.dtype), "fortran_order": False,
+              "shape": (len(value), *first.shape)}  # fmt: skip
+    np.lib.format.write_array_header_2_0(entry, header)
+    for frame in value:
+        entry.write(np.ascontiguousarray(frame, dtype=first.dtype).data)
+
+
+def _savez_fast(f: Any, arrays: dict[str, np.ndarray | list[np.ndarray]]) -> None:
     """An ``.npz`` at zlib level 1 (``np.load`` reads it): ~3x faster to write than the default."""
     with zipfile.ZipFile(f, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as z:
-        for name, array in arrays.items():
+        for name, value in arrays.items():
             with z.open(f"{name}.npy", "w", force_zip64=True) as entry:
-                np.lib.format.write_array(entry, np.asanyarray(array), allow_pickle=False)
+                _write_npy(entry, value)
 
 
-def stage_episode(staging: Path, index: int, arrays: dict[str, np.ndarray]) -> Path:
+def stage_episode(staging: Path, index: int, arrays: dict[str, np.ndarray | list[np.ndarray]]) -> Path:
+    """Write episode ``index`` whole or not at all (atomic); ``image.*`` may be lists of frames."""
     path = staging / f"episode_{index:06d}.npz"
     atomic_write(path, lambda f: _savez_fast(f, arrays))
     return path
@@ -234,8 +249,8 @@ def write_dataset(config: RecorderConfig, description: RobotDescription, fps: in
 class _Episode:
     """The ticks of the episode being recorded (in memory until kept)."""
 
-    def __init__(self, index: int, cameras: tuple[str, ...]) -> None:
-        self.index = index
+    def __init__(self, index: int, cameras: tuple[str, ...], image_size: tuple[int, int]) -> None:
+        self.index, self.image_size = index, tuple(image_size)
         self.images: dict[str, list[np.ndarray]] = {c: [] for c in cameras}
         self.state: list[np.ndarray] = []
         self.action: list[np.ndarray] = []
@@ -251,6 +266,11 @@ class _Episode:
             img = obs["images"].get(c)
             if img is None:
                 raise KeyError(f"the observation lacks camera {c!r}; it has {sorted(obs['images'])}")
+            if img.shape != (*self.image_size, 3) or img.dtype != np.uint8:
+                raise ValueError(
+                    f"camera {c!r} gave a {img.dtype} {img.shape} frame; the recording takes uint8 "
+                    f"({self.image_size[0]}, {self.image_size[1]}, 3), the robot description's image_size"
+                )
             frames.append(img)
         self.state.append(np.asarray(obs["qpos"], dtype=np.float32))
         self.action.append(np.asarray(action, dtype=np.float32))
@@ -265,8 +285,9 @@ class _Episode:
         repeated = {c: sum(a is b for a, b in itertools.pairwise(v)) for c, v in self.images.items()}
         return EpisodeTiming(self.index, len(self), self.missed, p50, p99, repeated)
 
-    def arrays(self, task: str) -> dict[str, np.ndarray]:
-        out = {f"image.{c}": np.stack(v) for c, v in self.images.items()}
+    def arrays(self, task: str) -> dict[str, np.ndarray | list[np.ndarray]]:
+        """What :func:`stage_episode` writes; the images stay lists of frames (stacked as written)."""
+        out: dict[str, np.ndarray | list[np.ndarray]] = {f"image.{c}": v for c, v in self.images.items()}
         out["state"], out["action"] = np.stack(self.state), np.stack(self.action)
         out["t"] = np.asarray(self.t, dtype=np.float64)
         out["period_error"] = np.asarray(self.period_error, dtype=np.float64)
@@ -366,7 +387,10 @@ class Recorder:
                 if a == "start":
                     if c.reset_episodes:
                         self.source.reset(c.seed + next_index)
-                    episode, ep_start = _Episode(next_index, self.description.cameras), time.perf_counter()
+                    episode, ep_start = (
+                        _Episode(next_index, self.description.cameras, self.description.image_size),
+                        time.perf_counter(),
+                    )
                 elif a == "keep" and episode is not None:
                     self._keep(episode, summary, writers, errors)
                     next_index += 1
