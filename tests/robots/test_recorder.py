@@ -163,3 +163,19 @@ def test_config_is_checked(tmp_path):
         RecorderConfig(tmp_path / "ds", " ", 1)
     with pytest.raises(ConfigError, match="episodes=0"):
         RecorderConfig(tmp_path / "ds", "t", 0)
+
+
+def test_a_camera_that_stops_mid_recording_ends_it_keeping_the_finished_episodes(tmp_path):
+    pytest.importorskip("cv2")
+    from tvfdit.robots.cameras import CameraConfig, CameraError, CameraSet
+
+    cams = [CameraConfig(n, "generated", p, fps=50.0, width=32, height=32, stop_after=75 if p == "top" else None)
+            for n, p in (("cam_high", "top"), ("cam_l", "left_wrist"), ("cam_r", "right_wrist"))]  # fmt: skip
+    with CameraSet(cams, (16, 16)) as cs:
+        cs.wait_ready()
+        rec = Recorder(FakeTeleop(size=16, cameras=cs), _config(tmp_path, 20, 0.3, realtime=True), cameras=cs)
+        with pytest.raises(CameraError, match=r"'cam_high' \(top\) is stale"):
+            rec.run()
+    n = rec.summary.total_episodes
+    assert 1 <= n < 20 and n == len(rec.summary.kept)
+    assert LeRobotV3Dataset(tmp_path / "ds").num_episodes == n

@@ -54,3 +54,14 @@ def test_record_sim_refuses_an_unknown_task(tmp_path, capsys):
     argv = ["record", "--robot", "sim", "--task", "transfer_cub", "--episodes", "1", "--dataset", str(tmp_path / "d"), "--no-keys"]  # fmt: skip
     assert main(argv) == 2
     assert "Did you mean 'transfer_cube'?" in capsys.readouterr().err
+
+
+def test_record_with_keys_needs_a_terminal(tmp_path, capsys, monkeypatch):
+    import io
+
+    monkeypatch.setattr("sys.stdin", io.StringIO(""))
+    argv = ["record", "--robot", "sim", "--task", "transfer_cube", "--episodes", "1", "--dataset", str(tmp_path / "d"), "--no-display"]  # fmt: skip
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "stdin is not one" in err and "--no-keys" in err
+    assert not (tmp_path / "d.staging").exists()  # nothing was recorded: no staging folder left
