@@ -41,6 +41,15 @@ def test_q_quits_and_discards_the_episode_not_kept(before, actions):
     assert s.key("q") == actions and s.phase is Phase.DONE
 
 
+@pytest.mark.parametrize("key", ["e", "E", "\x1b"])
+def test_e_or_esc_is_the_emergency_stop_then_quit(key):
+    s = Session(wanted=2)
+    assert s.key(key) == ["estop", "quit"] and s.phase is Phase.DONE
+    s = Session(wanted=2)
+    _keys(s, " ")
+    assert s.key(key) == ["discard", "estop", "quit"]
+
+
 def test_the_length_cap_stops_for_review_or_keeps_in_auto_mode():
     s = Session(wanted=2)
     assert s.at_cap() == []  # idle: nothing to stop
@@ -65,7 +74,7 @@ def test_status_lines():
     assert lines == [
         "[RECORDING] episode 4  kept 3/10    12.3 s  tick  50.0 Hz  period error p50 1.50 p99 3.94 ms  missed 2",
         "  cameras: top 30.0 fps drop 0  left_wrist  0.0 fps drop 3 STALE",
-        "  keys: space start/stop · k keep · d discard · q quit",
+        "  keys: space start/stop · k keep · d discard · q quit · e/Esc e-stop",
     ]
     quiet = format_status(Phase.IDLE, 0, 0, 1, 0.0, 50.0, [], 0, keys=False)
     assert quiet == [

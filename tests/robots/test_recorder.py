@@ -179,3 +179,29 @@ def test_a_camera_that_stops_mid_recording_ends_it_keeping_the_finished_episodes
     n = rec.summary.total_episodes
     assert 1 <= n < 20 and n == len(rec.summary.kept)
     assert LeRobotV3Dataset(tmp_path / "ds").num_episodes == n
+
+
+def test_the_e_key_calls_the_estop_and_ends_the_session_keeping_what_was_kept(tmp_path):
+    script = {0: " ", 5: "k", 6: " ", 9: "e"}
+    tick = [0]
+
+    def keys() -> list[str]:
+        tick[0] += 1
+        return list(script.get(tick[0] - 1, ""))
+
+    calls = []
+    source = FakeTeleop()
+    rec = Recorder(
+        source, _config(tmp_path, 5, None, auto=False), keys=keys, estop=lambda: calls.append(tick[0])
+    )
+    summary = rec.run()
+    assert calls == [10] and summary.kept == [0] and summary.discarded == 1 and source.stopped
+    assert len(source.logs[2]) == 3  # ticks 6, 7, 8: the e-stop came before tick 9 commanded anything
+    assert LeRobotV3Dataset(tmp_path / "ds").episode(0).length == 5
+
+
+def test_request_stop_ends_the_session_from_another_thread(tmp_path):
+    source = FakeTeleop()
+    rec = Recorder(source, _config(tmp_path, 3, 0.1), on_tick=lambda k, p: k == 7 and rec.request_stop())
+    summary = rec.run()
+    assert summary.kept == [0] and summary.discarded == 1  # episode 1 was under way at tick 8

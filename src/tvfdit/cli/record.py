@@ -94,6 +94,9 @@ def _cobotmagic_source(args: argparse.Namespace) -> tuple[Any, str, float | None
         cameras.wait_ready()
         cls = driver.CobotMagic
         robot = cls.emulated(config, cameras=cameras) if emulated else cls.connect(config, cameras=cameras)
+    except driver.CobotMagicError as e:  # a CAN port down, an arm that does not enable: the fix is named
+        cameras.close()
+        raise ConfigError(str(e)) from e
     except BaseException:
         cameras.close()
         raise
@@ -124,16 +127,31 @@ def record_command(args: argparse.Namespace) -> int:
             )  # fmt: skip
         except ValueError as err:
             raise ConfigError(str(err)) from err
-        recorder = Recorder(source, config, cameras=cameras)
+        hardware = args.robot != "sim"
+        recorder = Recorder(source, config, cameras=cameras, estop=source.estop if hardware else None)
         try:
-            summary = recorder.run()
+            if hardware:  # Ctrl-C: the e-stop (the followers hold), then the session ends
+                from tvfdit.robots.cobotmagic.estop import EStopTrigger
+
+                with EStopTrigger(source.estop, on_estop=recorder.request_stop, keys=False) as trigger:
+                    summary = recorder.run()
+                if trigger.reason is not None:
+                    print(f"emergency stop ({trigger.reason}): the arms hold their position", file=sys.stderr)
+            else:
+                summary = recorder.run()
         except (FileExistsError, UnsafeOutputError) as err:
             raise ConfigError(str(err)) from err
         except KeyboardInterrupt:
             print(f"\ninterrupted; {_kept(recorder, config)}", file=sys.stderr)
             return 130
-        except Exception:  # a camera, an arm or the bus failed: what was kept is written; say so
+        except Exception as err:  # a camera, an arm or the bus failed: what was kept is written; say so
             print(f"\nthe recording stopped; {_kept(recorder, config)}", file=sys.stderr)
+            if hardware:
+                from tvfdit.robots.cobotmagic.driver import EStopActive
+
+                if isinstance(err, EStopActive):  # Ctrl-C's e-stop landed in the middle of a tick
+                    print(f"emergency stop: {err}", file=sys.stderr)
+                    return 130
             raise
     finally:
         source.close()  # the CobotMagic's closes its cameras too

@@ -7,6 +7,8 @@ space     start an episode (idle); stop it (recording) and wait for keep / disca
 k         keep the stopped episode (review); while recording: stop and keep at once
 d         discard the stopped episode (review); while recording: stop and discard
 q         quit: finished (kept) episodes are written; an episode not yet kept is discarded
+e, Esc    emergency stop (a robot that has one: the CobotMagic's followers hold where they are),
+          then quit as ``q`` does; Ctrl-C does the same on the CobotMagic
 ========  =========================================================================
 
 Between episodes the followers keep following the leaders (nothing is recorded), so the operator
@@ -27,7 +29,7 @@ from typing import TextIO
 
 import numpy as np
 
-KEYS_HELP = "space start/stop · k keep · d discard · q quit"
+KEYS_HELP = "space start/stop · k keep · d discard · q quit · e/Esc e-stop"
 
 
 class Phase(str, Enum):
@@ -40,7 +42,7 @@ class Phase(str, Enum):
 @dataclass
 class Session:
     """The recorder's state machine. :meth:`key` and :meth:`at_cap` return the actions the recorder
-    carries out, in order: ``start``, ``stop``, ``keep``, ``discard``, ``quit``. ``wanted``: episodes
+    carries out, in order: ``start``, ``stop``, ``keep``, ``discard``, ``estop``, ``quit``. ``wanted``: episodes
     to keep in this run; ``auto``: start at once, keep at the cap, no keys."""
 
     wanted: int
@@ -77,10 +79,9 @@ class Session:
     def key(self, k: str) -> list[str]:
         k = k.lower()
         p = self.phase
-        if k == "q" and p is not Phase.DONE:
-            return self._go(
-                Phase.DONE, *(["discard"] if p in (Phase.RECORDING, Phase.REVIEW) else []), "quit"
-            )
+        if k in ("q", "e", "\x1b") and p is not Phase.DONE:
+            unkept = ["discard"] if p in (Phase.RECORDING, Phase.REVIEW) else []
+            return self._go(Phase.DONE, *unkept, *(["estop"] if k != "q" else []), "quit")
         if p is Phase.IDLE and k == " ":
             return self._go(Phase.RECORDING, "start")
         if p is Phase.RECORDING:

@@ -300,7 +300,9 @@ class Recorder:
     """Runs one recording session of ``source`` (see the module's docstring). ``keys``: a function
     returning the keys typed since its last call (default: the terminal, unless ``config.auto``);
     ``cameras``: a :class:`tvfdit.robots.cameras.CameraSet` whose rates the display shows;
-    ``on_tick(k, phase)``: a hook after each tick (tests, benchmarks)."""
+    ``on_tick(k, phase)``: a hook after each tick (tests, benchmarks); ``estop``: what the ``e`` key
+    calls (the robot's emergency stop), before the session ends. :meth:`request_stop` (from any
+    thread, e.g. a SIGINT handler's worker) ends the session as ``q`` does."""
 
     def __init__(
         self,
@@ -311,8 +313,11 @@ class Recorder:
         cameras: Any | None = None,
         on_tick: Callable[[int, Phase], None] | None = None,
         display: Display | None = None,
+        estop: Callable[[], None] | None = None,
     ) -> None:
         self.source, self.config = source, config
+        self.estop = estop
+        self._stop_requested = threading.Event()
         self.description = source.description
         self.fps = float(self.description.control_hz)
         self.keys, self.cameras, self.on_tick = keys, cameras, on_tick
@@ -323,6 +328,10 @@ class Recorder:
             raise ConfigError(
                 f"the robot's control rate {self.fps} Hz must be whole (a dataset's fps is an int)"
             )
+
+    def request_stop(self) -> None:
+        """End the session at the next tick, as ``q`` does (thread-safe)."""
+        self._stop_requested.set()
 
     def run(self) -> RecordSummary:
         c, d = self.config, self.description
@@ -383,6 +392,8 @@ class Recorder:
             actions = session.poll()
             for key in self.keys() if self.keys is not None else ():
                 actions += session.key(key)
+            if self._stop_requested.is_set():
+                actions += session.key("q")
             for a in actions:
                 if a == "start":
                     if c.reset_episodes:
@@ -395,6 +406,12 @@ class Recorder:
                     self._keep(episode, summary, writers, errors)
                     next_index += 1
                     episode = None
+                elif a == "estop":
+                    if self.estop is None:
+                        self._message("this robot has no emergency stop: quitting")
+                    else:
+                        self.estop()
+                        self._message("emergency stop: the robot holds; the session ends")
                 elif a == "discard":
                     episode = None
                     self._message(f"episode discarded ({session.discarded} so far)")
