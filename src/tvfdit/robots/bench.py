@@ -20,8 +20,18 @@ from typing import Any
 import numpy as np
 
 
-def bench_recording(seconds: float = 10.0, image_size: int = 224, camera_fps: float = 30.0) -> dict[str, Any]:
+def bench_recording(
+    seconds: float = 10.0,
+    image_size: int = 224,
+    camera_fps: float = 30.0,
+    feedback_timeout_s: float | None = None,
+) -> dict[str, Any]:
+    """``feedback_timeout_s``: the driver's watchdog (None: ``robot.example.toml``'s, 0.1 s); on a busy
+    machine the emulated firmware's threads can be starved for longer, which the watchdog reports."""
+    import dataclasses
+
     from tvfdit.robots.cameras import CameraSet, generated_tables
+    from tvfdit.robots.cobotmagic.config import EXAMPLE, load_config
     from tvfdit.robots.cobotmagic.driver import CobotMagic
     from tvfdit.robots.record_ui import Phase
     from tvfdit.robots.recorder import Recorder, RecorderConfig
@@ -30,7 +40,10 @@ def bench_recording(seconds: float = 10.0, image_size: int = 224, camera_fps: fl
     robot = None
     try:
         cams.wait_ready()
-        robot = CobotMagic.emulated(cameras=cams)
+        robot_config = load_config(EXAMPLE)
+        if feedback_timeout_s is not None:
+            robot_config = dataclasses.replace(robot_config, feedback_timeout_s=feedback_timeout_s)
+        robot = CobotMagic.emulated(robot_config, cameras=cams)
         with tempfile.TemporaryDirectory(prefix="tvfdit-bench-robot-") as tmp:
             config = RecorderConfig(
                 Path(tmp) / "ds",
@@ -79,6 +92,7 @@ def bench_recording(seconds: float = 10.0, image_size: int = 224, camera_fps: fl
         "camera_fps_nominal": camera_fps,
         "image_size": image_size,
         "arms": 4,
+        "feedback_timeout_s": robot_config.feedback_timeout_s,
         "stage_s": round(summary.stage_s, 2),
         "write_dataset_s": round(summary.write_s, 2),
     }

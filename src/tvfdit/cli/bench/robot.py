@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -14,14 +15,30 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seconds", type=float, default=10.0, help="length of the recorded episode")
     p.add_argument("--image-size", type=int, default=224, help="square images stored, px")
     p.add_argument("--camera-fps", type=float, default=30.0, help="the generated cameras' rate")
+    p.add_argument("--feedback-timeout-s", type=float, default=None,
+                   help="the driver's feedback watchdog (default: robot.example.toml's, 0.1 s; a busy "
+                        "machine can starve the emulated arms' threads for longer)")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from tvfdit.robots.bench import bench_recording
+    from tvfdit.robots.cobotmagic.driver import FeedbackTimeout
 
-    r = bench_recording(args.seconds, args.image_size, args.camera_fps)
+    try:
+        r = bench_recording(args.seconds, args.image_size, args.camera_fps, args.feedback_timeout_s)
+    except FeedbackTimeout as e:
+        import os
+
+        load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+        print(
+            f"tvfdit bench robot: the driver's watchdog fired ({e}); the emulated arms run as threads of this "
+            f"process, and the machine is busy (load {load:.1f} on {os.cpu_count()} cores): run it on a "
+            "quieter machine or with a longer --feedback-timeout-s",
+            file=sys.stderr,
+        )
+        return 1
     from tvfdit.hardware import cpu_name
 
     r["cpu"] = cpu_name()
@@ -31,7 +48,8 @@ def run(args: argparse.Namespace) -> int:
     e = r["period_error_ms"]
     print(
         f"recording on the emulated CobotMagic ({r['arms']} arms, {len(r['cameras'])} cameras at "
-        f"{r['camera_fps_nominal']:g} fps), {r['seconds']:g} s at {r['rate_hz']:g} Hz, {r['cpu']}"
+        f"{r['camera_fps_nominal']:g} fps), {r['seconds']:g} s at {r['rate_hz']:g} Hz, {r['cpu']}, "
+        f"feedback watchdog {r['feedback_timeout_s']:g} s"
     )
     print(f"  ticks {r['ticks']}  missed slots {r['missed']}")
     print(f"  tick period error  p50 {e['p50']:.3f}   p99 {e['p99']:.3f}   max {e['max']:.3f} ms")
