@@ -18,6 +18,7 @@ COMMANDS = [
     "demo",
     "experiment",
     "sim",
+    "record",
     "bench",
 ]
 
@@ -29,7 +30,7 @@ def _choices(parser):
 def test_every_command_and_benchmark_is_registered_under_its_name(capsys):
     commands = _choices(build_parser())
     assert list(commands) == COMMANDS
-    assert list(_choices(commands["bench"])) == ["inference", "train", "runtime", "server", "sim"]
+    assert list(_choices(commands["bench"])) == ["inference", "train", "runtime", "server", "sim", "robot"]
     assert main([]) == 2  # no command: the help
 
 
@@ -37,7 +38,7 @@ def test_bench_help_names_the_benchmarks():
     proc = subprocess.run(
         [sys.executable, "-m", "tvfdit", "--help"], capture_output=True, text=True, timeout=60
     )
-    assert proc.returncode == 0 and "benchmarks: inference, train, runtime, server, sim" in proc.stdout
+    assert proc.returncode == 0 and "benchmarks: inference, train, runtime, server, sim, robot" in proc.stdout
 
 
 def test_the_parser_imports_no_torch_or_simulator():
