@@ -1,4 +1,5 @@
-"""The recorder: a 10 s recording at 50 Hz reads back with the followers' joints as the state and the
+"""The recorder (on a numpy teleop source; 10 s on the emulated CobotMagic: test_record_cobotmagic.py):
+a recording at 50 Hz reads back with the followers' joints as the state and the
 leaders' as the action; keys keep and discard; a run that fails or is killed mid-episode keeps the
 finished episodes, and a rerun appends."""
 
@@ -34,7 +35,7 @@ def test_camera_keys_are_the_data_layers():
     assert dict(ALOHA_CAMERAS) == CAMERA_KEYS
 
 
-def test_ten_seconds_at_50_hz_with_three_cameras_read_back(tmp_path):
+def test_three_seconds_at_50_hz_with_three_cameras_read_back(tmp_path):
     cv2 = pytest.importorskip("cv2")
     del cv2
     from tvfdit.robots.cameras import CameraSet, generated_tables
@@ -42,10 +43,10 @@ def test_ten_seconds_at_50_hz_with_three_cameras_read_back(tmp_path):
     with CameraSet.from_config(generated_tables(fps=30.0, width=64, height=48), (16, 16)) as cams:
         cams.wait_ready()
         source = FakeTeleop(size=16, cameras=cams)
-        config = _config(tmp_path, 1, 10.0, realtime=True)
+        config = _config(tmp_path, 1, 3.0, realtime=True)
         summary = Recorder(source, config, cameras=cams).run()
     timing = summary.episodes[0]
-    assert timing.ticks + timing.missed == 500  # 10 s of 50 Hz slots
+    assert timing.ticks + timing.missed == 150  # 3 s of 50 Hz slots
     assert summary.total_episodes == 1 and source.stopped
     ds = LeRobotV3Dataset(config.dataset)
     assert ds.fps == 50 and ds.num_episodes == 1 and ds.num_frames == timing.ticks

@@ -296,6 +296,18 @@ class _Episode:
         return out
 
 
+@dataclass
+class _RunState:
+    """What a session's loop carries from tick to tick."""
+
+    next_index: int  # the dataset index of the next episode
+    summary: RecordSummary
+    writers: list[threading.Thread]  # staging threads
+    errors: list[BaseException]  # their failures
+    episode: _Episode | None = None
+    episode_start: float = 0.0
+
+
 class Recorder:
     """Runs one recording session of ``source`` (see the module's docstring). ``keys``: a function
     returning the keys typed since its last call (default: the terminal, unless ``config.auto``);
@@ -374,76 +386,35 @@ class Recorder:
         errors: list[BaseException],
     ) -> None:
         c, period = self.config, 1.0 / self.fps
-        episode: _Episode | None = None
+        run = _RunState(next_index, summary, writers, errors)
         recent: deque[float] = deque(maxlen=int(2 * self.fps))  # the last 2 s of period errors
         starts: deque[float] = deque(maxlen=int(self.fps))  # the last second's tick starts
         t0 = time.perf_counter()
-        k, last_start, ep_start = 0, None, t0
+        k, last_start = 0, None
         while session.phase is not Phase.DONE:
-            deadline = t0 + k * period
             if c.realtime:
-                self._sleep_until(deadline)
+                self._sleep_until(t0 + k * period)  # drift-free: never from the previous tick's time
             start = time.perf_counter()
             error = 0.0 if last_start is None else (start - last_start) - period
             last_start = start
             starts.append(start)
             if k > 0:
                 recent.append(error)
-            actions = session.poll()
-            for key in self.keys() if self.keys is not None else ():
-                actions += session.key(key)
-            if self._stop_requested.is_set():
-                actions += session.key("q")
-            for a in actions:
-                if a == "start":
-                    if c.reset_episodes:
-                        self.source.reset(c.seed + next_index)
-                    episode, ep_start = (
-                        _Episode(next_index, self.description.cameras, self.description.image_size),
-                        time.perf_counter(),
-                    )
-                elif a == "keep" and episode is not None:
-                    self._keep(episode, summary, writers, errors)
-                    next_index += 1
-                    episode = None
-                elif a == "estop":
-                    if self.estop is None:
-                        self._message("this robot has no emergency stop: quitting")
-                    else:
-                        self.estop()
-                        self._message("emergency stop: the robot holds; the session ends")
-                elif a == "discard":
-                    episode = None
-                    self._message(f"episode discarded ({session.discarded} so far)")
+            self._apply(self._actions(session), session, run)
             if session.phase is Phase.DONE:
                 break
-            obs = self.source.observe()
-            action = self.source.teleop_step()
-            if session.phase is Phase.RECORDING and episode is not None:
-                if obs is None:
-                    episode.missed += 1
-                else:
-                    episode.add(obs, action, start - ep_start, error)
-                    summary.period_errors_s.append(error)
-                    summary.ticks += 1
-                if self.cap_ticks is not None and len(episode) + episode.missed >= self.cap_ticks:
-                    for a in session.at_cap():
-                        if a == "keep":
-                            self._keep(episode, summary, writers, errors)
-                            next_index += 1
-                            episode = None
+            self._tick(session, run, start, error)
             if self.on_tick is not None:
                 self.on_tick(k, session.phase)
             if self.display is not None and self.display.due(start):
                 rate = (len(starts) - 1) / (starts[-1] - starts[0]) if len(starts) > 1 else 0.0
-                self._show(session, episode, next_index, start - ep_start, recent, rate)
+                self._show(session, run.episode, run.next_index, start - run.episode_start, recent, rate)
             k += 1
             if c.realtime:
-                now = time.perf_counter()
-                behind = int((now - t0) / period)
+                behind = int((time.perf_counter() - t0) / period)
                 if behind > k:  # finished after later deadlines: those slots are gone
-                    if episode is not None and session.phase is Phase.RECORDING:
-                        episode.missed += behind - k
+                    if run.episode is not None and session.phase is Phase.RECORDING:
+                        run.episode.missed += behind - k
                     summary.missed += behind - k
                     k = behind
             else:
@@ -451,12 +422,59 @@ class Recorder:
         if self.cameras is not None:
             summary.cameras = self.cameras.status()
 
-    def _keep(
-        self, episode: _Episode, summary: RecordSummary, writers: list[threading.Thread], errors: list
-    ) -> None:
+    def _actions(self, session: Session) -> list[str]:
+        """This tick's actions: auto mode's, the keys typed since the last tick, a requested stop."""
+        actions = session.poll()
+        for key in self.keys() if self.keys is not None else ():
+            actions += session.key(key)
+        if self._stop_requested.is_set():
+            actions += session.key("q")
+        return actions
+
+    def _apply(self, actions: list[str], session: Session, run: _RunState) -> None:
+        for a in actions:
+            if a == "start":
+                if self.config.reset_episodes:
+                    self.source.reset(self.config.seed + run.next_index)
+                run.episode = _Episode(run.next_index, self.description.cameras, self.description.image_size)
+                run.episode_start = time.perf_counter()
+            elif a == "keep" and run.episode is not None:
+                self._keep(run)
+            elif a == "estop":
+                if self.estop is None:
+                    self._message("this robot has no emergency stop: quitting")
+                else:
+                    self.estop()
+                    self._message("emergency stop: the robot holds; the session ends")
+            elif a == "discard":
+                run.episode = None
+                self._message(f"episode discarded ({session.discarded} so far)")
+
+    def _tick(self, session: Session, run: _RunState, start: float, error: float) -> None:
+        """Observe, teleoperate, and record the tick if an episode is running (stop it at the cap)."""
+        obs = self.source.observe()
+        action = self.source.teleop_step()
+        ep = run.episode
+        if session.phase is not Phase.RECORDING or ep is None:
+            return
+        if obs is None:
+            ep.missed += 1
+        else:
+            ep.add(obs, action, start - run.episode_start, error)
+            run.summary.period_errors_s.append(error)
+            run.summary.ticks += 1
+        if self.cap_ticks is not None and len(ep) + ep.missed >= self.cap_ticks:
+            self._apply(session.at_cap(), session, run)
+
+    def _keep(self, run: _RunState) -> None:
+        """Stage the running episode in a background thread (the loop keeps ticking)."""
+        episode, summary = run.episode, run.summary
+        assert episode is not None
+        run.episode = None
         if len(episode) == 0:
             self._message("episode has no ticks: nothing kept")
             return
+        run.next_index += 1
         arrays = episode.arrays(self.config.task)
         timing = episode.timing()
         summary.kept.append(episode.index)
@@ -467,12 +485,12 @@ class Recorder:
             try:
                 stage_episode(self.config.staging, episode.index, arrays)
             except BaseException as e:  # reported when the run ends
-                errors.append(e)
+                run.errors.append(e)
             summary.stage_s += time.perf_counter() - t0
 
         t = threading.Thread(target=stage, name=f"stage-episode-{episode.index}")
         t.start()
-        writers.append(t)
+        run.writers.append(t)
         self._message(
             f"episode {episode.index} kept: {len(episode)} ticks ({len(episode) / self.fps:.1f} s), "
             f"missed {episode.missed}, period error p50 {timing.period_error_p50_ms:.2f} "
