@@ -146,6 +146,10 @@ def test_config_tables_are_checked():
         CameraConfig.from_table("cam", {"source": "missing.mp4", "policy_name": "top"})
     with pytest.raises(ConfigError, match="apply to source = 'generated' only"):
         CameraConfig.from_table("cam", {"source": 0, "policy_name": "top", "freeze_after": 3})
+    with pytest.raises(ConfigError, match=r"fps=.30. must be of type int or float"):
+        CameraConfig.from_table("cam", {"source": 0, "policy_name": "top", "fps": "30"})
+    with pytest.raises(ConfigError, match=r"loop=1 must be of type bool"):
+        CameraConfig.from_table("cam", {"source": 0, "policy_name": "top", "loop": 1})
     a = CameraConfig("a", "generated", "top")
     b = CameraConfig("b", "generated", "top")
     with pytest.raises(ConfigError, match=r"\[cameras.b\] and \[cameras.a\] both feed policy camera 'top'"):

@@ -74,6 +74,13 @@ class CameraConfig:
             )
         if not (isinstance(self.source, int | str) and not isinstance(self.source, bool)):
             raise ConfigError(f"{where} source={self.source!r} must be a device index, a path or 'generated'")
+        number = {"fps": (int, float), "width": (int,), "height": (int,), "loop": (bool,),
+                  "freeze_after": (int, type(None)), "stop_after": (int, type(None))}  # fmt: skip
+        for key, types in number.items():
+            v = getattr(self, key)
+            if not isinstance(v, types) or (isinstance(v, bool) and bool not in types):
+                kinds = " or ".join(t.__name__ for t in types if t is not type(None))
+                raise ConfigError(f"{where} {key}={v!r} must be of type {kinds}")
         if not 0 < self.fps <= 1000:
             raise ConfigError(f"{where} fps={self.fps} must be in (0, 1000]")
         if self.width < 2 or self.height < 2:
