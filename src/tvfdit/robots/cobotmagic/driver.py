@@ -112,6 +112,7 @@ class PiperArm:
         self.speed_percent, self.feedback_timeout_s = speed_percent, feedback_timeout_s
         self.enable_timeout_s = enable_timeout_s
         self.sdk: Any = None
+        self.last_sent: tuple[list[int], int] | None = None  # (joints mdeg, gripper um) of the last command
         self._tx = threading.Lock()  # one command group at a time (the SDK shares one tx message)
 
     # ---- connection -----------------------------------------------------------------------
@@ -168,9 +169,11 @@ class PiperArm:
         age = (time.time() if now is None else now) - state.stamp
         if state.stamp == 0.0 or not age <= self.feedback_timeout_s:
             what = "no feedback yet" if state.stamp == 0.0 else f"the newest feedback is {age:.3f} s old"
+            hint = (" (a leader sends its joints only once set up as the teaching arm: the SDK's "
+                    "demo piper_set_master.py)" if self.role == "leader" else "")  # fmt: skip
             raise FeedbackTimeout(
                 f"{self.role} arm on {self.port!r}: {what} (> safety.feedback_timeout_s = "
-                f"{self.feedback_timeout_s} s); check its power and CAN cable (candump {self.port})"
+                f"{self.feedback_timeout_s} s); check its power and CAN cable (candump {self.port}){hint}"
             )
         return state
 
@@ -206,7 +209,8 @@ class PiperArm:
             with self._tx:
                 sdk.EnableArm(7)
             time.sleep(0.02)
-        um = sdk.GetArmGripperMsgs().gripper_state.grippers_angle
+        # the gripper's target: the last one sent (no jump), else its measured stroke
+        um = self.last_sent[1] if self.last_sent else sdk.GetArmGripperMsgs().gripper_state.grippers_angle
         with self._tx:
             sdk.GripperCtrl(int(um), GRIPPER_EFFORT, 0x01, 0)
             sdk.MotionCtrl_2(0x01, 0x01, self.speed_percent, 0x00)
@@ -225,6 +229,7 @@ class PiperArm:
             sdk.MotionCtrl_2(0x01, 0x01, self.speed_percent, 0x00)
             sdk.JointCtrl(*joints)
             sdk.GripperCtrl(um, GRIPPER_EFFORT, 0x01, 0)
+            self.last_sent = (joints, um)
 
     def emergency_stop(self) -> None:
         with self._tx:
@@ -238,13 +243,15 @@ class PiperArm:
 
 class Cameras(Protocol):
     """What :class:`CobotMagic` needs of a camera set (``tvfdit.robots.cameras.CameraSet``):
-    ``names`` (the policy's cameras), ``image_size`` (H, W) and ``read() -> {name: frame}`` where a
-    frame has ``image`` uint8 (H, W, 3)."""
+    ``names`` (the policy's cameras), ``image_size`` (H, W), ``read() -> {name: frame}`` where a
+    frame has ``image`` uint8 (H, W, 3), and ``close()``."""
 
     names: tuple[str, ...]
     image_size: tuple[int, int]
 
     def read(self) -> Mapping[str, Any]: ...
+
+    def close(self) -> None: ...
 
 
 class CobotMagic:
@@ -270,13 +277,16 @@ class CobotMagic:
         self._safety_config = watchdog
         self._estopped = False
         self._tick = 0
+        self._last_sent: np.ndarray | None = None  # (14,) the last command sent, in policy units
+        self._running = False  # enabled and homed by reset()
         self._lock = threading.Lock()  # act / estop: one command at a time
 
     @classmethod
     def connect(
-        cls, config: CobotMagicConfig, cameras: Cameras | None = None, leaders: bool = True
+        cls, config: CobotMagicConfig, cameras: Cameras | None = None, leaders: bool = True, home: bool = True
     ) -> CobotMagic:
-        """Open the CAN ports of the followers (and the leaders) and enable and home the followers."""
+        """Open the CAN ports of the followers (and the leaders); with ``home``, :meth:`reset`: enable
+        and home the followers."""
         names = FOLLOWERS + (LEADERS if leaders else ())
         arms: dict[str, PiperArm] = {}
         try:
@@ -290,7 +300,12 @@ class CobotMagic:
                 arm.close()
             raise
         robot = cls(config, arms, cameras)
-        robot.reset()
+        if home:
+            try:
+                robot.reset()
+            except BaseException:
+                robot.close()
+                raise
         return robot
 
     @classmethod
@@ -320,8 +335,17 @@ class CobotMagic:
 
     def observe(self) -> dict[str, Any]:
         """``{"images", "qpos" (14,), "t_feedback"}``; raises :class:`FeedbackTimeout` when an arm's
-        feedback stopped (the control loop counts it and its watchdog holds)."""
+        feedback stopped, :class:`ArmNotEnabledError` when a follower's motor lost its enable (the
+        control loop counts either and its watchdog holds)."""
         qpos, stamp = self.follower_state()
+        if self._running:
+            for arm in self.followers:
+                off = [i + 1 for i, on in enumerate(arm.enabled()) if not on]
+                if off:
+                    raise ArmNotEnabledError(
+                        f"follower arm on {arm.port!r}: motors {off} are no longer enabled (a fault, or its "
+                        "e-stop button); the commands do nothing until it is reset"
+                    )
         images = {} if self.cameras is None else {n: f.image for n, f in self.cameras.read().items()}
         return {"images": images, "qpos": qpos, "t_feedback": stamp}
 
@@ -349,15 +373,36 @@ class CobotMagic:
         safe = self.safety.step(self._tick, target, qpos, observation_age_s=age)
         self._tick += 1
         if safe.command is not None:
-            for arm, q in zip(self.followers, (safe.command[:7], safe.command[7:])):
-                arm.command(q)
+            self._command(safe.command)
         return safe.command
+
+    def _command(self, command: np.ndarray) -> None:
+        for arm, q in zip(self.followers, (command[:7], command[7:])):
+            arm.command(q)
+        self._last_sent = command.copy()
+
+    def _layer(self, description: Any) -> SafetyLayer:
+        """A safety layer whose first rate limit is against the last command sent, so the commands
+        stay rate-continuous across homing, e-stop and reset, if the arms are within one tick's
+        ``max_delta`` of it; otherwise (an arm that sank after a "damped" e-stop) against the
+        measured position, as a fresh layer does."""
+        layer = SafetyLayer(description, self._safety_config)
+        if self._last_sent is not None:
+            try:
+                qpos, _ = self.follower_state()
+            except FeedbackTimeout:
+                return layer
+            if np.all(np.abs(qpos - self._last_sent) <= np.asarray(self.description.max_delta)):
+                layer.step(0, None, self._last_sent)  # a hold at the last command: the reference
+        return layer
 
     def act(self, action: np.ndarray) -> None:
         """Command both followers (clamped and rate-limited); :class:`EStopActive` after :meth:`estop`."""
         with self._lock:
             if self._estopped:
                 raise EStopActive("emergency stop is latched: the arms hold; call reset() to go on")
+            if not self._running:
+                raise ArmNotEnabledError("the followers are not enabled and homed yet: call reset() first")
             self._send(action)
 
     def teleop_step(self) -> np.ndarray:
@@ -397,32 +442,34 @@ class CobotMagic:
     def reset(self, seed: int | None = None) -> None:
         """Clear the e-stop, enable the followers and home them at ``home.max_speed``."""
         with self._lock:
+            self._running = False
             if self._estopped and self.config.estop == "damped":
                 for arm in self.followers:
                     arm.resume()
                 time.sleep(0.05)
+            self._estopped = False  # an estop() from here on ends the homing
             for arm in self.followers:
                 arm.enable()
-            self._estopped = False
             self._home()
-            self.safety = SafetyLayer(self.description, self._safety_config)
+            self.safety = self._layer(self.description)
+            self._running = True
 
     def _home(self) -> None:
-        """Ramp from the measured position to ``config.home`` at the homing speed, at 50 Hz."""
+        """Ramp from the measured position to ``config.home`` at the homing speed, at 50 Hz; an
+        :meth:`estop` ends it within a tick (:class:`EStopActive`)."""
         c, hz = self.config, self.description.control_hz
         speeds = (c.homing_speed,) * 6 + (1.0,)
-        slow = SafetyLayer(
-            dataclasses.replace(self.description, max_velocity=speeds * 2), self._safety_config
-        )
+        slow = self._layer(dataclasses.replace(self.description, max_velocity=speeds * 2))
         target = np.asarray(c.home, dtype=np.float32)
         deadline = time.monotonic() + c.homing_timeout_s
         tick, next_t = 0, time.monotonic()
         while True:
+            if self._estopped:  # estop() waits for the lock: end the homing at once
+                raise EStopActive("emergency stop during homing: the arms hold; call reset() to go on")
             qpos, stamp = self.follower_state()
             cmd = slow.step(tick, target, qpos, observation_age_s=time.time() - stamp).command
             if cmd is not None:
-                for arm, q in zip(self.followers, (cmd[:7], cmd[7:])):
-                    arm.command(q)
+                self._command(cmd)
             joints = np.r_[0:6, 7:13]
             if (
                 cmd is not None
@@ -444,5 +491,5 @@ class CobotMagic:
         """Disconnect every arm (the followers keep their last target; disable them first to release)."""
         for arm in self.arms.values():
             arm.close()
-        if self.cameras is not None and hasattr(self.cameras, "close"):
+        if self.cameras is not None:
             self.cameras.close()
