@@ -91,9 +91,25 @@ def test_ten_seconds_on_the_emulated_cobotmagic_read_back(tmp_path):
 
 
 def test_bench_robot_json(capsys):
-    assert main(["bench", "robot", "--seconds", "1", "--image-size", "32", "--json"]) == 0
+    # a 0.5 s watchdog, as the driver's tests use: a loaded 2-core machine stalls the emulated arms for longer
+    assert (
+        main(
+            [
+                "bench",
+                "robot",
+                "--seconds",
+                "1",
+                "--image-size",
+                "32",
+                "--feedback-timeout-s",
+                "0.5",
+                "--json",
+            ]
+        )
+        == 0
+    )
     r = json.loads(capsys.readouterr().out)
-    assert r["ticks"] + r["missed"] == 50 and r["arms"] == 4
+    assert r["ticks"] + r["missed"] == 50 and r["arms"] == 4 and r["feedback_timeout_s"] == 0.5
     assert set(r["cameras"]) == {"top", "left_wrist", "right_wrist"}
     for c in r["cameras"].values():
         assert 20 <= c["frames"] <= 40 and c["dropped"] >= 0 and 0.2 < c["repeated_share"] < 0.6
