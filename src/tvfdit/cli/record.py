@@ -146,12 +146,12 @@ def record_command(args: argparse.Namespace) -> int:
             return 130
         except Exception as err:  # a camera, an arm or the bus failed: what was kept is written; say so
             print(f"\nthe recording stopped; {_kept(recorder, config)}", file=sys.stderr)
-            if hardware:
-                from tvfdit.robots.cobotmagic.driver import EStopActive
+            if hardware:  # an arm's fault (feedback stopped, an arm disabled) is one line, as in run
+                from tvfdit.robots.cobotmagic.driver import CobotMagicError, EStopActive
 
-                if isinstance(err, EStopActive):  # Ctrl-C's e-stop landed in the middle of a tick
-                    print(f"emergency stop: {err}", file=sys.stderr)
-                    return 130
+                if isinstance(err, CobotMagicError):
+                    print(f"error: {type(err).__name__}: {err}", file=sys.stderr)
+                    return 130 if isinstance(err, EStopActive) else 1  # the e-stop landed mid-tick
             raise
     finally:
         source.close()  # the CobotMagic's closes its cameras too
