@@ -115,3 +115,54 @@ def test_bench_robot_json(capsys):
         assert 20 <= c["frames"] <= 40 and c["dropped"] >= 0 and 0.2 < c["repeated_share"] < 0.6
     e = r["period_error_ms"]
     assert 0 <= e["p50"] <= e["p99"] <= e["max"]
+
+
+def test_record_cli_on_the_emulated_robot_stops_with_one_line_when_feedback_stops(
+    tmp_path, capsys, monkeypatch
+):
+    """``--config`` with generated cameras; a follower's feedback stops after the first episode: the
+    run ends with exit 1, the fault on one line, and the kept episode in the dataset."""
+    import threading
+
+    text = EXAMPLE.read_text().replace("feedback_timeout_s = 0.1", "feedback_timeout_s = 0.5")
+    head = text[: text.index("[cameras.")]
+    tables = "".join(
+        f'[cameras.{n}]\nsource = "generated"\npolicy_name = "{p}"\nfps = 30\nwidth = 64\nheight = 48\n'
+        for n, p in (
+            ("cam_high", "top"),
+            ("cam_left_wrist", "left_wrist"),
+            ("cam_right_wrist", "right_wrist"),
+        )
+    )
+    toml = tmp_path / "robot.toml"
+    toml.write_text(head + tables)
+    made = []
+    real = CobotMagic.emulated.__func__
+
+    def emulated(cls, config=None, cameras=None, **kw):
+        robot = real(cls, config, cameras, **kw)
+        made.append(robot)
+        return robot
+
+    monkeypatch.setattr(CobotMagic, "emulated", classmethod(emulated))
+    ds_dir = tmp_path / "ds"
+
+    def pause_after_first_episode() -> None:  # the first episode is staged: then the feedback stops
+        while not (tmp_path / "ds.staging" / "episode_000000.npz").exists():
+            threading.Event().wait(0.02)
+        made[0].emulators["left_follower"].feedback_paused.set()
+
+    threading.Thread(target=pause_after_first_episode, daemon=True).start()
+    argv = ["record", "--robot", "cobotmagic-emulated", "--config", str(toml), "--task", "pick up the tube",
+            "--episodes", "5", "--dataset", str(ds_dir), "--no-keys", "--episode-seconds", "0.5",
+            "--image-size", "32", "--no-display"]  # fmt: skip
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert "error: FeedbackTimeout: follower arm on 'can_left" in err
+    ds = LeRobotV3Dataset(ds_dir)
+    assert 1 <= ds.num_episodes < 5 and f"holds the {ds.num_episodes} episodes kept" in err
+    assert (
+        ds.episode(0).length
+        + json.loads((ds_dir / "meta" / "info.json").read_text())["tvfdit"]["episodes"][0]["missed"]
+        == 25
+    )
