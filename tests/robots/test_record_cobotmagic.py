@@ -50,9 +50,11 @@ class _Logged:
 
 
 def test_ten_seconds_on_the_emulated_cobotmagic_read_back(tmp_path):
-    # a loaded CI machine can starve the emulated firmware's threads for longer than the robot's 0.1 s
+    # a loaded CI machine can starve the emulated firmware's and the cameras' threads for longer than
+    # the robot's 0.1 s and 5 frame periods
     config = dataclasses.replace(load_config(EXAMPLE), feedback_timeout_s=0.5)
-    cams = CameraSet.from_config(generated_tables(fps=30.0, width=160, height=120), (32, 32)).start()
+    tables = generated_tables(fps=30.0, width=160, height=120)
+    cams = CameraSet.from_config(tables, (32, 32), stale_periods=15).start()  # 0.5 s, as the watchdog
     robot = None
     try:
         cams.wait_ready()

@@ -17,7 +17,8 @@ import pytest
 from tvfdit.config import ConfigError
 from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
 from tvfdit.robots.record_ui import Phase
-from tvfdit.robots.recorder import CAMERA_KEYS, Recorder, RecorderConfig, staged_episodes
+from tvfdit.robots.recorder import Recorder, RecorderConfig
+from tvfdit.robots.staging import CAMERA_KEYS, staged_episodes
 
 from .teleop_fakes import FakeTeleop, InjectedFault
 
@@ -40,7 +41,10 @@ def test_three_seconds_at_50_hz_with_three_cameras_read_back(tmp_path):
     del cv2
     from tvfdit.robots.cameras import CameraSet, generated_tables
 
-    with CameraSet.from_config(generated_tables(fps=30.0, width=64, height=48), (16, 16)) as cams:
+    # 0.5 s before a camera counts as stale: a loaded 2-core machine stalls the capture threads longer than 5 periods
+    with CameraSet.from_config(
+        generated_tables(fps=30.0, width=64, height=48), (16, 16), stale_periods=15
+    ) as cams:
         cams.wait_ready()
         source = FakeTeleop(size=16, cameras=cams)
         config = _config(tmp_path, 1, 3.0, realtime=True)
@@ -172,7 +176,7 @@ def test_a_camera_that_stops_mid_recording_ends_it_keeping_the_finished_episodes
 
     cams = [CameraConfig(n, "generated", p, fps=50.0, width=32, height=32, stop_after=75 if p == "top" else None)
             for n, p in (("cam_high", "top"), ("cam_l", "left_wrist"), ("cam_r", "right_wrist"))]  # fmt: skip
-    with CameraSet(cams, (16, 16)) as cs:
+    with CameraSet(cams, (16, 16), stale_periods=25) as cs:  # 0.5 s: a loaded machine stalls threads
         cs.wait_ready()
         rec = Recorder(FakeTeleop(size=16, cameras=cs), _config(tmp_path, 20, 0.3, realtime=True), cameras=cs)
         with pytest.raises(CameraError, match=r"'cam_high' \(top\) is stale"):

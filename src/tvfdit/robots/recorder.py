@@ -14,8 +14,9 @@ it missed and counts them), the recorder
 The followers follow the leaders all the time; ticks are recorded only while an episode runs. Keys
 drive the episodes (:mod:`tvfdit.robots.record_ui`).
 
-Whole or nothing: a kept episode goes at once (in a background thread, the loop keeps ticking) to the
-staging folder ``<dataset>.staging/`` as one ``.npz``, written atomically (temporary file + rename).
+Whole or nothing (:mod:`tvfdit.robots.staging`): a kept episode goes at once (in a background
+thread, the loop keeps ticking) to the staging folder ``<dataset>.staging/`` as one ``.npz``, written
+atomically (temporary file + rename).
 When the run ends, for whatever reason short of the process being killed, the dataset is (re)built
 from every staged episode; a killed run's episodes are built in by the next run. The LeRobotDataset
 writer cannot append to an encoded dataset, so the staging folder stays as the dataset's source: a
@@ -31,7 +32,6 @@ import json
 import shutil
 import threading
 import time
-import zipfile
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -41,17 +41,9 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from tvfdit.config import ConfigError
-from tvfdit.fsio import atomic_write, write_json
 from tvfdit.robots.record_ui import CameraLine, Display, KeyReader, Phase, Session, format_status
+from tvfdit.robots.staging import manifest, open_staging, stage_episode, write_dataset
 from tvfdit.runtime.robot import RobotDescription
-
-# policy camera -> dataset key: the data layer's mapping (tvfdit.data.windows.ALOHA_CAMERAS)
-CAMERA_KEYS = {
-    "top": "observation.images.cam_high",
-    "left_wrist": "observation.images.cam_left_wrist",
-    "right_wrist": "observation.images.cam_right_wrist",
-}
-STAGING_VERSION = 1
 
 
 @runtime_checkable
@@ -136,111 +128,6 @@ class RecordSummary:
     cameras: list[Any] = field(default_factory=list)
     stage_s: float = 0.0  # staging the kept episodes (background threads, summed)
     write_s: float = 0.0  # building the dataset from the staged episodes at the end
-
-
-# ---------------------------------------------------------------------------------- staging
-
-
-def _manifest(d: RobotDescription, fps: float) -> dict[str, Any]:
-    return {
-        "version": STAGING_VERSION,
-        "robot": d.name,
-        "fps": fps,
-        "joint_names": list(d.joint_names),
-        "cameras": list(d.cameras),
-        "image_size": list(d.image_size),
-    }
-
-
-def open_staging(config: RecorderConfig, manifest: dict[str, Any]) -> list[int]:
-    """Create or reopen the staging folder; the episode indices staged already (sorted)."""
-    from tvfdit.data.lerobot_v3_write import check_output
-
-    staging = config.staging
-    if config.dataset.exists() and any(config.dataset.iterdir()) and not staging.is_dir():
-        raise FileExistsError(
-            f"{config.dataset} holds a dataset but not its staging folder {staging.name}, the episodes a "
-            "rerun appends to (an encoded dataset cannot be appended to); choose another --dataset"
-        )
-    check_output(config.dataset, overwrite=True, inputs=[staging])
-    staging.mkdir(parents=True, exist_ok=True)
-    path = staging / "manifest.json"
-    if path.exists():
-        old = json.loads(path.read_text())
-        if old != manifest:
-            diff = {k: (old.get(k), v) for k, v in manifest.items() if old.get(k) != v}
-            raise ConfigError(
-                f"cannot append to {config.dataset}: it was recorded with other settings {diff} "
-                "(staged, now); record with the same robot config or into another --dataset"
-            )
-    else:
-        write_json(path, manifest)
-    return staged_episodes(staging)
-
-
-def staged_episodes(staging: Path) -> list[int]:
-    return sorted(int(p.stem.split("_")[1]) for p in staging.glob("episode_*.npz"))
-
-
-def _write_npy(entry: Any, value: np.ndarray | list[np.ndarray]) -> None:
-    """One ``.npy`` entry; a list of equal frames is written as their stack, frame by frame (no copy
-    of the whole episode in memory, and zlib, which releases the GIL, does most of the work)."""
-    if not isinstance(value, list):
-        np.lib.format.write_array(entry, np.asanyarray(value), allow_pickle=False)
-        return
-    first = value[0]
-    header = {"descr": np.lib.format.dtype_to_descr(first.dtype), "fortran_order": False,
-              "shape": (len(value), *first.shape)}  # fmt: skip
-    np.lib.format.write_array_header_2_0(entry, header)
-    for frame in value:
-        entry.write(np.ascontiguousarray(frame, dtype=first.dtype).data)
-
-
-def _savez_fast(f: Any, arrays: dict[str, np.ndarray | list[np.ndarray]]) -> None:
-    """An ``.npz`` at zlib level 1 (``np.load`` reads it): ~3x faster to write than the default."""
-    with zipfile.ZipFile(f, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as z:
-        for name, value in arrays.items():
-            with z.open(f"{name}.npy", "w", force_zip64=True) as entry:
-                _write_npy(entry, value)
-
-
-def stage_episode(staging: Path, index: int, arrays: dict[str, np.ndarray | list[np.ndarray]]) -> Path:
-    """Write episode ``index`` whole or not at all (atomic); ``image.*`` may be lists of frames."""
-    path = staging / f"episode_{index:06d}.npz"
-    atomic_write(path, lambda f: _savez_fast(f, arrays))
-    return path
-
-
-def write_dataset(config: RecorderConfig, description: RobotDescription, fps: int) -> int:
-    """Build ``config.dataset`` from every staged episode (replacing the one there); returns their number."""
-    from tvfdit.data.lerobot_v3_write import LeRobotV3Writer, vector_feature, video_feature
-
-    staging = config.staging
-    indices = staged_episodes(staging)
-    if not indices:
-        return 0
-    h, w = description.image_size
-    a = description.action_dim
-    features = {CAMERA_KEYS[c]: video_feature(h, w) for c in description.cameras}
-    features["observation.state"] = vector_feature(a, description.joint_names)
-    features["action"] = vector_feature(a, description.joint_names)
-    timing = []
-    with LeRobotV3Writer(
-        config.dataset, fps=fps, features=features, robot_type=description.name, overwrite=True,
-        inputs=[staging],
-    ) as writer:  # fmt: skip
-        for i in indices:
-            with np.load(staging / f"episode_{i:06d}.npz", allow_pickle=False) as f:
-                data = {CAMERA_KEYS[c]: f[f"image.{c}"] for c in description.cameras}
-                data["observation.state"] = f["state"]
-                data["action"] = f["action"]
-                writer.add_episode(data, task=str(f["task"]))
-                timing.append(json.loads(str(f["timing"])))
-    info_path = config.dataset / "meta" / "info.json"
-    info = json.loads(info_path.read_text())
-    info["tvfdit"] = {"source": "tvfdit record", "staging": staging.name, "episodes": timing}
-    write_json(info_path, info, indent=4)
-    return len(indices)
 
 
 # ---------------------------------------------------------------------------------- recording
@@ -347,7 +234,7 @@ class Recorder:
 
     def run(self) -> RecordSummary:
         c, d = self.config, self.description
-        staged = open_staging(c, _manifest(d, self.fps))
+        staged = open_staging(c.dataset, c.staging, manifest(d, self.fps))
         summary = self.summary = RecordSummary(c.dataset)
         session = Session(c.episodes, auto=c.auto)
         next_index = staged[-1] + 1 if staged else 0
@@ -368,7 +255,7 @@ class Recorder:
                 for t in writers:
                     t.join()
                 t0 = time.perf_counter()
-                summary.total_episodes = write_dataset(c, d, round(self.fps))
+                summary.total_episodes = write_dataset(c.dataset, c.staging, d, round(self.fps))
                 summary.write_s = time.perf_counter() - t0
                 if summary.total_episodes == 0 and not any(c.staging.glob("episode_*")):
                     shutil.rmtree(c.staging, ignore_errors=True)

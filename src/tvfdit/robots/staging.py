@@ -1,0 +1,130 @@
+"""The recorder's staging folder: kept episodes, each one ``.npz`` written whole or not at all, and
+the LeRobotDataset v3 built from them (:mod:`tvfdit.robots.recorder`).
+
+``<dataset>.staging/`` holds ``manifest.json`` (robot, fps, joints, cameras, image size: what a rerun
+must share to append) and ``episode_NNNNNN.npz`` per kept episode: ``state`` and ``action`` (L, A)
+float32, ``image.<camera>`` (L, H, W, 3) uint8, ``t`` and ``period_error`` (L,) seconds, ``task`` and
+``timing`` (JSON) strings. Each is written to a temporary name and renamed
+(:func:`tvfdit.fsio.atomic_write`).
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tvfdit.config import ConfigError
+from tvfdit.fsio import atomic_write, write_json
+from tvfdit.runtime.robot import RobotDescription
+
+# policy camera -> dataset key: the data layer's mapping (tvfdit.data.windows.ALOHA_CAMERAS)
+CAMERA_KEYS = {
+    "top": "observation.images.cam_high",
+    "left_wrist": "observation.images.cam_left_wrist",
+    "right_wrist": "observation.images.cam_right_wrist",
+}
+STAGING_VERSION = 1
+
+
+def manifest(d: RobotDescription, fps: float) -> dict[str, Any]:
+    return {
+        "version": STAGING_VERSION,
+        "robot": d.name,
+        "fps": fps,
+        "joint_names": list(d.joint_names),
+        "cameras": list(d.cameras),
+        "image_size": list(d.image_size),
+    }
+
+
+def open_staging(dataset: Path, staging: Path, manifest: dict[str, Any]) -> list[int]:
+    """Create or reopen ``staging`` for ``dataset``; the episode indices staged already (sorted)."""
+    from tvfdit.data.lerobot_v3_write import check_output
+
+    if dataset.exists() and any(dataset.iterdir()) and not staging.is_dir():
+        raise FileExistsError(
+            f"{dataset} holds a dataset but not its staging folder {staging.name}, the episodes a "
+            "rerun appends to (an encoded dataset cannot be appended to); choose another --dataset"
+        )
+    check_output(dataset, overwrite=True, inputs=[staging])
+    staging.mkdir(parents=True, exist_ok=True)
+    path = staging / "manifest.json"
+    if path.exists():
+        old = json.loads(path.read_text())
+        if old != manifest:
+            diff = {k: (old.get(k), v) for k, v in manifest.items() if old.get(k) != v}
+            raise ConfigError(
+                f"cannot append to {dataset}: it was recorded with other settings {diff} "
+                "(staged, now); record with the same robot config or into another --dataset"
+            )
+    else:
+        write_json(path, manifest)
+    return staged_episodes(staging)
+
+
+def staged_episodes(staging: Path) -> list[int]:
+    return sorted(int(p.stem.split("_")[1]) for p in staging.glob("episode_*.npz"))
+
+
+def _write_npy(entry: Any, value: np.ndarray | list[np.ndarray]) -> None:
+    """One ``.npy`` entry; a list of equal frames is written as their stack, frame by frame (no copy
+    of the whole episode in memory, and zlib, which releases the GIL, does most of the work)."""
+    if not isinstance(value, list):
+        np.lib.format.write_array(entry, np.asanyarray(value), allow_pickle=False)
+        return
+    first = value[0]
+    header = {"descr": np.lib.format.dtype_to_descr(first.dtype), "fortran_order": False,
+              "shape": (len(value), *first.shape)}  # fmt: skip
+    np.lib.format.write_array_header_2_0(entry, header)
+    for frame in value:
+        entry.write(np.ascontiguousarray(frame, dtype=first.dtype).data)
+
+
+def _savez_fast(f: Any, arrays: dict[str, np.ndarray | list[np.ndarray]]) -> None:
+    """An ``.npz`` at zlib level 1 (``np.load`` reads it): ~3x faster to write than the default."""
+    with zipfile.ZipFile(f, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as z:
+        for name, value in arrays.items():
+            with z.open(f"{name}.npy", "w", force_zip64=True) as entry:
+                _write_npy(entry, value)
+
+
+def stage_episode(staging: Path, index: int, arrays: dict[str, np.ndarray | list[np.ndarray]]) -> Path:
+    """Write episode ``index`` whole or not at all (atomic); ``image.*`` may be lists of frames."""
+    path = staging / f"episode_{index:06d}.npz"
+    atomic_write(path, lambda f: _savez_fast(f, arrays))
+    return path
+
+
+def write_dataset(dataset: Path, staging: Path, description: RobotDescription, fps: int) -> int:
+    """Build ``dataset`` from every episode in ``staging`` (replacing the one there); returns their number."""
+    from tvfdit.data.lerobot_v3_write import LeRobotV3Writer, vector_feature, video_feature
+
+    indices = staged_episodes(staging)
+    if not indices:
+        return 0
+    h, w = description.image_size
+    a = description.action_dim
+    features = {CAMERA_KEYS[c]: video_feature(h, w) for c in description.cameras}
+    features["observation.state"] = vector_feature(a, description.joint_names)
+    features["action"] = vector_feature(a, description.joint_names)
+    timing = []
+    with LeRobotV3Writer(
+        dataset, fps=fps, features=features, robot_type=description.name, overwrite=True,
+        inputs=[staging],
+    ) as writer:  # fmt: skip
+        for i in indices:
+            with np.load(staging / f"episode_{i:06d}.npz", allow_pickle=False) as f:
+                data = {CAMERA_KEYS[c]: f[f"image.{c}"] for c in description.cameras}
+                data["observation.state"] = f["state"]
+                data["action"] = f["action"]
+                writer.add_episode(data, task=str(f["task"]))
+                timing.append(json.loads(str(f["timing"])))
+    info_path = dataset / "meta" / "info.json"
+    info = json.loads(info_path.read_text())
+    info["tvfdit"] = {"source": "tvfdit record", "staging": staging.name, "episodes": timing}
+    write_json(info_path, info, indent=4)
+    return len(indices)
