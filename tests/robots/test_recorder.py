@@ -210,3 +210,14 @@ def test_request_stop_ends_the_session_from_another_thread(tmp_path):
     rec = Recorder(source, _config(tmp_path, 3, 0.1), on_tick=lambda k, p: k == 7 and rec.request_stop())
     summary = rec.run()
     assert summary.kept == [0] and summary.discarded == 1  # episode 1 was under way at tick 8
+
+
+def test_a_session_that_keeps_nothing_new_leaves_the_dataset_as_it_is(tmp_path):
+    Recorder(FakeTeleop(), _config(tmp_path, 1, 0.1)).run()
+    video = next((tmp_path / "ds" / "videos").rglob("*.mp4"))
+    before = video.stat().st_mtime_ns, video.stat().st_ino
+    summary = Recorder(FakeTeleop(), _config(tmp_path, 1, None, auto=False), keys=lambda: ["q"]).run()
+    assert summary.kept == [] and summary.total_episodes == 1
+    assert (video.stat().st_mtime_ns, video.stat().st_ino) == before  # not rebuilt
+    info = json.loads((tmp_path / "ds" / "meta" / "info.json").read_text())
+    assert info["tvfdit"]["staged"] == [0]

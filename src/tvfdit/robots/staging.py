@@ -100,12 +100,13 @@ def stage_episode(staging: Path, index: int, arrays: dict[str, np.ndarray | list
 
 
 def write_dataset(dataset: Path, staging: Path, description: RobotDescription, fps: int) -> int:
-    """Build ``dataset`` from every episode in ``staging`` (replacing the one there); returns their number."""
+    """Build ``dataset`` from every episode in ``staging`` (replacing the one there); returns their number.
+    A dataset already built from exactly these episodes is left as it is (no re-encoding)."""
     from tvfdit.data.lerobot_v3_write import LeRobotV3Writer, vector_feature, video_feature
 
     indices = staged_episodes(staging)
-    if not indices:
-        return 0
+    if not indices or _built_from(dataset) == indices:
+        return len(indices)
     h, w = description.image_size
     a = description.action_dim
     features = {CAMERA_KEYS[c]: video_feature(h, w) for c in description.cameras}
@@ -125,6 +126,19 @@ def write_dataset(dataset: Path, staging: Path, description: RobotDescription, f
                 timing.append(json.loads(str(f["timing"])))
     info_path = dataset / "meta" / "info.json"
     info = json.loads(info_path.read_text())
-    info["tvfdit"] = {"source": "tvfdit record", "staging": staging.name, "episodes": timing}
+    info["tvfdit"] = {
+        "source": "tvfdit record",
+        "staging": staging.name,
+        "staged": indices,
+        "episodes": timing,
+    }
     write_json(info_path, info, indent=4)
     return len(indices)
+
+
+def _built_from(dataset: Path) -> list[int] | None:
+    """The staged episodes ``dataset`` was built from (its ``meta/info.json``), None if unknown."""
+    try:
+        return json.loads((dataset / "meta" / "info.json").read_text())["tvfdit"]["staged"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
