@@ -168,3 +168,31 @@ def test_record_cli_on_the_emulated_robot_stops_with_one_line_when_feedback_stop
         + json.loads((ds_dir / "meta" / "info.json").read_text())["tvfdit"]["episodes"][0]["missed"]
         == 25
     )
+
+
+def test_record_on_the_robot_without_its_can_ports_names_the_bring_up(tmp_path, capsys):
+    toml = tmp_path / "robot.toml"
+    toml.write_text(EXAMPLE.read_text().replace('"can_left"', '"tvfdit_none0"'))
+    argv = ["record", "--robot", "cobotmagic", "--config", str(toml), "--task", "t", "--episodes", "1",
+            "--dataset", str(tmp_path / "ds")]  # fmt: skip
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "CAN port 'tvfdit_none0' does not exist" in err and "ip link set tvfdit_none0 up type can" in err
+    assert not (tmp_path / "ds.staging").exists()
+    assert (
+        main(
+            [
+                "record",
+                "--robot",
+                "cobotmagic",
+                "--task",
+                "t",
+                "--episodes",
+                "1",
+                "--dataset",
+                str(tmp_path / "d"),
+            ]
+        )
+        == 2
+    )
+    assert "needs --config robot.toml" in capsys.readouterr().err

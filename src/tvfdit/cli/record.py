@@ -89,6 +89,14 @@ def _cobotmagic_source(args: argparse.Namespace) -> tuple[Any, str, float | None
         raise ConfigError(
             f"{args.config} has no [cameras.<name>] tables; add one per camera (see {EXAMPLE.name})"
         )
+    if not emulated:  # all four ports (the leaders too: they are recorded) before the cameras start
+        from tvfdit.robots.cobotmagic.config import ARMS
+
+        try:
+            for arm in ARMS:
+                driver.check_can_port(config.can[arm])
+        except driver.CobotMagicError as e:
+            raise ConfigError(str(e)) from e
     cameras = CameraSet.from_config(tables, (args.image_size, args.image_size)).start()
     try:
         cameras.wait_ready()
@@ -97,6 +105,11 @@ def _cobotmagic_source(args: argparse.Namespace) -> tuple[Any, str, float | None
     except driver.CobotMagicError as e:  # a CAN port down, an arm that does not enable: the fix is named
         cameras.close()
         raise ConfigError(str(e)) from e
+    except ImportError as e:  # piper_sdk or python-can, imported when the arms are opened
+        cameras.close()
+        raise ConfigError(
+            f"--robot {args.robot} needs {e.name!r}: pip install 'tvfdit[cobotmagic]' ({e})"
+        ) from e
     except BaseException:
         cameras.close()
         raise
