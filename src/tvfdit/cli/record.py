@@ -18,7 +18,13 @@ ROBOTS = ("sim", "cobotmagic", "cobotmagic-emulated")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("record", help="record leader-follower demonstrations into a LeRobotDataset v3")
+    p = sub.add_parser(
+        "record",
+        help="record leader-follower demonstrations into a LeRobotDataset v3",
+        description="Keys (a foot pedal that types them works the same): space starts an episode and stops "
+        "it, k keeps it, d discards it, q quits, e or Esc is the emergency stop (then quits). Kept episodes "
+        "are written whole; a rerun with the same --dataset appends. Guide: docs/cobotmagic.md.",
+    )
     p.add_argument("--robot", choices=ROBOTS, required=True,
                    help="sim: the ALOHA sim with a scripted leader; cobotmagic: the real robot (--config); "
                         "cobotmagic-emulated: emulated Pipers and generated cameras")  # fmt: skip
