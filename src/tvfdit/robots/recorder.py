@@ -301,13 +301,19 @@ class Recorder:
                 behind = int((time.perf_counter() - t0) / period)
                 if behind > k:  # finished after later deadlines: those slots are gone
                     if run.episode is not None and session.phase is Phase.RECORDING:
-                        run.episode.missed += behind - k
+                        run.episode.missed += self._missed_in_episode(run.episode, behind - k)
                     summary.missed += behind - k
                     k = behind
             else:
                 t0 = time.perf_counter() - k * period
         if self.cameras is not None:
             summary.cameras = self.cameras.status()
+
+    def _missed_in_episode(self, ep: _Episode, slots: int) -> int:
+        """Of ``slots`` missed slots, those inside the episode (its cap ends it at a slot count)."""
+        if self.cap_ticks is None:
+            return slots
+        return min(slots, max(self.cap_ticks - len(ep) - ep.missed - 1, 0))  # - 1: the next tick's slot
 
     def _actions(self, session: Session) -> list[str]:
         """This tick's actions: auto mode's, the keys typed since the last tick, a requested stop."""
