@@ -221,3 +221,17 @@ def test_a_session_that_keeps_nothing_new_leaves_the_dataset_as_it_is(tmp_path):
     assert (video.stat().st_mtime_ns, video.stat().st_ino) == before  # not rebuilt
     info = json.loads((tmp_path / "ds" / "meta" / "info.json").read_text())
     assert info["tvfdit"]["staged"] == [0]
+
+
+def test_slots_missed_at_the_end_of_an_episode_do_not_lengthen_it(tmp_path):
+    import time
+
+    class Slow(FakeTeleop):
+        def teleop_step(self):
+            if self.t == 8:
+                time.sleep(0.07)  # tick 8 of a 10-slot episode overruns by 3 slots
+            return super().teleop_step()
+
+    summary = Recorder(Slow(), _config(tmp_path, 1, 0.2, realtime=True)).run()
+    ep = summary.episodes[0]
+    assert ep.ticks + ep.missed == 10 and ep.ticks >= 9 and summary.missed >= 3
