@@ -28,11 +28,14 @@ from tvfdit.robots.cobotmagic.piper import MILLIDEG_PER_RAD
 # a watchdog of 0.5 s: on a shared 2-core machine the threads can stall for 0.1 s (the example's)
 CONFIG = dataclasses.replace(load_config(EXAMPLE), feedback_timeout_s=0.5)
 HOME = np.asarray(CONFIG.home, np.float32)
+RATE = (
+    100.0  # Hz of the emulated firmware: half the real 200 Hz, half the CPU (4 arms at 200 Hz: 0.4-0.8 core)
+)
 
 
 @pytest.fixture
 def robot():
-    r = emulated_cobotmagic(CONFIG, SyntheticCameras(image_size=(32, 32)), start=CONFIG.home)
+    r = emulated_cobotmagic(CONFIG, SyntheticCameras(image_size=(32, 32)), start=CONFIG.home, rate_hz=RATE)
     yield r
     r.close()
 
@@ -55,7 +58,7 @@ def test_observe_reads_both_followers_at_50_hz_or_more_with_timestamps(robot):
     while time.time() < t_end:
         stamps.add(robot.observe()["t_feedback"])
         time.sleep(0.002)
-    assert len(stamps) >= 50  # fresh feedback at >= 50 Hz (the emulator sends at 200 Hz, if the CPU lets it)
+    assert len(stamps) >= 50  # fresh feedback at >= 50 Hz (the emulator sends at RATE, if the CPU lets it)
     assert sorted(stamps) == sorted(stamps, key=float) and np.diff(sorted(stamps)).max() < 0.1
     assert max(stamps) > time.time() - 0.05
 
@@ -96,7 +99,8 @@ def test_emergency_stop_holds_at_once_and_refuses_commands_until_reset(robot):
     q_stop = emulator_q(robot)[0]
     time.sleep(0.3)
     q_after = emulator_q(robot)[0]
-    assert 0.2 < q_stop < 1.0 and abs(q_after - q_stop) < 0.03  # stopped within ~a tick, not at 1.5
+    # stopped within a tick (0.06 rad at 3 rad/s: the hold is the measured position, a few ms old), not at 1.5
+    assert 0.2 < q_stop < 1.0 and abs(q_after - q_stop) < 0.06
     assert all(robot.emulators["left_follower"].enabled)  # holding: the motors stay on
     with pytest.raises(EStopActive, match="reset"):
         robot.act(target)
@@ -109,7 +113,7 @@ def test_emergency_stop_holds_at_once_and_refuses_commands_until_reset(robot):
 
 def test_damped_emergency_stop_uses_the_firmware_stop():
     config = dataclasses.replace(CONFIG, estop="damped")
-    r = emulated_cobotmagic(config, start=config.home)
+    r = emulated_cobotmagic(config, start=config.home, rate_hz=RATE)
     try:
         r.estop()
         time.sleep(0.05)
@@ -117,9 +121,17 @@ def test_damped_emergency_stop_uses_the_firmware_stop():
         assert emu.estopped and [c.values[0] for c in emu.commands if c.can_id == 0x150] == [0x01]
         with pytest.raises(EStopActive):
             r.act(HOME)
-        r.reset()  # EmergencyStop(0x02), then enable again
+        emu.q[1] -= 0.15 * MILLIDEG_PER_RAD  # the arm sank after the firmware's stop (not emulated)
+        time.sleep(0.05)
+        n = len(emu.commands)
+        r.reset()  # EmergencyStop(0x02), then enable again, then home from where the arm is
         assert not emu.estopped and all(emu.enabled)
         assert r.arms["left_follower"].sdk.GetArmStatus().arm_status.arm_status == 0x00
+        homing = [c.values[1] for c in list(emu.commands)[n:] if c.can_id == 0x155]  # joint 2
+        sank = (HOME[1] - 0.15) * MILLIDEG_PER_RAD
+        step = 0.5 / 50 * MILLIDEG_PER_RAD  # home.max_speed 0.5 rad/s per 50 Hz tick
+        assert abs(homing[0] - sank) <= step + 1  # from the sunk position, not back at once
+        assert abs(homing[-1] - HOME[1] * MILLIDEG_PER_RAD) < 1 and len(homing) > 12  # ramped home
     finally:
         r.close()
 
@@ -180,7 +192,7 @@ def test_a_follower_that_loses_its_enable_is_reported(robot):
 
 
 def test_estop_during_homing_ends_it_at_once():
-    r = emulated_cobotmagic(CONFIG, home=False)  # from the Piper's zero pose, 0.3 rad from home
+    r = emulated_cobotmagic(CONFIG, home=False, rate_hz=RATE)  # from the Piper's zero pose, 0.3 rad from home
     try:
         with pytest.raises(ArmNotEnabledError, match="call reset"):
             r.act(HOME)  # not enabled and homed yet
@@ -190,5 +202,19 @@ def test_estop_during_homing_ends_it_at_once():
         q = emulator_q(r)[1]
         time.sleep(0.2)
         assert 0.03 < q < 0.17 and abs(emulator_q(r)[1] - q) < 0.02  # stopped on the way, holding
+    finally:
+        r.close()
+
+
+def test_the_rate_bound_is_per_tick_of_the_control_rate():
+    r = emulated_cobotmagic(CONFIG, start=CONFIG.home, control_hz=25.0, rate_hz=RATE)
+    try:
+        assert r.description.max_delta[0] == pytest.approx(3.0 / 25)
+        target = HOME.copy()
+        target[0] = 2.0
+        r.act(target)
+        time.sleep(0.05)
+        sent = [c.values[0] for c in r.emulators["left_follower"].commands if c.can_id == 0x155][-1]
+        assert sent == round(0.12 * MILLIDEG_PER_RAD)  # home's joint 1 is 0: one 25 Hz tick at 3 rad/s
     finally:
         r.close()
