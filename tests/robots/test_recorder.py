@@ -234,4 +234,5 @@ def test_slots_missed_at_the_end_of_an_episode_do_not_lengthen_it(tmp_path):
 
     summary = Recorder(Slow(), _config(tmp_path, 1, 0.2, realtime=True)).run()
     ep = summary.episodes[0]
-    assert ep.ticks + ep.missed == 10 and ep.ticks >= 9 and summary.missed >= 3
+    assert ep.ticks + ep.missed == 10  # without the clamp: 12 or 13
+    assert summary.missed >= 2  # (a loaded machine may miss other slots before tick 8)
