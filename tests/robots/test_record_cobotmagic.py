@@ -121,13 +121,8 @@ def test_bench_robot_json(capsys):
     assert 0 <= e["p50"] <= e["p99"] <= e["max"]
 
 
-def test_record_cli_on_the_emulated_robot_stops_with_one_line_when_feedback_stops(
-    tmp_path, capsys, monkeypatch
-):
-    """``--config`` with generated cameras; a follower's feedback stops after the first episode: the
-    run ends with exit 1, the fault on one line, and the kept episode in the dataset."""
-    import threading
-
+def _emulated_toml(tmp_path):
+    """The example robot.toml with a 0.5 s watchdog (a loaded machine) and three generated cameras."""
     text = EXAMPLE.read_text().replace("feedback_timeout_s = 0.1", "feedback_timeout_s = 0.5")
     head = text[: text.index("[cameras.")]
     tables = "".join(
@@ -140,6 +135,17 @@ def test_record_cli_on_the_emulated_robot_stops_with_one_line_when_feedback_stop
     )
     toml = tmp_path / "robot.toml"
     toml.write_text(head + tables)
+    return toml
+
+
+def test_record_cli_on_the_emulated_robot_stops_with_one_line_when_feedback_stops(
+    tmp_path, capsys, monkeypatch
+):
+    """``--config`` with generated cameras; a follower's feedback stops after the first episode: the
+    run ends with exit 1, the fault on one line, and the kept episode in the dataset."""
+    import threading
+
+    toml = _emulated_toml(tmp_path)
     made = []
     real = CobotMagic.emulated.__func__
 
@@ -198,3 +204,27 @@ def test_record_on_the_robot_without_its_can_ports_names_the_bring_up(tmp_path, 
         == 2
     )
     assert "needs --config robot.toml" in capsys.readouterr().err
+
+
+def test_sigint_while_recording_is_the_estop_and_keeps_the_finished_episodes(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    ds_dir = tmp_path / "ds"
+    argv = ["record", "--robot", "cobotmagic-emulated", "--config", str(_emulated_toml(tmp_path)), "--task", "t",
+            "--episodes", "20", "--dataset", str(ds_dir), "--no-keys", "--episode-seconds", "0.5",
+            "--image-size", "32", "--no-display"]  # fmt: skip
+    p = subprocess.Popen([sys.executable, "-m", "tvfdit", *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)  # fmt: skip
+    staged = tmp_path / "ds.staging" / "episode_000001.npz"
+    end = time.monotonic() + 120
+    while not staged.exists() and p.poll() is None and time.monotonic() < end:
+        time.sleep(0.05)
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
+    assert "emergency stop (SIGINT): the arms hold their position" in err
+    n = LeRobotV3Dataset(ds_dir).num_episodes
+    assert 2 <= n < 20 and f"now holds {n} episodes" in out

@@ -147,6 +147,7 @@ def record_command(args: argparse.Namespace) -> int:
         except ValueError as err:
             raise ConfigError(str(err)) from err
         hardware = args.robot != "sim"
+        estopped = False
         recorder = Recorder(source, config, cameras=cameras, estop=source.estop if hardware else None)
         try:
             if hardware:  # Ctrl-C: the e-stop (the followers hold), then the session ends
@@ -154,7 +155,8 @@ def record_command(args: argparse.Namespace) -> int:
 
                 with EStopTrigger(source.estop, on_estop=recorder.request_stop, keys=False) as trigger:
                     summary = recorder.run()
-                if trigger.reason is not None:
+                estopped = trigger.reason is not None
+                if estopped:
                     print(f"emergency stop ({trigger.reason}): the arms hold their position", file=sys.stderr)
             else:
                 summary = recorder.run()
@@ -184,4 +186,4 @@ def record_command(args: argparse.Namespace) -> int:
         f"kept {len(summary.kept)} episodes (discarded {summary.discarded}); {config.dataset} now holds "
         f"{summary.total_episodes} episodes; {timing}"
     )
-    return 0
+    return 130 if estopped else 0  # as tvfdit run: an e-stop ends the command with 130
