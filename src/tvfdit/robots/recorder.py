@@ -247,6 +247,7 @@ class Recorder:
                 self.keys = reader.poll
             self._loop(session, summary, next_index, writers, errors)
         finally:
+            summary.discarded = session.discarded
             if reader is not None:
                 reader.__exit__(None, None, None)
             try:
@@ -261,7 +262,6 @@ class Recorder:
                     shutil.rmtree(c.staging, ignore_errors=True)
         if errors:
             raise RuntimeError(f"staging an episode failed: {errors[0]}") from errors[0]
-        summary.discarded = session.discarded
         return summary
 
     def _loop(
