@@ -1,1 +1,1 @@
-"""Hardware robots: the CobotMagic (AgileX Piper) driver and its cameras."""
+"""Hardware robots: the CobotMagic (AgileX Piper) driver, its cameras, and the leader-follower recorder."""
