@@ -156,12 +156,15 @@ def load_physics(xml: str | SceneXML, visual_mesh_mm: float = VISUAL_MESH_MM) ->
 
 
 def set_object_poses(physics: Any, poses: dict[str, np.ndarray]) -> None:
-    """Write each object's 7-D pose into the free joint's ``qpos`` (and zero its velocity)."""
+    """Write each object's 7-D pose into the free joint's ``qpos`` (and zero its velocity); a pose of
+    n < 7 values goes to the n one-dof joints that start at the named one (a body that only slides:
+    the granules of ``powder_transfer``)."""
     for joint, pose in poses.items():
         jid = physics.model.name2id(joint, "joint")
         adr, vadr = physics.model.jnt_qposadr[jid], physics.model.jnt_dofadr[jid]
-        physics.data.qpos[adr : adr + 7] = pose
-        physics.data.qvel[vadr : vadr + 6] = 0.0
+        n = len(pose)
+        physics.data.qpos[adr : adr + n] = pose
+        physics.data.qvel[vadr : vadr + (6 if n == 7 else n)] = 0.0
 
 
 # The welds' impedance in the XML (solimp ".25 .25 0.001") is too soft for the arms' joint friction

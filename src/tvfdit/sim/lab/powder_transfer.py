@@ -178,8 +178,10 @@ def _tube_geoms() -> str:
 def _granule_bodies() -> str:
     inertia = 0.4 * GRANULE_MASS * GRANULE_R**2
     return "\n".join(
-        f'<body name="granule_{i}" pos="0 0 {-1 - i}">'
-        f'<joint name="granule_{i}_joint" type="free" damping="1e-4"/>'
+        f'<body name="granule_{i}">'
+        f'<joint name="granule_{i}_joint" type="slide" axis="1 0 0" damping="1e-4"/>'
+        f'<joint name="granule_{i}_y" type="slide" axis="0 1 0" damping="1e-4"/>'
+        f'<joint name="granule_{i}_z" type="slide" axis="0 0 1" damping="1e-4"/>'
         f'<inertial pos="0 0 0" mass="{GRANULE_MASS}" diaginertia="{_f((inertia,) * 3)}"/>'
         f'<geom name="granule_{i}" {_GRANULE}/></body>'
         for i in range(N_GRANULES)
@@ -265,11 +267,9 @@ def settled_granules(seed: int) -> np.ndarray:
     centres[:, :2] += rng.uniform(-0.0002, 0.0002, (N_GRANULES, 2))  # gaps >= 0.2 mm: never overlapping
     model = _settle_model()
     data = mujoco.MjData(model)
-    data.qpos.reshape(N_GRANULES, 7)[:] = np.concatenate(
-        [centres, np.tile([1.0, 0, 0, 0], (N_GRANULES, 1))], 1
-    )
+    data.qpos.reshape(N_GRANULES, 3)[:] = centres
     mujoco.mj_step(model, data, SETTLE_STEPS)
-    return data.qpos.reshape(N_GRANULES, 7)[:, :3].copy()
+    return data.qpos.reshape(N_GRANULES, 3).copy()
 
 
 # ------------------------------------------------------------------------------ poses
@@ -475,7 +475,7 @@ class PowderTransfer(LabTask):
             "bowl_joint": np.r_[bx, by, 0.0, up],
         }
         for i, g in enumerate(settled_granules(seed)):
-            poses[f"granule_{i}_joint"] = np.r_[g + np.array([bx, by, 0.0]), up]
+            poses[f"granule_{i}_joint"] = g + np.array([bx, by, 0.0])
         return poses
 
     def progress(self, physics: Any) -> Progress:
