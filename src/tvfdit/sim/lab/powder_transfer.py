@@ -397,6 +397,15 @@ SCOOP_TILT, CARRY_TILT, POUR_TILT = 25.0, -8.0, 30.0  # spoon tilts, degrees tip
 # pitches 45 + tilt: 90 is the wrist's singularity, past which the mocap scene's weld blows up)
 
 
+def _tip_clear(tilt: float) -> float:
+    """The tip's height above the bowl's bottom at which the spoon tilted ``tilt`` degrees tip down
+    (negative: tip up) just clears the bowl's floor: the dish's back edge 1 mm above it, and never
+    lower than the scoop's own height."""
+    back = 2 * DISH_IN[0] + DISH_WALL  # the dish's back bottom edge, behind the tip
+    a = np.radians(tilt)
+    return max(BOWL_FLOOR + 0.0015, BOWL_FLOOR + 0.001 + DISH_FLOOR * np.cos(a) - back * np.sin(a))
+
+
 def _spoon_path() -> list[tuple[int, str, np.ndarray, float]]:
     """The spoon's path after the first check: (step, ``"bowl"`` or ``"mouth"``, its tip's offset
     from the bowl's centre or the tube mouth's, tilt in degrees tip down). It waits above the
@@ -404,7 +413,7 @@ def _spoon_path() -> list[tuple[int, str, np.ndarray, float]]:
     is and re-aims the scoop at the bowl's centreline). A tilt turns about the tip in several
     short moves (between two waypoints the hand goes straight, which would swing the tip); the
     granules roll off the tip towards -x, so it pours from just behind the mouth's centre, low."""
-    floor, rim = BOWL_FLOOR + 0.0015, BOWL_HEIGHT
+    floor, rim = BOWL_FLOOR + 0.0005, BOWL_HEIGHT
     enter, end = -0.016, -BOWL_IN[0] + 0.0015  # just short of the granules (slow, so low), the far end
     a = ABOVE_BOWL
     path = [
@@ -412,14 +421,11 @@ def _spoon_path() -> list[tuple[int, str, np.ndarray, float]]:
         (a, "bowl", v(enter, 0, rim + 0.03), SCOOP_TILT),  # settled: seen and re-aimed
         (a + 20, "bowl", v(enter, 0, floor), SCOOP_TILT),  # tip at the bottom
         (a + 75, "bowl", v(end, 0, floor), SCOOP_TILT),  # push the granules to the far wall
-        *(  # turn tip up about the tip against the far wall, quickly: a dish sloping tip down spills
-            (
-                a + 75 + 10 * k,
-                "bowl",
-                v(end - 0.001, 0, floor + 0.002 * (k - 1)),
-                SCOOP_TILT + (CARRY_TILT - SCOOP_TILT) * k / 2,
-            )
-            for k in (1, 2)
+        *(  # turn tip up against the far wall, quickly (a dish sloping tip down spills), its
+            # tip rising so that the dish's back edge stays just above the bowl's floor
+            (a + 75 + 5 * k, "bowl", v(end, 0, _tip_clear(tilt)), tilt)
+            for k in (1, 2, 3, 4)
+            for tilt in [SCOOP_TILT + (CARRY_TILT - SCOOP_TILT) * k / 4]
         ),
         (a + 105, "bowl", v(end, 0, floor + 0.008), CARRY_TILT),
         (a + 135, "bowl", v(end, 0, rim + 0.04), CARRY_TILT),  # lift, tip up
