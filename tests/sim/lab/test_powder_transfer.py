@@ -11,6 +11,7 @@ from tvfdit.sim import scenes
 from tvfdit.sim.aloha import AlohaSim, SimConfig
 from tvfdit.sim.expert import ScriptedExpert
 from tvfdit.sim.lab import powder_transfer as pt
+from tvfdit.sim.waypoints import rotate
 
 TASK = "powder_transfer"
 SEEDS = (1, 4)  # the expert succeeds on both (and on most seeds: see the task's report)
@@ -48,6 +49,55 @@ def test_seed_fixes_the_scene(sim: AlohaSim) -> None:
     assert np.all(local[:, 2] > pt.BOWL_FLOOR) and np.all(local[:, 2] < pt.BOWL_HEIGHT)
     assert scenes.task_spec(TASK).objects == ("tube_joint", "spoon_joint")
     assert pt.TASK.prompts["concise"] == "put powder into a tube."
+
+
+def test_granules_slide_without_turning(sim: AlohaSim) -> None:
+    """Each granule has three slide joints (no rotation): its 3-D start position goes through
+    ``set_object_poses`` to exactly those joints, and it never turns."""
+    model = sim.physics.model
+    for i in range(pt.N_GRANULES):
+        b = model.name2id(f"granule_{i}", "body")
+        assert model.body_dofnum[b] == 3 and model.body_jntnum[b] == 3
+        j = model.body_jntadr[b]
+        assert list(model.jnt_type[j : j + 3]) == [2, 2, 2]  # mjJNT_SLIDE
+    poses = pt.TASK.sample_poses(3)
+    sim.reset(3)
+    np.testing.assert_array_equal(_granules(sim), [poses[f"granule_{i}_joint"] for i in range(pt.N_GRANULES)])
+    # a short pose zeroes only its own joints' velocities
+    vadr = [model.jnt_dofadr[model.name2id(f"granule_{i}_joint", "joint")] for i in (0, 1)]
+    sim.physics.data.qvel[vadr[0] : vadr[0] + 6] = 1.0
+    scenes.set_object_poses(sim.physics, {"granule_0_joint": poses["granule_0_joint"]})
+    np.testing.assert_array_equal(sim.physics.data.qvel[vadr[0] : vadr[0] + 3], 0.0)
+    np.testing.assert_array_equal(sim.physics.data.qvel[vadr[1] : vadr[1] + 3], 1.0)
+    sim.reset(3)
+    home = np.asarray(sim.description.home, dtype=np.float32)
+    for _ in range(10):
+        sim.act(home)
+    quats = sim.physics.data.xquat[[model.name2id(f"granule_{i}", "body") for i in range(pt.N_GRANULES)]]
+    np.testing.assert_array_equal(quats, np.tile([1.0, 0, 0, 0], (pt.N_GRANULES, 1)))
+
+
+def test_the_turn_tip_up_clears_the_bowl_floor() -> None:
+    """While the spoon turns tip up in the bowl, the dish's back bottom edge stays 1 mm or more
+    above the bowl's floor (it dug in and flung the granules out), exactly 1 mm once it binds."""
+    back = np.array([pt.DISH_IN[0] + pt.DISH_WALL, 0.0, -pt.DISH_FLOOR])  # in the spoon's frame
+
+    def edge_z(tip_z: float, tilt: float) -> float:
+        p, q = pt._spoon_at(np.array([0.0, 0.0, tip_z]), tilt)
+        return float((p + rotate(q, back))[2])
+
+    assert edge_z(pt._tip_clear(-8.0), -8.0) == pytest.approx(pt.BOWL_FLOOR + 0.001, abs=1e-9)
+    # by hand: 4 mm floor + 1 mm + the floor plate's 2 mm + the 38.5 mm dish's rise at 8 degrees
+    assert pt._tip_clear(-8.0) == pytest.approx(
+        0.005 + 0.002 * np.cos(np.radians(8)) + 0.0385 * np.sin(np.radians(8))
+    )
+    assert pt._tip_clear(pt.SCOOP_TILT) == pytest.approx(pt.BOWL_FLOOR + 0.0015)  # tip down: its own floor
+    turning = [
+        (off, tilt) for t, base, off, tilt in pt._spoon_path() if base == "bowl" and off[2] < pt.BOWL_HEIGHT
+    ]
+    assert any(tilt <= 0 for _, tilt in turning)
+    for off, tilt in turning:
+        assert edge_z(off[2], tilt) >= pt.BOWL_FLOOR + 0.001 - 1e-9, (off, tilt)
 
 
 def test_doing_nothing_reaches_no_stage(sim: AlohaSim) -> None:

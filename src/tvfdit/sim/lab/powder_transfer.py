@@ -11,8 +11,9 @@ Objects (metres; world frame: x to the right arm, y away from the robots' bases,
   about 3 cm above the dish, a foot under its end), seeded place and a small seeded yaw;
 - a heavy rectangular bowl (130 x 52 mm inside, 18 mm walls: 10 mm on either side of the spoon's
   dish, so that it cannot clip a wall) at a seeded place behind the spoon, holding
-  :data:`N_GRANULES` granules: rigid spheres of radius 3.5 mm (0.3 g, their free joints
-  damped so that they slide rather than roll, like a powder, and come to rest), a jittered lattice
+  :data:`N_GRANULES` granules: rigid spheres of radius 3.5 mm (0.3 g) on three damped slide
+  joints each instead of a free joint (they slide but never roll, like a powder, and come to rest;
+  120 degrees of freedom instead of 240: a 20 ms control step takes about 5 ms, not 7.7), a jittered lattice
   in the bowl's far (-x) part, settled in a small model of the bowl alone
   (:func:`settled_granules`), so that the episode starts at rest.
 
@@ -34,8 +35,10 @@ grasps the tube, lifts it out of the holder and holds it upright at :data:`HOLD`
 seen, and every later pose is planned as a pose of the held object (the hand follows through the
 grasp it really has): the spoon goes over the bowl tilted 25 degrees tip down and waits there until
 the hand has settled; a second check sees it and re-aims the scoop at the bowl's centreline; the tip
-goes down just short of the granules, pushes them slowly to the far wall, turns tip up about its tip
-against that wall, lifts and carries them over the tube (:func:`_spoon_path`); at the later checks
+goes down just short of the granules, 0.5 mm above the bowl's floor (the arm's compliance lets it
+ride up over the granules), pushes them slowly to the far wall, turns tip up against that wall in
+four quick moves, the tip rising so that the dish's back edge clears the floor
+(:func:`_tip_clear`), lifts and carries them over the tube (:func:`_spoon_path`); at the later checks
 the tube's mouth and the spoon in the hand are seen again, the spoon's tip is aimed just over the
 mouth and the spoon tilts to 30 degrees about its tip to pour, re-aimed twice on the way.
 """
