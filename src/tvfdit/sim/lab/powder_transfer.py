@@ -11,8 +11,9 @@ Objects (metres; world frame: x to the right arm, y away from the robots' bases,
   about 3 cm above the dish, a foot under its end), seeded place and a small seeded yaw;
 - a heavy rectangular bowl (130 x 52 mm inside, 18 mm walls: 10 mm on either side of the spoon's
   dish, so that it cannot clip a wall) at a seeded place behind the spoon, holding
-  :data:`N_GRANULES` granules: rigid spheres of radius 3.5 mm (0.3 g, their free joints
-  damped so that they slide rather than roll, like a powder, and come to rest), a jittered lattice
+  :data:`N_GRANULES` granules: rigid spheres of radius 3.5 mm (0.3 g) on three damped slide
+  joints each instead of a free joint (they slide but never roll, like a powder, and come to rest;
+  120 degrees of freedom instead of 240: a 20 ms control step takes about 5 ms, not 7.7), a jittered lattice
   in the bowl's far (-x) part, settled in a small model of the bowl alone
   (:func:`settled_granules`), so that the episode starts at rest.
 
@@ -34,8 +35,10 @@ grasps the tube, lifts it out of the holder and holds it upright at :data:`HOLD`
 seen, and every later pose is planned as a pose of the held object (the hand follows through the
 grasp it really has): the spoon goes over the bowl tilted 25 degrees tip down and waits there until
 the hand has settled; a second check sees it and re-aims the scoop at the bowl's centreline; the tip
-goes down just short of the granules, pushes them slowly to the far wall, turns tip up about its tip
-against that wall, lifts and carries them over the tube (:func:`_spoon_path`); at the later checks
+goes down just short of the granules, 0.5 mm above the bowl's floor (the arm's compliance lets it
+ride up over the granules), pushes them slowly to the far wall, turns tip up against that wall in
+four quick moves, the tip rising so that the dish's back edge clears the floor
+(:func:`_tip_clear`), lifts and carries them over the tube (:func:`_spoon_path`); at the later checks
 the tube's mouth and the spoon in the hand are seen again, the spoon's tip is aimed just over the
 mouth and the spoon tilts to 30 degrees about its tip to pour, re-aimed twice on the way.
 """
@@ -178,8 +181,10 @@ def _tube_geoms() -> str:
 def _granule_bodies() -> str:
     inertia = 0.4 * GRANULE_MASS * GRANULE_R**2
     return "\n".join(
-        f'<body name="granule_{i}" pos="0 0 {-1 - i}">'
-        f'<joint name="granule_{i}_joint" type="free" damping="1e-4"/>'
+        f'<body name="granule_{i}">'
+        f'<joint name="granule_{i}_joint" type="slide" axis="1 0 0" damping="1e-4"/>'
+        f'<joint name="granule_{i}_y" type="slide" axis="0 1 0" damping="1e-4"/>'
+        f'<joint name="granule_{i}_z" type="slide" axis="0 0 1" damping="1e-4"/>'
         f'<inertial pos="0 0 0" mass="{GRANULE_MASS}" diaginertia="{_f((inertia,) * 3)}"/>'
         f'<geom name="granule_{i}" {_GRANULE}/></body>'
         for i in range(N_GRANULES)
@@ -265,11 +270,9 @@ def settled_granules(seed: int) -> np.ndarray:
     centres[:, :2] += rng.uniform(-0.0002, 0.0002, (N_GRANULES, 2))  # gaps >= 0.2 mm: never overlapping
     model = _settle_model()
     data = mujoco.MjData(model)
-    data.qpos.reshape(N_GRANULES, 7)[:] = np.concatenate(
-        [centres, np.tile([1.0, 0, 0, 0], (N_GRANULES, 1))], 1
-    )
+    data.qpos.reshape(N_GRANULES, 3)[:] = centres
     mujoco.mj_step(model, data, SETTLE_STEPS)
-    return data.qpos.reshape(N_GRANULES, 7)[:, :3].copy()
+    return data.qpos.reshape(N_GRANULES, 3).copy()
 
 
 # ------------------------------------------------------------------------------ poses
@@ -397,6 +400,15 @@ SCOOP_TILT, CARRY_TILT, POUR_TILT = 25.0, -8.0, 30.0  # spoon tilts, degrees tip
 # pitches 45 + tilt: 90 is the wrist's singularity, past which the mocap scene's weld blows up)
 
 
+def _tip_clear(tilt: float) -> float:
+    """The tip's height above the bowl's bottom at which the spoon tilted ``tilt`` degrees tip down
+    (negative: tip up) just clears the bowl's floor: the dish's back edge 1 mm above it, and never
+    lower than the scoop's own height."""
+    back = 2 * DISH_IN[0] + DISH_WALL  # the dish's back bottom edge, behind the tip
+    a = np.radians(tilt)
+    return max(BOWL_FLOOR + 0.0015, BOWL_FLOOR + 0.001 + DISH_FLOOR * np.cos(a) - back * np.sin(a))
+
+
 def _spoon_path() -> list[tuple[int, str, np.ndarray, float]]:
     """The spoon's path after the first check: (step, ``"bowl"`` or ``"mouth"``, its tip's offset
     from the bowl's centre or the tube mouth's, tilt in degrees tip down). It waits above the
@@ -404,7 +416,7 @@ def _spoon_path() -> list[tuple[int, str, np.ndarray, float]]:
     is and re-aims the scoop at the bowl's centreline). A tilt turns about the tip in several
     short moves (between two waypoints the hand goes straight, which would swing the tip); the
     granules roll off the tip towards -x, so it pours from just behind the mouth's centre, low."""
-    floor, rim = BOWL_FLOOR + 0.0015, BOWL_HEIGHT
+    floor, rim = BOWL_FLOOR + 0.0005, BOWL_HEIGHT
     enter, end = -0.016, -BOWL_IN[0] + 0.0015  # just short of the granules (slow, so low), the far end
     a = ABOVE_BOWL
     path = [
@@ -412,14 +424,11 @@ def _spoon_path() -> list[tuple[int, str, np.ndarray, float]]:
         (a, "bowl", v(enter, 0, rim + 0.03), SCOOP_TILT),  # settled: seen and re-aimed
         (a + 20, "bowl", v(enter, 0, floor), SCOOP_TILT),  # tip at the bottom
         (a + 75, "bowl", v(end, 0, floor), SCOOP_TILT),  # push the granules to the far wall
-        *(  # turn tip up about the tip against the far wall, quickly: a dish sloping tip down spills
-            (
-                a + 75 + 10 * k,
-                "bowl",
-                v(end - 0.001, 0, floor + 0.002 * (k - 1)),
-                SCOOP_TILT + (CARRY_TILT - SCOOP_TILT) * k / 2,
-            )
-            for k in (1, 2)
+        *(  # turn tip up against the far wall, quickly (a dish sloping tip down spills), its
+            # tip rising so that the dish's back edge stays just above the bowl's floor
+            (a + 75 + 5 * k, "bowl", v(end, 0, _tip_clear(tilt)), tilt)
+            for k in (1, 2, 3, 4)
+            for tilt in [SCOOP_TILT + (CARRY_TILT - SCOOP_TILT) * k / 4]
         ),
         (a + 105, "bowl", v(end, 0, floor + 0.008), CARRY_TILT),
         (a + 135, "bowl", v(end, 0, rim + 0.04), CARRY_TILT),  # lift, tip up
@@ -475,7 +484,7 @@ class PowderTransfer(LabTask):
             "bowl_joint": np.r_[bx, by, 0.0, up],
         }
         for i, g in enumerate(settled_granules(seed)):
-            poses[f"granule_{i}_joint"] = np.r_[g + np.array([bx, by, 0.0]), up]
+            poses[f"granule_{i}_joint"] = g + np.array([bx, by, 0.0])
         return poses
 
     def progress(self, physics: Any) -> Progress:
