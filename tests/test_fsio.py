@@ -122,3 +122,16 @@ def test_replace_dir_keeps_the_old_dir_when_the_new_one_fails_to_move_in(tmp_pat
         fsio.replace_dir(tmp_path / "new", tmp_path / "dst")
     assert _listing(tmp_path) == ["dst", "new"]  # the old one back in place, nothing aside
     assert (tmp_path / "dst" / "old").read_text() == "old" and _listing(tmp_path / "new") == ["fresh"]
+
+
+def test_manifest_changes_writes_once_then_names_the_changed_keys(tmp_path) -> None:
+    import json
+
+    from tvfdit.fsio import manifest_changes
+
+    path = tmp_path / "manifest.json"
+    assert manifest_changes(path, {"task": "a", "size": 64}) == {}  # written
+    assert json.loads(path.read_text()) == {"task": "a", "size": 64}
+    assert manifest_changes(path, {"task": "a", "size": 64}) == {}
+    assert manifest_changes(path, {"task": "a", "size": 32, "new": 1}) == {"size": (64, 32), "new": (None, 1)}
+    assert json.loads(path.read_text()) == {"task": "a", "size": 64}  # never rewritten

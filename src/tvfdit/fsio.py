@@ -87,6 +87,17 @@ def write_json(path: str | os.PathLike, data: Any, indent: int = 2) -> None:
     atomic_write(path, json.dumps(data, indent=indent))
 
 
+def manifest_changes(path: str | os.PathLike, manifest: dict[str, Any]) -> dict[str, tuple[Any, Any]]:
+    """Write ``manifest`` to ``path`` (JSON) if there is none yet; else the keys whose stored value
+    differs from ``manifest``'s, ``{key: (stored, given)}`` (empty: the same settings)."""
+    path = Path(path)
+    if not path.exists():
+        write_json(path, manifest)
+        return {}
+    old = json.loads(path.read_text())
+    return {k: (old.get(k), v) for k, v in manifest.items() if old.get(k) != v}
+
+
 def replace_dir(src: str | os.PathLike, dst: str | os.PathLike) -> None:
     """Move the finished directory ``src`` to ``dst`` (same file system), replacing an old ``dst``.
 

@@ -139,12 +139,18 @@ def test_damped_emergency_stop_uses_the_firmware_stop():
 def test_teleop_follows_the_leaders(robot):
     for _ in range(60):
         action = robot.teleop_step()
+        t_action = time.monotonic()
         time.sleep(0.02)
     assert action.shape == (14,)
     leader = robot.leader_action()
-    assert np.abs(leader - action).max() < 0.05  # the leaders' sine moves on slowly
-    time.sleep(0.2)
-    np.testing.assert_allclose(robot.observe()["qpos"], action, atol=0.01)  # the followers got there
+    # the leaders' sines move at most 0.5 per second (the gripper's): the action is the leaders'
+    # reading, up to their motion since then and 0.1 s of feedback age
+    gap = time.monotonic() - t_action
+    assert np.abs(leader - action).max() < 0.5 * (gap + 0.1) + 0.01
+    deadline = time.monotonic() + 3.0  # the followers get there (first-order, however slow the machine)
+    while np.abs(robot.observe()["qpos"] - action).max() > 0.01 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    np.testing.assert_allclose(robot.observe()["qpos"], action, atol=0.01)
 
 
 def test_a_missing_can_port_says_how_to_bring_it_up(tmp_path):
@@ -196,12 +202,19 @@ def test_estop_during_homing_ends_it_at_once():
     try:
         with pytest.raises(ArmNotEnabledError, match="call reset"):
             r.act(HOME)  # not enabled and homed yet
-        threading.Timer(0.25, r.estop).start()
+
+        def estop_on_the_way() -> None:  # once joint 2 is a sixth of its way home, however slow the machine
+            deadline = time.monotonic() + 10
+            while emulator_q(r)[1] < 0.05 and time.monotonic() < deadline:
+                time.sleep(0.002)
+            r.estop()
+
+        threading.Thread(target=estop_on_the_way, daemon=True).start()
         with pytest.raises(EStopActive, match="during homing"):
             r.reset()  # 0.5 rad/s: homing takes about 0.6 s
         q = emulator_q(r)[1]
         time.sleep(0.2)
-        assert 0.03 < q < 0.17 and abs(emulator_q(r)[1] - q) < 0.02  # stopped on the way, holding
+        assert 0.05 <= q < 0.2 and abs(emulator_q(r)[1] - q) < 0.02  # stopped on the way, holding
     finally:
         r.close()
 

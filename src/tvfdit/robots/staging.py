@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from tvfdit.config import ConfigError
-from tvfdit.fsio import atomic_write, write_json
+from tvfdit.fsio import atomic_write, manifest_changes, write_json
 from tvfdit.runtime.robot import RobotDescription
 
 # policy camera -> dataset key: the data layer's mapping (tvfdit.data.windows.ALOHA_CAMERAS)
@@ -52,17 +52,12 @@ def open_staging(dataset: Path, staging: Path, manifest: dict[str, Any]) -> list
         )
     check_output(dataset, overwrite=True, inputs=[staging])
     staging.mkdir(parents=True, exist_ok=True)
-    path = staging / "manifest.json"
-    if path.exists():
-        old = json.loads(path.read_text())
-        if old != manifest:
-            diff = {k: (old.get(k), v) for k, v in manifest.items() if old.get(k) != v}
-            raise ConfigError(
-                f"cannot append to {dataset}: it was recorded with other settings {diff} "
-                "(staged, now); record with the same robot config or into another --dataset"
-            )
-    else:
-        write_json(path, manifest)
+    diff = manifest_changes(staging / "manifest.json", manifest)
+    if diff:
+        raise ConfigError(
+            f"cannot append to {dataset}: it was recorded with other settings {diff} "
+            "(staged, now); record with the same robot config or into another --dataset"
+        )
     return staged_episodes(staging)
 
 

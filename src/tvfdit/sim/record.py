@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from tvfdit.config import ConfigError
-from tvfdit.fsio import atomic_write, write_json
+from tvfdit.fsio import atomic_write, manifest_changes, write_json
 from tvfdit.sim import prompts, scenes
 from tvfdit.sim.aloha import CAMERAS
 from tvfdit.sim.expert import EXPERT_VERSION, ScriptedExpert
@@ -146,17 +146,12 @@ def _open_staging(config: RecordConfig, resume: bool, overwrite: bool) -> dict[i
             )
         shutil.rmtree(staging)
     staging.mkdir(parents=True, exist_ok=True)
-    path = staging / "manifest.json"
-    if path.exists():
-        old = json.loads(path.read_text())
-        if old != manifest:
-            diff = {k: (old.get(k), v) for k, v in manifest.items() if old.get(k) != v}
-            raise ValueError(
-                f"cannot resume {staging}: it was recorded with other settings {diff} (staged, asked); "
-                "use the same options or --overwrite"
-            )
-    else:
-        write_json(path, manifest)
+    diff = manifest_changes(staging / "manifest.json", manifest)
+    if diff:
+        raise ValueError(
+            f"cannot resume {staging}: it was recorded with other settings {diff} (staged, asked); "
+            "use the same options or --overwrite"
+        )
     done: dict[int, bool] = {}
     for p in staging.iterdir():
         if p.name.startswith("seed_") and p.suffix in (".npz", ".failed"):

@@ -305,13 +305,16 @@ class CobotMagic:
                 arm.close()
             raise
         robot = cls(config, arms, cameras, control_hz)
-        if home:
-            try:
-                robot.reset()
-            except BaseException:
-                robot.close()
-                raise
-        return robot
+        return robot.homed() if home else robot
+
+    def homed(self) -> CobotMagic:
+        """Enable and home the followers (:meth:`reset`); on any failure close every arm first."""
+        try:
+            self.reset()
+        except BaseException:
+            self.close()
+            raise
+        return self
 
     @classmethod
     def emulated(

@@ -369,13 +369,7 @@ def emulated_cobotmagic(
         raise
     robot = EmulatedCobotMagic(cfg, arms, cameras, control_hz)
     robot.emulators = emulators
-    if home:
-        try:
-            robot.reset()
-        except BaseException:
-            robot.close()
-            raise
-    return robot
+    return robot.homed() if home else robot
 
 
 class EmulatedCobotMagic(CobotMagic):
