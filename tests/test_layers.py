@@ -34,8 +34,12 @@ FLOORS: list[tuple[str, tuple[str, ...]]] = [
     ("encoders", ("tvfdit.encoders",)),
     ("models", ("tvfdit.models",)),
     ("data", ("tvfdit.data",)),
-    # a checkpoint behind the runtime's infer contract (runtime.policy_io) beside training and the sim
-    ("train, sim, deployment", ("tvfdit.train", "tvfdit.sim", "tvfdit.runtime.policy_io")),
+    # a checkpoint behind the runtime's infer contract (runtime.policy_io) beside training and the sim;
+    # the robots (driver, cameras, recorder into a dataset, the sim as a teleop source)
+    (
+        "train, sim, robots, deployment",
+        ("tvfdit.train", "tvfdit.sim", "tvfdit.robots", "tvfdit.runtime.policy_io"),
+    ),
     ("eval", ("tvfdit.eval",)),
     # the experiment harness runs the demo's stages over a grid
     ("demo", ("tvfdit.demo",)),
