@@ -43,6 +43,7 @@ import numpy as np
 from tvfdit.config import ConfigError
 from tvfdit.robots.record_ui import CameraLine, Display, KeyReader, Phase, Session, format_status
 from tvfdit.robots.staging import manifest, open_staging, stage_episode, write_dataset
+from tvfdit.runtime.control_loop import sleep_until
 from tvfdit.runtime.robot import RobotDescription
 
 
@@ -408,10 +409,4 @@ class Recorder:
         self.display.show(lines, time.perf_counter())
 
     def _sleep_until(self, deadline: float) -> None:
-        spin = self.config.spin_s
-        while True:
-            remaining = deadline - time.perf_counter()
-            if remaining <= 0:
-                return
-            if remaining > spin:
-                time.sleep(remaining - spin)
+        sleep_until(deadline, self.config.spin_s)

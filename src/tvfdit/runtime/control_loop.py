@@ -197,6 +197,17 @@ def _set_realtime(priority: int | None) -> tuple[int, os.sched_param] | None:
     return old
 
 
+def sleep_until(deadline: float, spin_s: float, clock: Callable[[], float] = time.perf_counter) -> None:
+    """Return at ``clock() >= deadline``: sleep until ``spin_s`` before it, then spin (a sleep
+    overshoots by scheduler slack, a spin does not)."""
+    while True:
+        remaining = deadline - clock()
+        if remaining <= 0:
+            return
+        if remaining > spin_s:
+            time.sleep(remaining - spin_s)
+
+
 class ControlLoop:
     """Drives ``robot`` with ``runner`` through ``safety`` at a fixed rate (see the module docstring)."""
 
@@ -258,13 +269,7 @@ class ControlLoop:
     # ---- the loop -------------------------------------------------------------------------
 
     def _sleep_until(self, deadline: float) -> None:
-        spin = self.config.spin_s
-        while True:
-            remaining = deadline - self.clock()
-            if remaining <= 0:
-                return
-            if remaining > spin:
-                time.sleep(remaining - spin)
+        sleep_until(deadline, self.config.spin_s, self.clock)
 
     def run(self, max_ticks: int | None = None, duration_s: float | None = None) -> LoopStats:
         """Run until ``max_ticks`` ticks, ``duration_s`` seconds or :meth:`stop`; returns the stats."""
