@@ -156,3 +156,17 @@ def test_staged_episode_round_trips_exactly(tmp_path) -> None:
         assert back[key].dtype == want.dtype and np.array_equal(back[key], want)
     assert np.array_equal(back["image.top"], ep.images["top"]) and back["image.top"].dtype == np.uint8
     assert not list(tmp_path.glob(".*.tmp*"))  # written atomically: no temporary file left
+
+
+def test_a_tasks_own_expert_revision_refuses_its_older_staged_episodes(tmp_path) -> None:
+    # powder_transfer's demonstrations changed alone (revision 1): its episodes staged under the
+    # common version 2 are not resumed, while the other tasks' manifests keep plain 2
+    config = RecordConfig(task="powder_transfer", episodes=1, out=tmp_path / "ds", image_size=SIZE)
+    assert config.manifest()["expert_version"] == "2.1"
+    assert (
+        RecordConfig(task="tube_cleaning", episodes=1, out=tmp_path / "t").manifest()["expert_version"] == 2
+    )
+    config.staging.mkdir(parents=True)
+    (config.staging / "manifest.json").write_text(json.dumps({**config.manifest(), "expert_version": 2}))
+    with pytest.raises(ValueError, match=r"expert_version.*\(2, '2\.1'\)"):
+        record_dataset(config, resume=True, progress=False)

@@ -43,3 +43,17 @@ def test_bench_sim_reports_a_tasks_step_time_and_expert(capsys):
     r = out["experts"]["insertion"]
     assert r["seeds"] == 1 and r["approach_noise"] == 0.05 and r["success"] == 1
     assert r["stages"]["4: peg inserted"] == 1 and sum(r["stages"].values()) == 1
+
+
+def test_bench_sim_along_the_expert_times_its_whole_episode(capsys):
+    from tvfdit.cli.app import main
+
+    assert main(["bench", "sim", "--task", "insertion", "--steps", "2", "--image-size", "32",
+                 "--along-expert", "--json"]) == 0  # fmt: skip
+    step = json.loads(capsys.readouterr().out)["step"]["insertion"]
+    along = step["along_expert"]
+    # the expert's seed-0 episode, step for step: it ends with the peg inserted, as the expert's does
+    assert along["steps"] == scenes.task_spec("insertion").episode_len and along["reward"] == 4
+    assert along["seed"] == 0 and along["approach_noise"] == 0.05
+    assert 0 < along["step_ms"]["p50"] <= along["step_ms"]["p99"] and along["total_ms"]["p50"] > 0
+    assert step["steps"] == 2  # the start-pose timing is unchanged beside it

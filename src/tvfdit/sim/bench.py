@@ -21,9 +21,42 @@ def _pct(x: list[float]) -> dict[str, float]:
     return {"mean": float(a.mean()), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))}
 
 
+def _timed(sim: Any, actions: Any) -> tuple[list[float], list[float]]:
+    """Per-step milliseconds of ``sim.act`` and of the ``sim.observe`` after it, for each action."""
+    step_ms, render_ms = [], []
+    for a in actions:
+        t0 = time.perf_counter()
+        sim.act(a)
+        t1 = time.perf_counter()
+        sim.observe()
+        t2 = time.perf_counter()
+        step_ms.append(1e3 * (t1 - t0))
+        render_ms.append(1e3 * (t2 - t1))
+    return step_ms, render_ms
+
+
+def _timings(step_ms: list[float], render_ms: list[float]) -> dict[str, Any]:
+    return {
+        "steps": len(step_ms),
+        "step_ms": _pct(step_ms),
+        "render_ms": _pct(render_ms),
+        "total_ms": _pct([a + b for a, b in zip(step_ms, render_ms)]),
+    }
+
+
 def bench_step(
-    task: str, steps: int, image_size: int, threads: int | None = None, visual_mesh_mm: float | None = None
+    task: str,
+    steps: int,
+    image_size: int,
+    threads: int | None = None,
+    visual_mesh_mm: float | None = None,
+    along_expert: bool = False,
+    approach_noise: float = 0.05,
 ) -> dict[str, Any]:
+    """Step + render time holding the start pose for ``steps`` steps (after 10 of warm-up); with
+    ``along_expert``, also along the whole of the scripted expert's episode of seed 0 (the objects
+    grasped and moving, a lab task's granules scooped and poured): the start pose is the cheapest
+    state of a scene whose resting objects sleep."""
     from tvfdit.sim.aloha import AlohaSim, SimConfig
     from tvfdit.sim.meshes import drawn_faces
 
@@ -31,32 +64,30 @@ def bench_step(
     sim = AlohaSim(
         SimConfig(task, image_size=(image_size, image_size), render_threads=threads, **mesh), seed=0
     )
-    used = sim.render_threads
     home = np.asarray(sim.description.home, dtype=np.float32)
-    step_ms, render_ms = [], []
-    for i in range(steps + 10):
-        t0 = time.perf_counter()
-        sim.act(home)
-        t1 = time.perf_counter()
-        sim.observe()
-        t2 = time.perf_counter()
-        if i >= 10:  # warm-up
-            step_ms.append(1e3 * (t1 - t0))
-            render_ms.append(1e3 * (t2 - t1))
-    sim.close()
-    total = [a + b for a, b in zip(step_ms, render_ms)]
-    return {
+    step_ms, render_ms = _timed(sim, [home] * (steps + 10))
+    out = {
         "task": task,
         "cameras": list(sim.config.cameras),
         "image_size": image_size,
-        "render_threads": used,
+        "render_threads": sim.render_threads,
         "visual_mesh_mm": sim.config.visual_mesh_mm,
         "drawn_triangles": drawn_faces(sim.physics.model.ptr),
-        "steps": steps,
-        "step_ms": _pct(step_ms),
-        "render_ms": _pct(render_ms),
-        "total_ms": _pct(total),
+        **_timings(step_ms[10:], render_ms[10:]),  # after the warm-up
     }
+    if along_expert:
+        from tvfdit.sim.expert import ScriptedExpert
+
+        actions, _ = ScriptedExpert(task, approach_noise).joint_trajectory(0)
+        sim.reset(0)
+        out["along_expert"] = {
+            "seed": 0,
+            "approach_noise": approach_noise,
+            **_timings(*_timed(sim, actions)),
+            "reward": int(sim.reward),
+        }
+    sim.close()
+    return out
 
 
 def bench_experts(n: int, tasks: list[str] | tuple[str, ...], approach_noise: float = 0.0) -> dict[str, Any]:

@@ -240,6 +240,15 @@ LAG_GAIN = 0.8
 # Bumped whenever the demonstration of a seed changes; a recording resumes only with the version that
 # staged its episodes. 2: the forearm-roll spring (:data:`tvfdit.sim.scenes.FOREARM_SPRING`).
 EXPERT_VERSION = 2
+
+
+def expert_version(task: str) -> int | str:
+    """The version of ``task``'s demonstrations a staged recording must share: :data:`EXPERT_VERSION`,
+    with the task's own revision after a dot once it has one (``"2.1"``)."""
+    revision = scenes.task_spec(task).expert_revision
+    return EXPERT_VERSION if revision == 0 else f"{EXPERT_VERSION}.{revision}"
+
+
 _ARM = np.r_[0:6, 7:13]  # the 12 arm joints of the 14-D vector
 
 

@@ -33,7 +33,7 @@ from tvfdit.config import ConfigError
 from tvfdit.fsio import atomic_write, manifest_changes, write_json
 from tvfdit.sim import prompts, scenes
 from tvfdit.sim.aloha import CAMERAS
-from tvfdit.sim.expert import EXPERT_VERSION, ScriptedExpert
+from tvfdit.sim.expert import ScriptedExpert, expert_version
 from tvfdit.sim.meshes import VISUAL_MESH_MM, check_visual_mesh_mm
 
 # sim camera -> dataset key (the data layer's ALOHA default, tvfdit.data.windows.ALOHA_CAMERAS)
@@ -104,7 +104,7 @@ class RecordConfig:
             "approach_noise": self.approach_noise,
             "fovy": [list(p) for p in self.fovy],
             "visual_mesh_mm": self.visual_mesh_mm,
-            "expert_version": EXPERT_VERSION,
+            "expert_version": expert_version(self.task),
         }
 
 

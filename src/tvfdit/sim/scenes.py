@@ -69,6 +69,9 @@ class TaskSpec:
     stages: tuple[str, ...]
     checks: tuple[int, ...]
     lab: bool = False  # a tvfdit.sim.lab task (composed scene) rather than one of gym-aloha's
+    # bumped when this task's demonstrations change alone (its scene or plan); the recordings'
+    # manifest keeps it beside the experts' common version (tvfdit.sim.expert.expert_version)
+    expert_revision: int = 0
 
     @property
     def max_reward(self) -> int:

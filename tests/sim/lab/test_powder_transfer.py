@@ -51,6 +51,21 @@ def test_seed_fixes_the_scene(sim: AlohaSim) -> None:
     assert pt.TASK.prompts["concise"] == "put powder into a tube."
 
 
+def test_the_spoons_handle_points_at_the_right_shoulder() -> None:
+    """The handle points from its grasp point at the right arm's waist axis within the seeded
+    +-YAW_NOISE degrees: the right hand grasps it in the arm's vertical plane."""
+    off = []
+    for seed in range(30):
+        spoon = pt.TASK.sample_poses(seed)["spoon_joint"]
+        heading = rotate(spoon[3:], np.array([1.0, 0, 0]))
+        assert abs(heading[2]) < 1e-9  # lying flat: a turn about z only
+        grasp = spoon[:2] + np.array([pt.SPOON_GRASP[0], 0.0])  # the yaw's reference point
+        to_shoulder = np.asarray(pt.RIGHT_SHOULDER) - grasp
+        bearing = np.degrees(np.arctan2(to_shoulder[1], to_shoulder[0]))
+        off.append(np.degrees(np.arctan2(heading[1], heading[0])) - bearing)
+    assert np.all(np.abs(off) <= pt.YAW_NOISE + 1e-6) and np.std(off) > 1.0, off
+
+
 def test_granules_slide_without_turning(sim: AlohaSim) -> None:
     """Each granule has three slide joints (no rotation): its 3-D start position goes through
     ``set_object_poses`` to exactly those joints, and it never turns."""

@@ -29,6 +29,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="MM",
         help="grid of the drawn meshes (default: SimConfig's, 2; 0: the scene's own meshes)",
     )
+    p.add_argument("--along-expert", action="store_true",
+                   help="also time step + render along the expert's episode of seed 0 (objects moving), "
+                        "not only holding the start pose")  # fmt: skip
     p.add_argument("--expert-seeds", type=int, default=0, help="also run the tasks' experts on seeds 0..N-1")
     p.add_argument("--approach-noise", type=float, default=0.05, metavar="M",
                    help="the experts' approach noise in metres, as the demo records (default 0.05)")  # fmt: skip
@@ -40,8 +43,10 @@ def run(args: argparse.Namespace) -> int:
     from tvfdit.sim.bench import bench_experts, bench_step
 
     tasks = list(TASKS) if "all" in (args.task or ()) else list(dict.fromkeys(args.task or ["transfer_cube"]))
+    options = {"along_expert": args.along_expert, "approach_noise": args.approach_noise}
     steps = {
-        t: bench_step(t, args.steps, args.image_size, args.render_threads, args.visual_mesh_mm) for t in tasks
+        t: bench_step(t, args.steps, args.image_size, args.render_threads, args.visual_mesh_mm, **options)
+        for t in tasks
     }
     experts = bench_experts(args.expert_seeds, tasks, args.approach_noise) if args.expert_seeds > 0 else None
     if args.json:
@@ -57,6 +62,14 @@ def run(args: argparse.Namespace) -> int:
         print(f"  step (physics + reward)   {fmt(step['step_ms'])}")
         print(f"  render (all cameras)      {fmt(step['render_ms'])}")
         print(f"  step + render             {fmt(step['total_ms'])}   (target <= 15 ms)")
+        if "along_expert" in step:
+            a = step["along_expert"]
+            print(
+                f"  along the expert's seed-{a['seed']} episode ({a['steps']} steps, top stage {a['reward']}):"
+            )
+            print(f"    step                    {fmt(a['step_ms'])}")
+            print(f"    render                  {fmt(a['render_ms'])}")
+            print(f"    step + render           {fmt(a['total_ms'])}")
     for task, r in (experts or {}).items():
         print(
             f"expert {task}: {r['success']}/{r['seeds']} seeds succeed in the joint replay "

@@ -8,7 +8,9 @@ Objects (metres; world frame: x to the right arm, y away from the robots' bases,
   of centre;
 - a spoon lying on the table right of centre (a lab scoop: a dish 36 x 26 mm inside with 14 mm
   walls on three sides and an open tip towards -x, a neck rising to a 9 cm box handle, 22 mm wide,
-  about 3 cm above the dish, a foot under its end), seeded place and a small seeded yaw;
+  about 3 cm above the dish, a foot under its end), seeded place, its handle pointing at the right
+  arm's shoulder within a seeded +-6 degrees (so that the right hand grasps it in the arm's own
+  vertical plane, with no forearm roll);
 - a heavy rectangular bowl (130 x 52 mm inside, 18 mm walls: 10 mm on either side of the spoon's
   dish, so that it cannot clip a wall) at a seeded place behind the spoon, holding
   :data:`N_GRANULES` granules: rigid spheres of radius 3.5 mm (0.3 g) on three damped slide
@@ -16,6 +18,10 @@ Objects (metres; world frame: x to the right arm, y away from the robots' bases,
   120 degrees of freedom instead of 240: a 20 ms control step takes about 5 ms, not 7.7), a jittered lattice
   in the bowl's far (-x) part, settled in a small model of the bowl alone
   (:func:`settled_granules`), so that the episode starts at rest.
+
+Resting objects sleep (MuJoCo's island sleeping, below 1 mm/s): the granules at rest in the bowl,
+the spoon and the tube cost no solver time until a hand or the spoon touches them, which wakes
+them (a step at the start pose takes about 1 ms instead of 4.5).
 
 Collisions: the task's bodies stand on an invisible floor box at the table's top (box contacts are
 stable, the table's mesh is excluded for them). Granules collide only with each other, the floor,
@@ -88,6 +94,8 @@ HANDLE_HALF, HANDLE_X, HANDLE_Z = (0.045, 0.011, 0.008), 0.088, 0.028  # the han
 SPOON_GRASP = np.array([0.09, 0.0, 0.031])  # the grasp point on the handle, in the spoon frame
 MIN_SCOOPED = 4  # granules on the lifted spoon for stage 3
 POURED_FRACTION = 0.5  # of the scooped granules inside the tube for success
+RIGHT_SHOULDER = (0.469, 0.5)  # the right arm's waist axis (x, y) in the ALOHA scene
+YAW_NOISE = 6.0  # degrees: the spoon's yaw about its bearing to the right shoulder
 HOLD = np.array([-0.06, 0.5, 0.15])  # the left grasp point while the tube is held
 TUBE_GRASP_BELOW_MOUTH = 0.035  # the left hand holds the tube this far below its mouth
 
@@ -222,7 +230,7 @@ OBJECTS_XML = f"""
 """
 
 EXTRA_XML = """
-    <option jacobian="sparse"/>
+    <option jacobian="sparse" sleep_tolerance="1e-3"><flag sleep="enable"/></option>
     <contact>
         <exclude body1="table" body2="tube_holder"/>
         <exclude body1="table" body2="tube"/>
@@ -461,8 +469,9 @@ def _spoon_grasp(spoon: Pose) -> Pose:
 
 class PowderTransfer(LabTask):
     spec = scenes.TaskSpec(
-        "powder_transfer", ("tube_joint", "spoon_joint"), EPISODE_LEN, STAGES, CHECKS, lab=True
-    )
+        "powder_transfer", ("tube_joint", "spoon_joint"), EPISODE_LEN, STAGES, CHECKS, lab=True,
+        expert_revision=1,  # 1: the spoon's handle points at the right shoulder; resting objects sleep
+    )  # fmt: skip
     objects_xml = OBJECTS_XML
     extra_xml = EXTRA_XML
     prompts = {  # noqa: RUF012  (LabTask's attribute: the paper's prompts, never mutated)
@@ -474,7 +483,11 @@ class PowderTransfer(LabTask):
     def sample_poses(self, seed: int) -> dict[str, np.ndarray]:
         rng = np.random.default_rng(seed)
         hx, hy = rng.uniform(-0.19, -0.13), rng.uniform(0.45, 0.58)
-        sx, sy, yaw = rng.uniform(0.10, 0.15), rng.uniform(0.40, 0.48), rng.uniform(-8, 8)
+        sx, sy, yaw = rng.uniform(0.10, 0.15), rng.uniform(0.40, 0.48), rng.uniform(-YAW_NOISE, YAW_NOISE)
+        # the handle points at the right arm's shoulder (give or take the noise): a hand that grasps
+        # it along the arm's own vertical plane needs no forearm roll (a handle 20-30 degrees off
+        # that plane sent the wrist over its other joint branch, which flings the spoon on the way)
+        yaw += np.degrees(np.arctan2(RIGHT_SHOULDER[1] - sy, RIGHT_SHOULDER[0] - sx - SPOON_GRASP[0]))
         bx, by = rng.uniform(0.02, 0.08), rng.uniform(0.60, 0.68)
         up = np.array([1.0, 0, 0, 0])
         poses = {
