@@ -295,18 +295,28 @@ def render_markdown(r: dict[str, Any]) -> str:
     if r.get("failure_causes"):
         lines += ["", "| failure cause | episodes |", "|---|---|"]
         lines += [f"| {cause} | {n} |" for cause, n in r["failure_causes"].items()]
+    metrics = list(r.get("task_metrics_mean", {}))  # the task's own figures, a column each
     lines += [
         "",
-        "| seed | success | top stage | steps | seam jump | jerk | failure |",
-        "|---|---|---|---|---|---|---|",
+        "| seed | success | top stage | steps | seam jump | jerk | failure |"
+        + "".join(f" {m.replace('_', ' ')} |" for m in metrics),
+        "|---|---|---|---|---|---|---|" + "---|" * len(metrics),
     ]
     lines += [
         f"| {e['seed']} | {'yes' if e['success'] else 'no'} | {e['max_reward']}: {e.get('stage', '')} | {e['steps']} "
         f"| {e['seam_jump']:.4f} | {e['jerk']:.2e} | {e.get('failure') or ''} |"
+        + "".join(f" {_metric(e.get('metrics', {}).get(m))} |" for m in metrics)
         for e in r["per_episode"]
     ]
     lines += media_markdown(r["videos"])
     return "\n".join(lines) + "\n"
+
+
+def _metric(value: float | None) -> str:
+    """One task figure in a table cell: integers as they are, the rest to three digits."""
+    if value is None:
+        return ""
+    return str(int(value)) if float(value).is_integer() else f"{value:.3g}"
 
 
 def media_markdown(videos: list[str], folder: str = "") -> list[str]:

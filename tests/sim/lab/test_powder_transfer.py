@@ -169,3 +169,16 @@ def test_random_arm_motion_keeps_the_physics_sound(sim: AlohaSim) -> None:
     inner = (local[:, 0] < pt.BOWL_IN[0]) & (local[:, 1] < pt.BOWL_IN[1])
     outer = (local[:, 0] > pt.BOWL_IN[0] + pt.BOWL_WALL) | (local[:, 1] > pt.BOWL_IN[1] + pt.BOWL_WALL)
     assert np.all(inner | outer | (g[:, 2] > pt.BOWL_HEIGHT))
+
+
+def test_failure_causes_are_categories_and_the_counts_metrics(sim: AlohaSim) -> None:
+    """Causes aggregate in the reports' histogram (no counts in them); the counts are the metrics."""
+    sim.reset(2)
+    progress = sim.env.task.progress
+    progress.stage, progress.scooped, progress.in_tube = 4, 10, 2
+    assert progress.failure() == "spilled (under 50% reached the tube)"
+    assert progress.metrics() == {"scooped": 10, "in_tube": 2, "transferred_fraction": 0.2}
+    progress.stage, progress.scooped, progress.in_tube = 2, 3, 0
+    assert progress.failure() == "too few scooped (under 4)"
+    progress.scooped = 0
+    assert progress.failure() == "nothing scooped"

@@ -148,7 +148,7 @@ def test_a_knock_is_the_failure_cause_and_prevents_success(sim: AlohaSim, episod
     for a in episode.actions:
         sim.act(a)
     assert not sim.success and sim.max_reward == 3
-    assert sim.failure_cause().startswith("knocked another tube (moved ")
+    assert sim.failure_cause() == "knocked another tube (moved over 2 cm)"  # how far: the metrics
     m = sim.task_metrics()
     assert m["knocked_tubes"] >= 1 and m["others_max_displacement_cm"] > 2
 

@@ -390,9 +390,10 @@ class PowderProgress(Progress):
         if self.stage >= self.task.spec.max_reward:
             return None
         if self.stage >= 2 and self.scooped < MIN_SCOOPED:
-            return "nothing scooped" if self.scooped == 0 else f"only {self.scooped} granules scooped"
+            # categories, for the reports' histogram of causes; the counts are the episode's metrics
+            return "nothing scooped" if self.scooped == 0 else f"too few scooped (under {MIN_SCOOPED})"
         if self.stage >= 4:
-            return f"spilled: only {100 * self.in_tube / self.scooped:.0f}% reached the tube"
+            return f"spilled (under {POURED_FRACTION:.0%} reached the tube)"
         return None
 
 

@@ -352,7 +352,8 @@ class TubeArrangementProgress(Progress):
 
     def failure(self) -> str | None:
         if self.knocked:
-            return f"knocked another tube (moved {100 * self.displacement.max():.1f} cm)"
+            # a category, for the reports' histogram of causes; how far: the episode's metrics
+            return f"knocked another tube (moved over {100 * KNOCK:g} cm)"
         if self.wrong_hole is not None:
             return (
                 f"put the tube in the {ORDINALS[self.wrong_hole]} hole, not the {ORDINALS[self.hole_index]}"
