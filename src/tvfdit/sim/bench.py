@@ -84,7 +84,7 @@ def bench_step(
             "seed": 0,
             "approach_noise": approach_noise,
             **_timings(*_timed(sim, actions)),
-            "reward": int(sim.reward),
+            "reward": int(sim.max_reward),  # the top stage the episode reached, as printed
         }
     sim.close()
     return out
