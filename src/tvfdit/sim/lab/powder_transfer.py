@@ -21,7 +21,7 @@ Objects (metres; world frame: x to the right arm, y away from the robots' bases,
 
 Resting objects sleep (MuJoCo's island sleeping, below 1 mm/s): the granules at rest in the bowl,
 the spoon and the tube cost no solver time until a hand or the spoon touches them, which wakes
-them (a step at the start pose takes about 1 ms instead of 4.5).
+them (a step at the start pose takes about 1 ms instead of 5.1: `tvfdit bench sim`).
 
 Collisions: the task's bodies stand on an invisible floor box at the table's top (box contacts are
 stable, the table's mesh is excluded for them). Granules collide only with each other, the floor,
