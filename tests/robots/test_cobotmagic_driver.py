@@ -219,15 +219,38 @@ def test_estop_during_homing_ends_it_at_once():
         r.close()
 
 
-def test_the_rate_bound_is_per_tick_of_the_control_rate():
+def test_the_rate_limit_counts_time_not_calls_on_the_bus():
+    """The audit's case: ten act() calls in a tight loop commanded 0.6 rad in 0.08 s (7.5 rad/s against
+    the Piper's 3). Read the joint-1 frames (0x155) the emulated firmware received."""
     r = emulated_cobotmagic(CONFIG, start=CONFIG.home, control_hz=25.0, rate_hz=RATE)
+    emu = r.emulators["left_follower"]
+
+    def joint1() -> list[float]:
+        time.sleep(0.1)  # the frames in flight arrive
+        return [c.values[0] / MILLIDEG_PER_RAD for c in list(emu.commands) if c.can_id == 0x155]
+
     try:
         assert r.description.max_delta[0] == pytest.approx(3.0 / 25)
         target = HOME.copy()
         target[0] = 2.0
-        r.act(target)
-        time.sleep(0.05)
-        sent = [c.values[0] for c in r.emulators["left_follower"].commands if c.can_id == 0x155][-1]
-        assert sent == round(0.12 * MILLIDEG_PER_RAD)  # home's joint 1 is 0: one 25 Hz tick at 3 rad/s
+        n = len(joint1())
+        t0 = time.monotonic()
+        for _ in range(10):
+            r.act(target)
+        elapsed = time.monotonic() - t0
+        tight = joint1()[n:]
+        assert len(tight) == 10
+        # at most 3 rad/s over the loop's time, plus the first step's one period (1/25 s) since homing
+        # (a bound per call moved 10 x 0.12 = 1.2 rad here, in far less time than 0.36 s)
+        assert abs(tight[-1] - HOME[0]) <= 3.0 * (elapsed + 1 / 25) + 1e-3
+        # at 50 Hz: one 3 rad/s step per call, never more than a 25 Hz tick's
+        start = tight[-1]
+        for _ in range(25):
+            r.act(target)
+            time.sleep(0.02)
+        paced = joint1()[n + 10 :]
+        steps = np.abs(np.diff([start, *paced]))
+        assert len(paced) == 25 and steps.max() <= 3.0 / 25 + 1e-3
+        assert paced[-1] - start > 0.5 * 3.0 * 25 * 0.02  # it does move at about the limit, not slower
     finally:
         r.close()

@@ -77,10 +77,11 @@ def test_the_safety_layer_clamps_a_piper_command_to_the_piper_limits():
     start = np.zeros(14, np.float32)
     start[[1, 8]], start[[2, 9]] = 0.05, -0.05
     far = np.array([3.0, -1.0, 1.0, 2.0, -2.0, 3.0, 1.5] * 2, np.float32)  # every joint past a limit
-    cmd = safety.step(0, far, start).command
+    for k in range(3):  # three agreeing readings prove the start
+        cmd = safety.step(k, far, start, now=k / 50).command
     np.testing.assert_allclose(cmd[:7], [0.06, 0.0, 0.0, 0.06, -0.06, 0.06, 0.04], atol=1e-6)
-    for k in range(1, 200):
-        cmd = safety.step(k, far, start).command
+    for k in range(3, 200):
+        cmd = safety.step(k, far, cmd, now=k / 50).command  # the arm follows
     high, low = np.asarray(d.joint_high, np.float32), np.asarray(d.joint_low, np.float32)
     np.testing.assert_array_equal(cmd, np.clip(far, low, high))  # ends at the limits, never past them
     assert cmd[1] == 0.0 and cmd[2] == 0.0 and cmd[0] == np.float32(2.6179)

@@ -72,14 +72,20 @@ def outside(x: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
     return np.maximum(low - x, 0) + np.maximum(x - high, 0)
 
 
-def assert_safe_command(description: RobotDescription, command: Any, reference: np.ndarray) -> None:
+def assert_safe_command(
+    description: RobotDescription, command: Any, reference: np.ndarray, max_step: Any = None
+) -> None:
     """The safety layer's three invariants for one command sent after ``reference`` (the previous
     command, or the measured start): finite; within the joint limits, or moving back into them at the
-    rate limit; and within the rate limit of the reference. Exact in float32 (compared in float64);
+    rate limit; and within the rate limit of the reference (``max_step``, the step allowed for the time
+    since the reference was sent, where given; else one control tick's ``max_delta``). Exact in float32 (compared in float64);
     1e-6 rad of slack only on the back-into-limits distance (a rounding of one ulp)."""
     low = np.asarray(description.joint_low, np.float32).astype(np.float64)
     high = np.asarray(description.joint_high, np.float32).astype(np.float64)
     md = np.asarray(description.max_delta, np.float32).astype(np.float64)
+    if max_step is not None:  # the step allowed for the time since the reference was sent
+        assert np.all(np.asarray(max_step, np.float64) <= md + 1e-12), f"step {max_step} beyond a tick's"
+        md = np.asarray(max_step, np.float32).astype(np.float64)
     c = np.asarray(command)
     assert c.dtype == np.float32 and c.shape == low.shape, f"command {c.dtype} {c.shape}"
     c64, r64 = c.astype(np.float64), np.asarray(reference, np.float32).astype(np.float64)

@@ -17,6 +17,7 @@ from tvfdit.runtime.safety import SafetyConfig, SafetyLayer
 from .helpers import CountingRobot, small_spec
 
 PERIOD = 0.02
+UNSENT = SafetyConfig().settle_readings - 1  # ticks before the start is proven: nothing sent
 
 
 def make_loop(model, robot=None, mode="temporal", safety=None, control=None):
@@ -33,6 +34,9 @@ def check_sourcing(records: list[TickRecord], model: FakeModel) -> None:
     produced = {tick: end for tick, _, end in model.calls}
     last = None
     for r in records:
+        if r.source == "unknown":  # the start is not proven yet: nothing was sent
+            assert r.tick < UNSENT and r.command is None
+            continue
         if r.source == "chunk":
             assert r.stamps and r.proposed[0] == r.tick  # column 0 = the tick a row is for
             for s in r.stamps:
@@ -49,9 +53,11 @@ def test_latency_never_blocks_the_loop_and_skips_stale_rows(latency):
     model = FakeModel(small_spec(), latency_s=latency)
     loop, records, robot = make_loop(model, mode="newest")
     stats = loop.run(max_ticks=60)
-    assert stats.ticks == len(records) == len(robot.commands) == 60
+    assert stats.ticks == len(records) == len(robot.commands) + UNSENT == 60
+    assert [r.source for r in records[:UNSENT]] == ["unknown"] * UNSENT
     check_sourcing(records, model)
-    assert sum(stats.sources.values()) == 60 and stats.sources.get("hold", 0) == stats.runner.holds
+    assert sum(stats.sources.values()) == 60
+    assert 0 <= stats.runner.holds - stats.sources.get("hold", 0) <= UNSENT  # unsent holds show as unknown
     first_chunk = next(i for i, r in enumerate(records) if r.source == "chunk")
     assert all(
         r.source == "chunk" for r in records[first_chunk:]
@@ -75,7 +81,8 @@ def test_loop_runs_while_the_model_is_blocked():
         stats = loop.run(max_ticks=25)
     finally:
         gate.set()
-    assert stats.ticks == 25 and stats.sources == {"hold": 25} and stats.runner.chunk_actions == 0
+    assert stats.ticks == 25 and stats.runner.chunk_actions == 0
+    assert stats.sources == {"unknown": UNSENT, "hold": 25 - UNSENT}
     ticks = [r.tick for r in records]  # every slot of the grid was run or counted as missed, in order
     assert ticks[0] == 0 and ticks == sorted(set(ticks))
     assert ticks[-1] == 24 + stats.missed_ticks
@@ -96,7 +103,7 @@ def test_stall_of_several_chunks_uses_old_chunks_then_holds_then_recovers():
     assert during[-1].tick - during[0].tick >= slots - 3 and len(during) > 0.25 * slots
     assert any(r.source == "chunk" for r in during)  # earlier chunks kept supplying actions
     assert sum(r.source == "hold" for r in during) > 16  # then nothing covered the ticks: reported holds
-    assert stats.runner.holds == stats.sources["hold"]
+    assert 0 <= stats.runner.holds - stats.sources["hold"] <= UNSENT
     assert all(r.source == "chunk" for r in records[-10:])  # new chunks after the stall
 
 
@@ -205,7 +212,7 @@ def test_bad_chunks_are_held_through_and_the_loop_goes_on():
     robot = CountingRobot()
     loop, records, _ = make_loop(model, robot=robot, safety=SafetyConfig(action_timeout_s=0.3))
     stats = loop.run(max_ticks=40)
-    assert stats.ticks == 40 and len(robot.commands) == 40 and robot.stops == 1
+    assert stats.ticks == 40 and len(robot.commands) == 40 - UNSENT and robot.stops == 1
     assert stats.runner.rejected_chunks == 2 and "contains NaN or inf" not in (
         stats.runner.last_failure or "x"
     )

@@ -1,9 +1,10 @@
 """Fault injection: the whole control loop with a robot and a model that fail at random.
 
-A seeded run of a few thousand ticks with NaN, inf and out-of-limit joint readings, camera errors and
-wrong images, model stalls, bad chunks and model exceptions. Every command that reaches the robot is
-checked against the safety layer's three invariants (finite, within the limits or ramping back,
-within the rate limit of the previous command). CI runs 1500 ticks; set TVFDIT_FAULT_TICKS for a
+A seeded run of a few thousand ticks with single-tick glitches of the joint readings (NaN, inf,
+out-of-limit and in-limit values, at the start and mid-run), camera errors and wrong images, model
+stalls, bad chunks and model exceptions, the true arm always inside its limits. Every command that
+reaches the robot is checked: finite, within the limits, and never more than one rate step from where
+the arm really is. CI runs 1500 ticks; set TVFDIT_FAULT_TICKS for a
 longer run (e.g. 20000).
 """
 
@@ -26,7 +27,9 @@ TICKS = int(os.environ.get("TVFDIT_FAULT_TICKS", "1500"))
 
 
 class FaultyRobot:
-    """ALOHA's limits; starts with two joints outside them; its sensors and cameras fail at random.
+    """ALOHA's limits; the arm is always inside them (a stiff servo: it is where it was last commanded),
+    but its sensors glitch for single ticks (NaN, inf, 4.0, -1e30, a random value inside the limits) and
+    its cameras fail at random.
 
     Logs every observation it returned (``observations``: (qpos, usable)) and every command, with the
     index of the last observation before it (``commands``: (command, n_observations))."""
@@ -35,8 +38,9 @@ class FaultyRobot:
         self.description = aloha_description(image_size=SMALL)
         self.rng = rng
         self.q = np.asarray(self.description.home, np.float32).copy()
-        self.q[1] = self.description.joint_low[1] - 0.4  # a shoulder below its limit
-        self.q[13] = 1.3  # a gripper past fully open
+        self.q[1] = self.description.joint_low[1] + 0.01  # a shoulder just inside its limit
+        self.q[13] = 1.0  # a gripper fully open
+        self.start = self.q.copy()
         self.tick = 0
         self.observations: list[tuple[np.ndarray | None, bool]] = []
         self.commands: list[tuple[np.ndarray, int]] = []
@@ -67,8 +71,11 @@ class FaultyRobot:
             qpos[self.rng.integers(14)] = self.rng.choice([np.nan, np.inf, -np.inf])
             usable = False
         elif r < 0.19:
-            qpos[self.rng.integers(14)] = self.rng.choice([1e3, -1e30])  # a glitch, finite
-            usable = True  # finite: the loop takes it (the safety layer judges it as a start)
+            qpos[self.rng.integers(14)] = self.rng.choice([4.0, 1e3, -1e30])  # a glitch, finite
+            usable = True  # finite: the loop takes it (the safety layer judges it)
+        elif r < 0.22:
+            j = self.rng.integers(14)
+            qpos[j] = self.rng.uniform(self.description.joint_low[j], self.description.joint_high[j])
         self.observations.append((qpos.copy() if usable else None, usable))
         return {"images": images, "qpos": qpos, "tick": self.tick}
 
@@ -129,16 +136,18 @@ def test_random_faults_never_reach_the_robot():
     assert stats.ticks == TICKS and robot.stops == 1  # the loop ran to the end and told the robot
     sent = [r.command for r in records if r.command is not None]
     assert len(sent) == len(robot.commands) > TICKS // 2
-    first, n_obs = robot.commands[0]
-    start = next(q for q, usable in reversed(robot.observations[:n_obs]) if usable)  # the measurement used
-    assert np.max(outside(start, low, high)) > 0.3  # it did start outside the limits
-    assert_safe_command(d, first, start)
-    for (previous, _), (command, _) in zip(robot.commands, robot.commands[1:]):
-        assert_safe_command(d, command, previous)
-    assert np.all(outside(robot.commands[-1][0], low, high) == 0)  # back inside by the end
+    # no command is ever more than one rate step from where the arm really is (the glitches at the
+    # start and mid-run included), nor outside the limits
+    true_q = robot.start
+    for command, _ in robot.commands:
+        assert_safe_command(d, command, true_q)
+        assert np.all(outside(command, low, high) == 0)
+        true_q = command
+    assert stats.safety.fault is None  # single-tick glitches are sensor faults, not a stuck arm
     # every kind of fault was injected and handled
     r, s = stats.runner, stats.safety
     assert r.rejected_chunks > 10 and r.failed_inferences > 5 and r.inferences > 20
     assert stats.observe_errors > 50 and stats.stale_observations > 20
     assert s.watchdog_trips > 0 and s.clamped_ticks > 0 and s.rate_limited_ticks > 0
+    assert s.sensor_faults > TICKS // 50  # the finite glitches were seen and refused
     assert {"chunk", "watchdog"} <= set(stats.sources)

@@ -33,7 +33,7 @@ def test_sim_follows_commands_and_renders_joint_positions():
     assert isinstance(robot, Robot)
     robot.reset(seed=0)
     obs = robot.observe()
-    assert obs["qpos"].shape == (14,) and obs["tick"] == 0
+    assert obs["qpos"].shape == (14,) and obs["tick"] == 1 and robot.tick == 0
     assert {c: i.shape for c, i in obs["images"].items()} == {
         c: (32, 48, 3) for c in robot.description.cameras
     }
@@ -42,7 +42,7 @@ def test_sim_follows_commands_and_renders_joint_positions():
     for _ in range(50):  # 1 s at 50 Hz with tau = 50 ms: converged
         robot.act(target)
     after = robot.observe()
-    assert after["tick"] == 50 and abs(after["qpos"][1] - 0.5) < 1e-3
+    assert after["tick"] == 2 and robot.tick == 50 and abs(after["qpos"][1] - 0.5) < 1e-3  # a new sample
     assert not np.array_equal(after["images"]["top"], obs["images"]["top"])  # the shoulder bar moved
     assert not np.array_equal(after["images"]["left_wrist"], obs["images"]["left_wrist"])
     np.testing.assert_array_equal(after["images"]["right_wrist"], obs["images"]["right_wrist"])  # other arm
@@ -69,7 +69,9 @@ def test_replay_robot_plays_the_recording_open_loop(tmp_path):
         seen.append(int(obs["images"]["top"][0, 0, 0]))
         robot.act(obs["qpos"] * 0)
     assert seen == list(range(10)) and len(robot.commands) == 10
-    assert robot.observe()["tick"] == 9  # the last frame repeats after the end
+    last = robot.observe()
+    assert robot.index == 10 and int(last["images"]["top"][0, 0, 0]) == 9  # the last frame repeats
+    assert last["tick"] == 11  # every observation is a new sample
     with pytest.raises(ValueError, match="no 'actions' array"):
         np.savez(tmp_path / "bad.npz", x=np.zeros(3))
         Episode.load(tmp_path / "bad.npz")

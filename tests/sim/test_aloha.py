@@ -41,10 +41,11 @@ def test_protocol_shapes_and_dtypes(cube_sim: AlohaSim) -> None:
     assert set(obs["images"]) == set(d.cameras)
     for img in obs["images"].values():
         assert img.dtype == np.uint8 and img.shape == (SIZE, SIZE, 3) and img.std() > 0
-    assert obs["qpos"].dtype == np.float32 and obs["qpos"].shape == (14,) and obs["tick"] == 0
+    assert obs["qpos"].dtype == np.float32 and obs["qpos"].shape == (14,) and obs["tick"] == 1
     np.testing.assert_allclose(obs["qpos"], d.home, atol=1e-3)  # ACT's start pose
     cube_sim.act(np.asarray(d.home, dtype=np.float32))
-    assert cube_sim.observe()["tick"] == 1 and cube_sim.reward in range(5)
+    assert cube_sim.observe()["tick"] == 2 and cube_sim.tick == 1 and cube_sim.reward in range(5)
+    assert cube_sim.observe()["tick"] == 3  # each observation is a new sample, also between steps
     with pytest.raises(ValueError, match=r"\(14,\)"):
         cube_sim.act(np.zeros(16))
     with pytest.raises(ValueError, match="non-finite"):

@@ -132,8 +132,10 @@ class LoopStats:
                 f"failed calls {r.failed_inferences}",
                 f"safety: clamped {s.clamped_ticks}  rate-limited {s.rate_limited_ticks}  "
                 f"rejected actions {s.rejected_actions}  watchdog trips {s.watchdog_trips} "
-                f"({s.watchdog_ticks} ticks held, {100 * self.watchdog_share:.1f}%)",
+                f"({s.watchdog_ticks} ticks held, {100 * self.watchdog_share:.1f}%)  "
+                f"sensor faults {s.sensor_faults}",
             ]
+            + ([f"FAULT (held {s.fault_ticks} ticks): {s.fault}"] if s.fault else [])
             + ([f"last observe error: {self.last_observe_error}"] if self.last_observe_error else [])
             + ([f"last model failure: {r.last_failure}"] if r.last_failure else [])
         )
@@ -341,10 +343,11 @@ class ControlLoop:
         safe = self.safety.step(
             k,
             result.action,
-            self._qpos,
+            self._qpos if fresh else None,  # a reading counts once: a stale repeat proves nothing
             observation_age_s=start - self._last_obs_time,
             action_age_s=self.runner.seconds_since_chunk(),
             has_chunk=self.runner.has_chunk,
+            now=start,  # the loop's clock: the speed limit is per second of it
         )
         if safe.command is not None:
             self.robot.act(safe.command)

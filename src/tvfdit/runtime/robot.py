@@ -148,7 +148,8 @@ class KinematicSimRobot:
         self.qpos = np.clip(
             home + rng.normal(0.0, 0.02, home.shape).astype(np.float32), self._low, self._high
         )
-        self.tick = 0
+        self.tick = 0  # control periods simulated
+        self._captures = 0  # observations taken: each is a new sample, as a real sensor's would be
 
     def _joints_for(self, cam: str) -> np.ndarray:
         n = self.description.action_dim
@@ -171,7 +172,8 @@ class KinematicSimRobot:
 
     def observe(self) -> dict[str, Any]:
         images = {cam: self._render(cam) for cam in self.description.cameras}
-        return {"images": images, "qpos": self.qpos.copy(), "tick": self.tick}
+        self._captures += 1
+        return {"images": images, "qpos": self.qpos.copy(), "tick": self._captures}
 
     def act(self, action: np.ndarray) -> None:
         target = np.clip(np.asarray(action, dtype=np.float32), self._low, self._high)
@@ -246,6 +248,7 @@ class ReplayRobot:
 
     def reset(self, seed: int | None = None) -> None:
         self.index, self.commands = 0, []
+        self._captures = 0  # observations taken: each a new sample, as a real arm's sensors give
 
     @property
     def done(self) -> bool:
@@ -254,10 +257,11 @@ class ReplayRobot:
     def observe(self) -> dict[str, Any]:
         i = min(self.index, len(self.episode) - 1)
         qpos = self.episode.qpos if self.episode.qpos is not None else self.episode.actions
+        self._captures += 1
         return {
             "images": {c: v[i] for c, v in self.episode.images.items()},
             "qpos": qpos[i].copy(),
-            "tick": i,
+            "tick": self._captures,
         }
 
     def act(self, action: np.ndarray) -> None:

@@ -146,11 +146,15 @@ class AlohaSim:
         self.env.task.poses = self.initial_poses
         self._qpos = self.env.reset().observation["qpos"]
         self.tick, self.reward, self.max_reward = 0, 0, 0
+        self._captures = 0  # observations taken: each is a new sample of the simulated sensors
         self._images: tuple[int, dict[str, np.ndarray]] | None = None
 
     def observe(self) -> dict[str, Any]:
-        """``{"images": {camera: uint8 (H, W, 3)}, "qpos": float32 (14,), "tick": int}``."""
-        return {"images": self.render(), "qpos": self._qpos.astype(np.float32), "tick": self.tick}
+        """``{"images": {camera: uint8 (H, W, 3)}, "qpos": float32 (14,), "tick": int}``; ``tick``
+        numbers the observations (each is a new sample, also between two steps, as a real arm's sensors
+        report while it stands still), not the simulated steps (:attr:`tick`)."""
+        self._captures += 1
+        return {"images": self.render(), "qpos": self._qpos.astype(np.float32), "tick": self._captures}
 
     def act(self, action: np.ndarray) -> None:
         """Send 14 joint targets (left 6 joints, left gripper, right 6, right gripper) and step 20 ms."""

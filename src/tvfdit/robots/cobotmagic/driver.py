@@ -4,7 +4,8 @@
 Every joint command goes through a :class:`~tvfdit.runtime.safety.SafetyLayer` built from the Piper
 description (limits, 3 rad/s per joint) and then :func:`~tvfdit.robots.cobotmagic.piper.to_piper`
 (limits again, finite or nothing): whatever :meth:`CobotMagic.act` is given, the frames on the bus
-stay inside the Piper's limits and move a joint at most ``max_delta`` per call.
+stay inside the Piper's limits and move a joint at most ``max_velocity`` times the time since the
+previous command (never more than one control tick's ``max_delta``), however fast it is called.
 
 Emergency stop (:meth:`CobotMagic.estop`). The SDK offers three ways to stop:
 
@@ -278,6 +279,7 @@ class CobotMagic:
         self._estopped = False
         self._tick = 0
         self._last_sent: np.ndarray | None = None  # (14,) the last command sent, in policy units
+        self._t_last_sent = 0.0  # when (time.monotonic)
         self._running = False  # enabled and homed by reset()
         self._lock = threading.Lock()  # act / estop: one command at a time
 
@@ -387,13 +389,14 @@ class CobotMagic:
     def _command(self, command: np.ndarray) -> None:
         for arm, q in zip(self.followers, (command[:7], command[7:])):
             arm.command(q)
-        self._last_sent = command.copy()
+        self._last_sent, self._t_last_sent = command.copy(), time.monotonic()
 
     def _layer(self, description: Any) -> SafetyLayer:
         """A safety layer whose first rate limit is against the last command sent, so the commands
         stay rate-continuous across homing, e-stop and reset, if the arms are within one tick's
-        ``max_delta`` of it; otherwise (an arm that sank after a "damped" e-stop) against the
-        measured position, as a fresh layer does."""
+        ``max_delta`` of it; otherwise (an arm that sank after a "damped" e-stop) against a freshly
+        proven measurement, as a fresh layer does. Its speed limit counts from when that command was
+        sent (time.monotonic, the layer's clock)."""
         layer = SafetyLayer(description, self._safety_config)
         if self._last_sent is not None:
             try:
@@ -401,7 +404,7 @@ class CobotMagic:
             except FeedbackTimeout:
                 return layer
             if np.all(np.abs(qpos - self._last_sent) <= np.asarray(self.description.max_delta)):
-                layer.step(0, None, self._last_sent)  # a hold at the last command: the reference
+                layer.resume_from(self._last_sent, self._t_last_sent)
         return layer
 
     def act(self, action: np.ndarray) -> None:
