@@ -42,7 +42,7 @@ import numpy as np
 
 from tvfdit.config import ConfigError
 from tvfdit.robots.record_ui import CameraLine, Display, KeyReader, Phase, Session, format_status
-from tvfdit.robots.staging import manifest, open_staging, stage_episode, write_dataset
+from tvfdit.robots.staging import holds_episodes, manifest, open_staging, stage_episode, write_dataset
 from tvfdit.runtime.control_loop import sleep_until
 from tvfdit.runtime.robot import RobotDescription
 
@@ -259,7 +259,7 @@ class Recorder:
                 t0 = time.perf_counter()
                 summary.total_episodes = write_dataset(c.dataset, c.staging, d, round(self.fps))
                 summary.write_s = time.perf_counter() - t0
-                if summary.total_episodes == 0 and not any(c.staging.glob("episode_*")):
+                if summary.total_episodes == 0 and not holds_episodes(c.staging):
                     shutil.rmtree(c.staging, ignore_errors=True)
         if errors:
             raise RuntimeError(f"staging an episode failed: {errors[0]}") from errors[0]

@@ -5,20 +5,32 @@ the LeRobotDataset v3 built from them (:mod:`tvfdit.robots.recorder`).
 must share to append) and ``episode_NNNNNN.npz`` per kept episode: ``state`` and ``action`` (L, A)
 float32, ``image.<camera>`` (L, H, W, 3) uint8, ``t`` and ``period_error`` (L,) seconds, ``task`` and
 ``timing`` (JSON) strings. Each is written to a temporary name and renamed
-(:func:`tvfdit.fsio.atomic_write`).
+(:func:`tvfdit.fsio.atomic_write`). A staged episode that is not whole (a truncated or damaged
+``.npz``: a disk fault, a bad copy) is logged and moved to ``rejected/`` in the staging folder
+(:func:`tvfdit.fsio.set_aside`), when the staging folder is opened or when the episode is read, and
+the recording goes on without it.
 """
 
 from __future__ import annotations
 
 import json
 import zipfile
+import zlib
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from tvfdit.config import ConfigError
-from tvfdit.fsio import atomic_write, manifest_changes, write_json
+from tvfdit.fsio import (
+    REJECTED,
+    atomic_write,
+    manifest_changes,
+    set_aside,
+    sweep_leftovers,
+    write_json,
+    zip_damage,
+)
 from tvfdit.runtime.robot import RobotDescription
 
 # policy camera -> dataset key: the data layer's mapping (tvfdit.data.windows.ALOHA_CAMERAS)
@@ -58,11 +70,32 @@ def open_staging(dataset: Path, staging: Path, manifest: dict[str, Any]) -> list
             f"cannot append to {dataset}: it was recorded with other settings {diff} "
             "(staged, now); record with the same robot config or into another --dataset"
         )
+    sweep_leftovers(staging)  # the temporary files of a killed run's staging threads
+    entries = [*_ENTRIES, *(f"image.{c}.npy" for c in manifest["cameras"])]
+    for i in staged_episodes(staging):
+        path = _episode_path(staging, i)
+        why = zip_damage(path, entries)
+        if why is not None:
+            set_aside(path, why)
     return staged_episodes(staging)
 
 
 def staged_episodes(staging: Path) -> list[int]:
     return sorted(int(p.stem.split("_")[1]) for p in staging.glob("episode_*.npz"))
+
+
+def holds_episodes(staging: Path) -> bool:
+    """Whether ``staging`` holds staged episodes, or damaged ones set aside (never deleted)."""
+    return any(staging.glob("episode_*")) or (staging / REJECTED).exists()
+
+
+_ENTRIES = ("state.npy", "action.npy", "t.npy", "period_error.npy", "task.npy", "timing.npy")
+# what reading a damaged .npz member raises (bad CRC-32, bad deflate stream, bad .npy header, cut short)
+DAMAGED = (zipfile.BadZipFile, zlib.error, ValueError, EOFError)
+
+
+def _episode_path(staging: Path, index: int) -> Path:
+    return staging / f"episode_{index:06d}.npz"
 
 
 def _write_npy(entry: Any, value: np.ndarray | list[np.ndarray]) -> None:
@@ -89,7 +122,7 @@ def _savez_fast(f: Any, arrays: dict[str, np.ndarray | list[np.ndarray]]) -> Non
 
 def stage_episode(staging: Path, index: int, arrays: dict[str, np.ndarray | list[np.ndarray]]) -> Path:
     """Write episode ``index`` whole or not at all (atomic); ``image.*`` may be lists of frames."""
-    path = staging / f"episode_{index:06d}.npz"
+    path = _episode_path(staging, index)
     atomic_write(path, lambda f: _savez_fast(f, arrays))
     return path
 
@@ -112,13 +145,20 @@ def write_dataset(dataset: Path, staging: Path, description: RobotDescription, f
         dataset, fps=fps, features=features, robot_type=description.name, overwrite=True,
         inputs=[staging],
     ) as writer:  # fmt: skip
-        for i in indices:
-            with np.load(staging / f"episode_{i:06d}.npz", allow_pickle=False) as f:
-                data = {CAMERA_KEYS[c]: f[f"image.{c}"] for c in description.cameras}
-                data["observation.state"] = f["state"]
-                data["action"] = f["action"]
-                writer.add_episode(data, task=str(f["task"]))
-                timing.append(json.loads(str(f["timing"])))
+        for i in list(indices):
+            path = _episode_path(staging, i)
+            try:
+                with np.load(path, allow_pickle=False) as f:
+                    data = {CAMERA_KEYS[c]: f[f"image.{c}"] for c in description.cameras}
+                    data["observation.state"] = f["state"]
+                    data["action"] = f["action"]
+                    task, times = str(f["task"]), json.loads(str(f["timing"]))
+            except DAMAGED as e:  # read before it is added: the dataset goes on without it
+                set_aside(path, f"unreadable: {type(e).__name__}: {e}")
+                indices.remove(i)
+                continue
+            writer.add_episode(data, task=task)
+            timing.append(times)
     info_path = dataset / "meta" / "info.json"
     info = json.loads(info_path.read_text())
     info["tvfdit"] = {
