@@ -26,6 +26,7 @@ import shutil
 import time
 import uuid
 import zipfile
+import zlib
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -36,6 +37,8 @@ Content = bytes | str | Callable[[IO[bytes]], Any]
 log = logging.getLogger(__name__)
 
 REJECTED = "rejected"  # the folder beside a damaged file that set_aside moves it to
+# what reading a damaged zip member raises (bad CRC-32, bad deflate stream, a bad .npy header, cut short)
+ZIP_READ_ERRORS = (zipfile.BadZipFile, zlib.error, ValueError, EOFError)
 _LEFTOVER = re.compile(r"\.(?P<name>.+)\.(?:tmp-(?P<tmp>\d+)|partial-(?P<partial>\d+)-[0-9a-f]{8})")
 _OLD_PARTIAL = re.compile(r"\..+\.partial-[0-9a-f]{8}")  # before partial names carried a process id
 _STARTED = time.time()  # no file this module writes predates its import

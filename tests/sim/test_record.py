@@ -170,3 +170,46 @@ def test_a_tasks_own_expert_revision_refuses_its_older_staged_episodes(tmp_path)
     (config.staging / "manifest.json").write_text(json.dumps({**config.manifest(), "expert_version": 2}))
     with pytest.raises(ValueError, match=r"expert_version.*\(2, '2\.1'\)"):
         record_dataset(config, resume=True, progress=False)
+
+
+def test_damaged_staged_episodes_are_set_aside_and_their_seeds_recorded_again(tmp_path, caplog) -> None:
+    import logging
+    import struct
+    import zipfile
+    from types import SimpleNamespace
+
+    from tvfdit.sim.record import _stage_episode
+
+    config = RecordConfig(task="transfer_cube", episodes=2, out=tmp_path / "ds", seed=SEED, image_size=SIZE)
+    config.staging.mkdir(parents=True)
+    (config.staging / "manifest.json").write_text(json.dumps(config.manifest()))
+    (config.staging / f"seed_{SEED + 1:08d}.failed").write_bytes(b"")
+    frames = np.zeros((3, SIZE, SIZE, 3), np.uint8)
+    for seed in (SEED, SEED + 2):
+        _stage_episode(config.staging, SimpleNamespace(
+            seed=seed, actions=np.zeros((3, 14), np.float32), states=np.zeros((3, 14), np.float32),
+            rewards=np.zeros(3, np.int64), images={c: frames for c in config.cameras},
+        ))  # fmt: skip
+    truncated = config.staging / f"seed_{SEED:08d}.npz"
+    truncated.write_bytes(truncated.read_bytes()[:100])  # found when the staging folder is opened
+    inside = config.staging / f"seed_{SEED + 2:08d}.npz"  # found when read: its zip directory is whole
+    with zipfile.ZipFile(inside) as z:
+        info = z.getinfo("action.npy")
+    raw = bytearray(inside.read_bytes())
+    name_len, extra_len = struct.unpack("<HH", raw[info.header_offset + 26 : info.header_offset + 30])
+    raw[info.header_offset + 30 + name_len + extra_len + info.compress_size // 2] ^= 0xFF
+    inside.write_bytes(bytes(raw))
+
+    with caplog.at_level(logging.WARNING):
+        result = record_dataset(config, resume=True, progress=False)
+    assert result.kept_seeds == [SEED, SEED + 2] and sorted(result.recorded_seeds) == [SEED, SEED + 2]
+    messages = [r.getMessage() for r in caplog.records]
+    assert any(str(truncated) in m and "not a whole zip file" in m for m in messages)
+    assert any(str(inside) in m and "unreadable" in m for m in messages)
+    rejected = tmp_path / "ds.rejected"  # kept once the staging folder is removed
+    assert sorted(p.name for p in rejected.iterdir()) == [truncated.name, inside.name]
+    assert (rejected / truncated.name).stat().st_size == 100
+    from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
+
+    ds = LeRobotV3Dataset(config.out)
+    assert ds.num_episodes == 2 and ds.episode(0).length > 3  # recorded again, not the fake

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import zipfile
-import zlib
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +23,7 @@ import numpy as np
 from tvfdit.config import ConfigError
 from tvfdit.fsio import (
     REJECTED,
+    ZIP_READ_ERRORS,
     atomic_write,
     manifest_changes,
     set_aside,
@@ -90,8 +90,6 @@ def holds_episodes(staging: Path) -> bool:
 
 
 _ENTRIES = ("state.npy", "action.npy", "t.npy", "period_error.npy", "task.npy", "timing.npy")
-# what reading a damaged .npz member raises (bad CRC-32, bad deflate stream, bad .npy header, cut short)
-DAMAGED = (zipfile.BadZipFile, zlib.error, ValueError, EOFError)
 
 
 def _episode_path(staging: Path, index: int) -> Path:
@@ -153,7 +151,7 @@ def write_dataset(dataset: Path, staging: Path, description: RobotDescription, f
                     data["observation.state"] = f["state"]
                     data["action"] = f["action"]
                     task, times = str(f["task"]), json.loads(str(f["timing"]))
-            except DAMAGED as e:  # read before it is added: the dataset goes on without it
+            except ZIP_READ_ERRORS as e:  # read before it is added: the dataset goes on without it
                 set_aside(path, f"unreadable: {type(e).__name__}: {e}")
                 indices.remove(i)
                 continue

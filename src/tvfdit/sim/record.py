@@ -7,8 +7,11 @@ to a staging folder next to the output, ``<out>.staging/``: one compressed ``.np
 (images, state, action, rewards), a ``.failed`` marker per failed seed, each written atomically
 (temporary file + rename), and ``manifest.json`` with the recording's settings. An interrupted
 recording keeps them; ``resume=True`` skips the seeds already there (a different task, image size
-or start seed is refused). Once enough episodes are staged, the dataset is written to ``out`` and
-the staging folder is removed (``keep_staging=True`` keeps it).
+or start seed is refused). A staged episode that is not whole (a truncated or damaged ``.npz``) is
+logged and moved to ``rejected/`` in the staging folder (:func:`tvfdit.fsio.set_aside`), when a
+resumed recording opens the folder or when the episode is read, and its seed is recorded again. Once
+enough episodes are staged, the dataset is written to ``out`` and the staging folder is removed
+(``keep_staging=True`` keeps it); episodes set aside are kept, moved to ``<out>.rejected/``.
 
 Dataset: cameras ``observation.images.cam_high`` (top), ``observation.images.cam_left_wrist``,
 ``observation.images.cam_right_wrist`` (the data layer's ALOHA mapping), ``observation.state`` and
@@ -19,6 +22,7 @@ three prompt variants and ``meta/info.json`` a ``tvfdit`` block (task, seeds, ex
 from __future__ import annotations
 
 import json
+import logging
 import os
 import shutil
 import zipfile
@@ -30,7 +34,17 @@ from typing import Any
 import numpy as np
 
 from tvfdit.config import ConfigError
-from tvfdit.fsio import atomic_write, manifest_changes, write_json
+from tvfdit.fsio import (
+    REJECTED,
+    ZIP_READ_ERRORS,
+    atomic_write,
+    manifest_changes,
+    move_to,
+    set_aside,
+    sweep_leftovers,
+    write_json,
+    zip_damage,
+)
 from tvfdit.sim import prompts, scenes
 from tvfdit.sim.aloha import CAMERAS
 from tvfdit.sim.expert import ScriptedExpert, expert_version
@@ -48,6 +62,7 @@ JOINT_NAMES = tuple(
     for j in ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper")
 )
 FPS = 50
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -152,9 +167,15 @@ def _open_staging(config: RecordConfig, resume: bool, overwrite: bool) -> dict[i
             f"cannot resume {staging}: it was recorded with other settings {diff} (staged, asked); "
             "use the same options or --overwrite"
         )
+    sweep_leftovers(staging)  # the temporary files of a killed recording's workers
+    entries = ["action.npy", "state.npy", "reward.npy", *(f"image.{c}.npy" for c in config.cameras)]
     done: dict[int, bool] = {}
-    for p in staging.iterdir():
+    for p in sorted(staging.iterdir()):
         if p.name.startswith("seed_") and p.suffix in (".npz", ".failed"):
+            why = zip_damage(p, entries) if p.suffix == ".npz" else None
+            if why is not None:
+                set_aside(p, why)  # its seed is recorded again
+                continue
             done[int(p.stem.split("_")[1])] = p.suffix == ".npz"
     return done
 
@@ -174,9 +195,23 @@ def _stage_episode(staging: Path, ep: Any) -> None:
     atomic_write(_stage_path(staging, ep.seed, True), lambda f: _savez_fast(f, arrays))
 
 
+class _DamagedEpisode(Exception):
+    """A staged episode could not be read; it has been set aside."""
+
+    def __init__(self, seed: int) -> None:
+        super().__init__(seed)
+        self.seed = seed
+
+
 def _load_staged(staging: Path, seed: int) -> dict[str, np.ndarray]:
-    with np.load(_stage_path(staging, seed, True), allow_pickle=False) as f:
-        return {k: f[k] for k in f.files}
+    """The staged episode of ``seed``; :class:`_DamagedEpisode` once a damaged one is set aside."""
+    path = _stage_path(staging, seed, True)
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            return {k: f[k] for k in f.files}
+    except ZIP_READ_ERRORS as e:
+        set_aside(path, f"unreadable: {type(e).__name__}: {e}")
+        raise _DamagedEpisode(seed) from e
 
 
 # ---------------------------------------------------------------------------------- recording
@@ -272,9 +307,53 @@ def _record(
     on_episode: Callable[[int, bool], None] | None,
     workers: int,
 ) -> RecordResult:
+    result = RecordResult(out=config.out)
+    seeds = range(config.seed, config.seed + config.attempts)
+    while True:
+        _record_seeds(config, done, result, progress, on_episode, workers)
+        kept = sorted(s for s in seeds if done.get(s))[: config.episodes]
+        result.kept_seeds = kept
+        result.failed_seeds = sorted(
+            s for s in seeds if s in done and not done[s] and s < (kept[-1] if kept else 0)
+        )
+        if len(kept) < config.episodes:
+            raise RuntimeError(
+                f"the {config.task} expert succeeded on {len(kept)} of {len(done)} seeds, fewer than the "
+                f"{config.episodes} episodes asked; raise max_attempts or ask for fewer episodes "
+                f"(the staged episodes in {config.staging} are kept for --resume)"
+            )
+        try:
+            _write_dataset(config, result, progress)
+            break
+        except _DamagedEpisode as e:  # set aside: record its seed again
+            del done[e.seed]
+    if not keep_staging:
+        _keep_rejected(config)
+        shutil.rmtree(config.staging)
+    return result
+
+
+def _keep_rejected(config: RecordConfig) -> None:
+    """Move the episodes set aside in the staging folder to ``<out>.rejected/`` (never deleted)."""
+    rejected = config.staging / REJECTED
+    if not rejected.is_dir():
+        return
+    dest = config.out.with_name(f"{config.out.name}.{REJECTED}")
+    for p in sorted(rejected.iterdir()):
+        log.warning("kept %s, set aside as damaged, as %s", p.name, move_to(p, dest))
+
+
+def _record_seeds(
+    config: RecordConfig,
+    done: dict[int, bool],
+    result: RecordResult,
+    progress: bool,
+    on_episode: Callable[[int, bool], None] | None,
+    workers: int,
+) -> None:
+    """Run the seeds not yet ``done`` in order until ``config.episodes`` are kept or the seeds run out."""
     from tqdm import tqdm
 
-    result = RecordResult(out=config.out)
     seeds = range(config.seed, config.seed + config.attempts)
     kept = [s for s in seeds if done.get(s)]
     bar = tqdm(total=config.episodes, initial=min(len(kept), config.episodes), desc=f"record {config.task}",
@@ -308,21 +387,6 @@ def _record(
             _record_parallel(config, todo, n_kept, finished, workers)
     finally:
         bar.close()
-    kept = sorted(s for s in seeds if done.get(s))[: config.episodes]
-    result.kept_seeds = kept
-    result.failed_seeds = sorted(
-        s for s in seeds if s in done and not done[s] and s < (kept[-1] if kept else 0)
-    )
-    if len(kept) < config.episodes:
-        raise RuntimeError(
-            f"the {config.task} expert succeeded on {len(kept)} of {len(done)} seeds, fewer than the "
-            f"{config.episodes} episodes asked; raise max_attempts or ask for fewer episodes "
-            f"(the staged episodes in {config.staging} are kept for --resume)"
-        )
-    _write_dataset(config, result, progress)
-    if not keep_staging:
-        shutil.rmtree(config.staging)
-    return result
 
 
 def _record_parallel(
