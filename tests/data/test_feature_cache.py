@@ -234,3 +234,59 @@ def test_a_cache_signed_without_the_files_is_refused(tiny, tmp_path):
     path.write_text(json.dumps(damaged))
     with pytest.raises(CacheMismatchError, match=r"dataset\.json is not a dataset signature.*Rebuild it"):
         _reopen(ds, policy, tmp_path / "cache")
+
+
+def test_a_truncated_or_over_long_cache_file_fails_at_open_by_name(tiny, tmp_path):
+    from tvfdit.data.feature_cache import CacheDamagedError
+
+    _, policy, samples = tiny
+    cache = _build(samples, policy, tmp_path / "cache", compute_dtype="fp32")
+    key = samples.config.cameras[0][1]
+    unit = cache.dir / "vision" / key / "episode_000001.npy"
+    whole = unit.read_bytes()
+
+    def open_cache():
+        return FeatureCache.open(
+            tmp_path / "cache", policy.encoders, policy.config, samples, compute_dtype="fp32"
+        )
+
+    unit.write_bytes(whole[:-100])  # cut short
+    with pytest.raises(
+        CacheDamagedError,
+        match=rf"{unit} is truncated: {len(whole) - 100} bytes, expected {len(whole)}.*tvfdit cache",
+    ):
+        open_cache()
+    unit.write_bytes(whole + b"\0" * 8)
+    with pytest.raises(
+        CacheDamagedError, match=rf"{unit} is over-long: {len(whole) + 8} bytes, expected {len(whole)}"
+    ):
+        open_cache()
+    unit.write_bytes(whole[:20])  # not even its header
+    with pytest.raises(
+        CacheDamagedError, match=rf"{unit} has no readable .npy header: 20 bytes, expected {len(whole)}"
+    ):
+        open_cache()
+    text = next((cache.dir / "text").glob("*.npy"))
+    unit.write_bytes(whole)
+    text.write_bytes(text.read_bytes()[:-2])
+    with pytest.raises(CacheDamagedError, match=rf"{text} is truncated.*delete it"):
+        open_cache()
+
+
+def test_temporary_files_of_a_killed_build_are_swept_at_the_next_build(tiny, tmp_path, caplog):
+    import logging
+
+    _, policy, samples = tiny
+    cache = _build(samples, policy, tmp_path / "cache", compute_dtype="fp32")
+    key = samples.config.cameras[0][1]
+    dead = 2**22 + 1  # above any Linux pid_max: no such process
+    stale = cache.dir / "vision" / key / f".episode_000001.npy.tmp-{dead}"
+    live = cache.dir / "vision" / key / f".episode_000002.npy.tmp-{os.getpid()}"  # a writer that runs
+    stale_text = cache.dir / "text" / f".abc.npy.tmp-{dead}"
+    for p in (stale, live, stale_text):
+        p.write_bytes(b"half a unit")
+    with caplog.at_level(logging.WARNING, logger="tvfdit.fsio"):
+        _build(samples, policy, tmp_path / "cache", compute_dtype="fp32")
+    assert not stale.exists() and not stale_text.exists() and live.exists()
+    removed = [r.getMessage() for r in caplog.records if r.getMessage().startswith("removed ")]
+    assert len(removed) == 2 and any(str(stale) in m for m in removed)

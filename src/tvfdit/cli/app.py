@@ -36,6 +36,7 @@ USER_ERRORS: tuple[tuple[str, str], ...] = (
     ("tvfdit.data.errors", "DatasetError"),
     ("tvfdit.data.feature_cache", "CacheMismatchError"),
     ("tvfdit.data.feature_cache", "CacheIncompleteError"),
+    ("tvfdit.data.feature_cache", "CacheDamagedError"),
     ("tvfdit.train.checkpoint", "CheckpointError"),
     ("tvfdit.models.checkpoint_meta", "CheckpointMetaError"),
     ("tvfdit.encoders.hub", "PretrainedWeightsError"),

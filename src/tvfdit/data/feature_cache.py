@@ -13,14 +13,19 @@ A changed encoder (other weights, config or resolution) has another key, so it c
 stale cache: :meth:`FeatureCache.open` raises :class:`CacheMismatchError` naming what differs. A
 changed dataset (a video re-encoded or swapped, a data file rewritten) is refused the same way.
 Every unit is written to a temporary file and renamed when complete, so an interrupted build
-leaves only finished units behind and a rerun computes just the missing ones.
+leaves only finished units behind and a rerun computes just the missing ones (and removes the
+temporary files a killed build left, :func:`tvfdit.fsio.sweep_leftovers`). :meth:`FeatureCache.open`
+checks every file's size against its shape, so a truncated or over-long one fails there, by name
+(:class:`CacheDamagedError`), not at its first read.
 """
 
 from __future__ import annotations
 
 import copy
 import hashlib
+import io
 import json
+import math
 import os
 import shutil
 from collections.abc import Iterator, Sequence
@@ -32,7 +37,7 @@ import numpy as np
 import torch
 
 from tvfdit.data.windows import TrainingSamples, resize_images
-from tvfdit.fsio import atomic_file, atomic_write, write_json
+from tvfdit.fsio import atomic_file, atomic_write, sweep_leftovers, write_json
 
 CACHE_FORMAT = "tvfdit-feature-cache"
 CACHE_VERSION = 1
@@ -46,6 +51,10 @@ class CacheMismatchError(ValueError):
 
 class CacheIncompleteError(FileNotFoundError):
     """The cache lacks units (episode, camera) or prompts that training needs."""
+
+
+class CacheDamagedError(ValueError):
+    """A cache file is not the ``.npy`` it should be (truncated, over-long, another shape)."""
 
 
 # ---------------------------------------------------------------------------------------------- keys
@@ -314,6 +323,7 @@ def build_cache(
     if (plan.todo or plan.prompts_todo) and dtype != next(encoders.parameters()).dtype:
         encoders = copy.deepcopy(encoders).to(dtype)  # a cast copy: the caller's weights stay as they are
     plan.dir.mkdir(parents=True, exist_ok=True)
+    sweep_leftovers(plan.dir, recursive=True)  # the temporary files of a killed build
     _check_or_write_meta(plan.dir, fp, dataset_signature(samples))
     _build_text(encoders, plan.dir, plan.prompts_todo)
     total = sum(u.length for u in plan.todo)
@@ -428,6 +438,11 @@ class FeatureCache:
                 f"(e.g. {', '.join(missing)}); run `tvfdit cache` with the same dataset, preset, weights, "
                 "seed and prompt to complete it"
             )
+        vision = (fp["num_patches"], fp["vision_dim"])
+        for u in plan.units:
+            _check_npy(_unit_path(dir, u.camera_key, u.episode), (u.length, *vision))
+        for q in plan.prompts:
+            _check_npy(_text_path(dir, q), (fp["text_length"], fp["text_dim"]))
         return cls(dir)
 
     def vision(self, camera_key: str, ep: int) -> np.ndarray:
@@ -448,6 +463,49 @@ class FeatureCache:
 
     def __getstate__(self) -> dict[str, Any]:  # DataLoader workers open their own memory maps
         return {**self.__dict__, "_vision": {}, "_text": {}}
+
+
+def _check_npy(path: Path, shape: tuple[int, ...]) -> None:
+    """:class:`CacheDamagedError` unless ``path`` is a C-order float16 ``.npy`` of ``shape`` whose size is
+    its header's and its data's."""
+    dtype = np.dtype(CACHE_DTYPE)
+    data = math.prod(shape) * dtype.itemsize
+    actual = path.stat().st_size
+    header = _npy_header(path)
+    fix = (
+        "delete it and run `tvfdit cache` again with the same options (it recomputes only the missing units)"
+    )
+    if header is None:  # the size a header of this shape takes, as np.save writes it
+        buf = io.BytesIO()
+        d = {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False, "shape": shape}
+        np.lib.format.write_array_header_1_0(buf, d)
+        raise CacheDamagedError(
+            f"the feature cache file {path} has no readable .npy header: {actual} bytes, expected "
+            f"{len(buf.getvalue()) + data} ({dtype.name} {shape}); {fix}"
+        )
+    offset, got_shape, got_dtype = header
+    if (got_shape, got_dtype) != (shape, dtype):
+        raise CacheDamagedError(
+            f"the feature cache file {path} holds {got_dtype} {got_shape}, not {dtype.name} {shape}; {fix}"
+        )
+    if actual != offset + data:
+        raise CacheDamagedError(
+            f"the feature cache file {path} is {'truncated' if actual < offset + data else 'over-long'}: "
+            f"{actual} bytes, expected {offset + data} ({dtype.name} {shape} after a {offset}-byte header); {fix}"
+        )
+
+
+def _npy_header(path: Path) -> tuple[int, tuple[int, ...], np.dtype] | None:
+    """(data offset, shape, dtype) of a C-order ``.npy`` file's header; None if it is not one."""
+    fmt = np.lib.format
+    try:
+        with open(path, "rb") as f:
+            version = fmt.read_magic(f)
+            read = {(1, 0): fmt.read_array_header_1_0, (2, 0): fmt.read_array_header_2_0}[version]
+            shape, fortran, dtype = read(f)
+            return (f.tell(), tuple(shape), dtype) if not fortran else None
+    except (ValueError, KeyError, EOFError, SyntaxError):
+        return None
 
 
 def _no_match_error(root: Path, fp: dict[str, Any]) -> Exception:
