@@ -135,3 +135,81 @@ def test_manifest_changes_writes_once_then_names_the_changed_keys(tmp_path) -> N
     assert manifest_changes(path, {"task": "a", "size": 64}) == {}
     assert manifest_changes(path, {"task": "a", "size": 32, "new": 1}) == {"size": (64, 32), "new": (None, 1)}
     assert json.loads(path.read_text()) == {"task": "a", "size": 64}  # never rewritten
+
+
+def _dead_pid() -> int:
+    """The id of a process that has ended (a child that exited and was reaped)."""
+    import subprocess
+    import sys
+
+    p = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
+    )
+    return int(p.stdout)
+
+
+def test_leftovers_of_processes_that_no_longer_run_are_swept_with_a_log_line(tmp_path, caplog):
+    import logging
+    import time
+
+    dead, me = _dead_pid(), os.getpid()
+    stale_tmp = tmp_path / f".a.json.tmp-{dead}"
+    stale_dir = tmp_path / f".ds.partial-{dead}-0123abcd"
+    (stale_dir / "meta").mkdir(parents=True)
+    (stale_dir / "meta" / "info.json").write_text("{}")
+    reused = tmp_path / f".b.json.tmp-{me}"  # this process's id, but older than it: a reused id
+    live_tmp = tmp_path / f".c.json.tmp-{me}"  # this process is writing it
+    live_dir = tmp_path / f".ds.partial-{me}-4567cdef"
+    live_dir.mkdir()
+    other = [tmp_path / "a.json", tmp_path / ".a.json.tmp-x", tmp_path / ".ds.partial-0badc0de"]
+    for p in (stale_tmp, reused, live_tmp, *other[:2]):
+        p.write_text("x")
+    other[2].mkdir()
+    hour_ago = time.time() - 3600
+    os.utime(reused, (hour_ago, hour_ago))
+    sub = tmp_path / "vision"
+    sub.mkdir()
+    nested = sub / f".episode_000001.npy.tmp-{dead}"
+    nested.write_text("x")
+
+    with caplog.at_level(logging.WARNING, logger="tvfdit.fsio"):
+        removed = fsio.sweep_leftovers(tmp_path)
+    assert sorted(removed) == sorted([stale_tmp, stale_dir, reused])
+    assert live_tmp.exists() and live_dir.exists() and all(p.exists() for p in other) and nested.exists()
+    messages = [r.getMessage() for r in caplog.records]
+    assert any(f"removed {stale_dir}, left by process {dead}" in m for m in messages)
+    assert any(f"kept {other[2]}" in m for m in messages)  # an old partial name carries no process id
+    assert fsio.sweep_leftovers(tmp_path, recursive=True) == [nested]
+
+
+def test_a_sweep_for_one_name_leaves_the_others(tmp_path):
+    dead = _dead_pid()
+    mine, theirs = tmp_path / f".ds.partial-{dead}-0123abcd", tmp_path / f".ds2.partial-{dead}-0123abcd"
+    mine.mkdir()
+    theirs.mkdir()
+    assert fsio.sweep_leftovers(tmp_path, "ds") == [mine] and theirs.exists()
+    assert fsio.sweep_leftovers(tmp_path / "absent") == []
+
+
+def test_an_atomic_write_sweeps_its_targets_stale_temporaries(tmp_path):
+    dead = _dead_pid()
+    stale, other = tmp_path / f".a.json.tmp-{dead}", tmp_path / f".b.json.tmp-{dead}"
+    for p in (stale, other):
+        p.write_text("half")
+    fsio.write_json(tmp_path / "a.json", {"v": 1})
+    assert not stale.exists() and other.exists()
+    assert fsio.partial_path(tmp_path / "ds").name.startswith(f".ds.partial-{os.getpid()}-")
+
+
+def test_set_aside_moves_a_damaged_file_to_rejected_under_a_free_name(tmp_path, caplog):
+    import logging
+
+    first, second = tmp_path / "episode_000000.npz", tmp_path / "rejected" / "episode_000000.npz"
+    first.write_bytes(b"one")
+    with caplog.at_level(logging.WARNING, logger="tvfdit.fsio"):
+        assert fsio.set_aside(first, "cut short") == second
+    first.write_bytes(b"two")
+    assert fsio.set_aside(first, "cut short").name == "episode_000000.1.npz"
+    assert second.read_bytes() == b"one" and not first.exists()
+    assert f"set aside {first} (cut short)" in caplog.records[0].getMessage()
+    assert fsio.zip_damage(second) is not None

@@ -114,8 +114,6 @@ def sweep_leftovers(
     if not folder.is_dir():
         return removed
     for dirpath, dirnames, filenames in os.walk(folder):
-        if not recursive:
-            dirnames.clear()
         for entry in (*dirnames, *filenames):
             m = _LEFTOVER.fullmatch(entry)
             path = Path(dirpath) / entry
@@ -141,7 +139,7 @@ def sweep_leftovers(
                 continue
             log.warning("removed %s, left by process %d that no longer runs (a killed write)", path, pid)
             removed.append(path)
-        dirnames[:] = [d for d in dirnames if _LEFTOVER.fullmatch(d) is None]
+        dirnames[:] = [d for d in dirnames if recursive and _LEFTOVER.fullmatch(d) is None]
     return removed
 
 

@@ -111,3 +111,45 @@ def test_an_empty_folder_or_a_mount_point_is_written_in_place(tmp_path, monkeypa
     monkeypatch.setattr(write, "replace_dir", lambda *a: pytest.fail("a mount point was renamed"))
     _write(root, 1, overwrite=True)
     assert LeRobotV3Dataset(root).num_episodes == 1 and sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+def test_partial_folders_of_killed_writers_are_swept_when_the_next_one_starts(tmp_path, caplog):
+    import logging
+    import os
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent(f"""
+        import os, signal
+        import numpy as np
+        from tvfdit.data.lerobot_v3_write import LeRobotV3Writer, vector_feature
+        w = LeRobotV3Writer({str(tmp_path / "ds")!r}, 50, {{"action": vector_feature(2)}})
+        w.add_episode({{"action": np.zeros((4, 2))}}, task="t")
+        os.kill(os.getpid(), signal.SIGKILL)
+    """)
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == -9, p.stderr
+    (killed,) = tmp_path.glob(".ds.partial-*")  # a SIGKILL runs no cleanup
+    live = tmp_path / f".ds.partial-{os.getpid()}-0123abcd"  # a writer of this process, at work
+    live.mkdir()
+    with caplog.at_level(logging.WARNING, logger="tvfdit.fsio"):
+        _write(tmp_path / "ds", 1)
+    assert not killed.exists() and live.exists()
+    assert any(f"removed {killed}, left by process " in r.getMessage() for r in caplog.records)
+    assert LeRobotV3Dataset(tmp_path / "ds").num_episodes == 1
+
+
+def test_a_finished_dataset_that_cannot_replace_the_root_is_kept_under_a_name_no_sweep_removes(tmp_path):
+    feats = {"action": vector_feature(2)}
+    w = LeRobotV3Writer(tmp_path / "ds", 50, feats)
+    w.add_episode({"action": np.zeros((4, 2))}, task="t")
+    (tmp_path / "ds").mkdir()
+    (tmp_path / "ds" / "thesis.tex").write_text("keep me")  # appeared while the episodes were written
+    with pytest.raises(UnsafeOutputError, match=r"The finished dataset is kept in .*ds\.finished-"):
+        w.finalize()
+    (kept,) = tmp_path.glob("ds.finished-*")
+    _write(tmp_path / "other", 1)
+    with pytest.raises(UnsafeOutputError):
+        LeRobotV3Writer(tmp_path / "ds", 50, feats)  # a later writer of the same root starts (and sweeps)
+    assert LeRobotV3Dataset(kept).num_episodes == 1

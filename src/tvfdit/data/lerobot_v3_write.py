@@ -11,9 +11,10 @@ Episodes go back to back into ``data/chunk-XXX/file-XXX.parquet`` (one row group
 ``videos/<camera>/chunk-XXX/file-XXX.mp4``; a new file starts once one passes its size limit.
 Statistics (per episode in ``meta/episodes``, over the dataset in ``meta/stats.json``) are exact.
 
-The dataset is built in a hidden folder beside ``out`` and renamed to ``out`` by ``finalize``, so
-``out`` never holds a half-written dataset and an old dataset there is removed only once the new one
-is whole. An existing ``out`` is replaced only with ``overwrite=True`` and only if it is a dataset as
+The dataset is built in a hidden folder beside ``out`` (``.OUT.partial-PID-XXXXXXXX``) and renamed to
+``out`` by ``finalize``, so ``out`` never holds a half-written dataset and an old dataset there is
+removed only once the new one is whole; the partial folders of killed writers are removed as the
+next writer of ``out`` starts (:func:`tvfdit.fsio.sweep_leftovers`). An existing ``out`` is replaced only with ``overwrite=True`` and only if it is a dataset as
 this writer leaves one; an ``out`` that is, holds or lies inside one of the ``inputs`` is refused
 (:func:`check_output`). An ``out`` that is an empty folder, or a mount point (which cannot be
 renamed), is written in place instead; a failed write empties it again.
@@ -42,7 +43,7 @@ from tvfdit.data.errors import (
 )
 from tvfdit.data.stats import FeatureStats, ImageStats, stats_to_json
 from tvfdit.data.video import VideoEncoding, VideoWriter
-from tvfdit.fsio import replace_dir
+from tvfdit.fsio import partial_path, replace_dir, sweep_leftovers
 
 _FRAME_BATCH = 64  # frames read at a time from an array-like (e.g. an h5py dataset)
 _DATASET_ENTRIES = frozenset({"meta", "data", "videos"})  # the top level of a dataset the writer leaves
@@ -182,7 +183,8 @@ class LeRobotV3Writer:
             _empty(t)
             self._dir = t
         else:  # built here and renamed to the root by finalize (mkdir, not mkdtemp: umask modes)
-            self._dir = t.with_name(f".{t.name}.partial-{uuid.uuid4().hex[:8]}")
+            sweep_leftovers(t.parent, t.name)  # the partial folders of killed writers of this root
+            self._dir = partial_path(t)
             self._dir.mkdir(parents=True)
 
     @property
@@ -347,8 +349,11 @@ class LeRobotV3Writer:
             return self.root
         try:  # the root may have changed while the episodes were written
             check_output(self._target, overwrite=self._overwrite, inputs=self._inputs)
-        except UnsafeOutputError as e:
-            raise UnsafeOutputError(f"{e} The finished dataset is kept in {self._dir}.") from e
+        except UnsafeOutputError as e:  # under a name no later writer sweeps away
+            kept = self._target.with_name(f"{self._target.name}.finished-{uuid.uuid4().hex[:8]}")
+            os.replace(self._dir, kept)
+            self._dir = kept
+            raise UnsafeOutputError(f"{e} The finished dataset is kept in {kept}.") from e
         replace_dir(self._dir, self._target)  # an interruption leaves the old dataset or the new one
         return self.root
 

@@ -6,14 +6,13 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import torch
 
-from tvfdit.fsio import replace_dir
+from tvfdit.fsio import partial_path, replace_dir, sweep_leftovers
 from tvfdit.models.checkpoint_meta import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, read_checkpoint_meta
 from tvfdit.models.prompts import load_prompt_table, save_prompt_table
 
@@ -29,7 +28,9 @@ def save_policy(
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+    sweep_leftovers(path.parent, path.name)  # the partial folders of killed saves of this checkpoint
+    tmp = partial_path(path)
+    tmp.mkdir()
     # the SmolVLM2 baseline reads the prompt inside the VLM: it has no text tower apart to drop
     reads_text = policy.encoders.text_tower is not None or not policy.config.encoder.per_frame_features
     try:
