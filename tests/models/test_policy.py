@@ -1,4 +1,5 @@
 import dataclasses
+import os
 
 import numpy as np
 import pytest
@@ -326,3 +327,13 @@ def test_encoders_receive_no_gradient(tiny_cfg):
     assert policy.adapter.img_proj.weight.grad is not None
     assert not policy.encoders.training
     assert dataclasses.replace(tiny_cfg) == policy.config
+
+
+def test_a_save_sweeps_the_partial_folders_of_killed_saves(tiny_policy, tmp_path):
+    dead = 2**22 + 1  # above any Linux pid_max: no such process
+    killed = tmp_path / f".ckpt.partial-{dead}-0123abcd"
+    (killed / "encoders").mkdir(parents=True)
+    live = tmp_path / f".ckpt.partial-{os.getpid()}-4567cdef"  # this process, saving it now
+    live.mkdir()
+    tiny_policy.save_pretrained(tmp_path / "ckpt")
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["ckpt", live.name])
