@@ -280,3 +280,81 @@ def test_client_discards_the_late_reply_after_a_timeout():
         assert client.infer(model_input(spec, tick=2))["tick"] == 2  # not tick 1's chunk
         assert client.infer(model_input(spec, tick=3))["tick"] == 3
         assert client.late_replies == 1
+
+
+# ---- the server refuses what the robot would refuse (issue 31, item 3) ------------------------
+
+
+def test_action_limits_numerics():
+    from tvfdit.runtime.spec import ActionLimits
+
+    lim = ActionLimits((-1.0, 0.0), (1.0, 4.0), margin=0.25)
+    lo, hi = lim.bounds()
+    np.testing.assert_allclose(lo, [-1.5, -1.0]) and np.testing.assert_allclose(hi, [1.5, 5.0])
+    assert lim.problem(np.array([[1.5, 5.0], [-1.5, -1.0]]), "x") is None  # the edges pass
+    msg = lim.problem(np.array([[0.0, 0.0], [0.0, 5.01]]), "the chunk")
+    assert "1 values beyond the robot's joint limits widened by 0.25" in msg and "5.01 at joint 1" in msg
+    assert "joint 0" in lim.problem(np.array([np.nan, 0.0]), "x")  # NaN is never inside
+    with pytest.raises(ValueError, match="low must be <= high"):
+        ActionLimits((1.0,), (0.0,))
+
+
+def test_absurd_model_output_is_inference_failed_not_a_success():
+    from tvfdit.runtime.robot import aloha_description
+    from tvfdit.runtime.spec import ActionLimits
+
+    spec = small_spec()
+    huge = lambda obs: np.full((32, 14), 1e30, np.float32)  # noqa: E731  finite, absurd
+    limits = ActionLimits.of_robot(aloha_description())
+    with serve(huge, spec, action_limits=limits) as server, PolicyClient(server.uri) as client:
+        with pytest.raises(ServerError, match=r"448 values beyond the aloha joint limits .* none were sent") as info:
+            client.infer(model_input(spec))
+        assert info.value.code == "inference_failed"
+    fine = lambda obs: np.zeros((32, 14), np.float32)  # noqa: E731
+    with serve(fine, spec, action_limits=limits) as server, PolicyClient(server.uri) as client:
+        assert client.infer(model_input(spec))["actions"].shape == (32, 14)
+
+
+def test_absurd_previous_actions_are_a_bad_request():
+    from tvfdit.runtime.robot import aloha_description
+    from tvfdit.runtime.spec import ActionLimits
+
+    spec = small_spec()
+    seen = []
+    model = lambda obs: seen.append(obs) or np.zeros((32, 14), np.float32)  # noqa: E731
+    limits = ActionLimits.of_robot(aloha_description())
+    with serve(model, spec, action_limits=limits) as server, raw(server.uri) as ws:
+        for prefix in (np.full((5, 14), 1e6, np.float32), np.full((5, 14), -40.0, np.float32)):
+            obs = {**model_input(spec), "previous_actions": prefix, "delay": 2}
+            reply = request(ws, {"type": "infer", "observation": obs})
+            assert reply["type"] == "error" and reply["code"] == "bad_request"
+            assert "observation['previous_actions'] has 70 values beyond the aloha joint limits" in reply["error"]
+        ok = {**model_input(spec), "previous_actions": np.zeros((5, 14), np.float32), "delay": 2}
+        assert request(ws, {"type": "infer", "observation": ok})["type"] == "actions"
+    assert len(seen) == 1  # the absurd prefixes never reached the model
+
+
+def test_limits_that_do_not_fit_the_policy_are_refused_at_start():
+    from tvfdit.runtime.spec import ActionLimits
+
+    with pytest.raises(ValueError, match="cover 2 joints, the policy outputs 14"):
+        PolicyServer(FakeModel(small_spec()), small_spec(), ServerConfig(action_limits=ActionLimits((0, 0), (1, 1))))
+
+
+def test_serve_takes_the_checkpoints_action_range_or_a_robots_limits():
+    import torch
+
+    from tvfdit.cli.serve import action_limits
+
+    class Bounds:
+        def action_bounds(self):
+            return torch.tensor([-1.0, 0.0]), torch.tensor([1.0, 2.0])
+
+    class Engine:
+        policy = Bounds()
+
+    data = action_limits(None, None, Engine())
+    assert data.low == (-1.0, 0.0) and data.high == (1.0, 2.0) and data.margin == 0.5
+    assert "training data" in data.source
+    robot = action_limits("cobotmagic", 0.1, Engine())
+    assert len(robot.low) == 14 and robot.margin == 0.1 and "joint limits" in robot.source

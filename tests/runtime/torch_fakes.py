@@ -20,6 +20,11 @@ class FakeTorchPolicy(torch.nn.Module):
         self.scale = torch.nn.Parameter(torch.tensor(0.01))
         self.seen: list[dict[str, Any]] = []
 
+    def action_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The "training data's" action range: wide enough for what ``sample_actions`` returns."""
+        a = self.config.action_dim
+        return torch.full((a,), -10.0), torch.full((a,), 10.0)
+
     def sample_actions(
         self, observation: dict[str, Any], generator: torch.Generator | None = None
     ) -> torch.Tensor:

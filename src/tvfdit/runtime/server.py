@@ -60,7 +60,13 @@ from websockets.protocol import State
 from tvfdit.config import ConfigError
 from tvfdit.runtime.async_runner import InferFn
 from tvfdit.runtime.model_worker import ModelWorker
-from tvfdit.runtime.spec import ObservationError, PolicySpec, request_bytes, validate_model_input
+from tvfdit.runtime.spec import (
+    ActionLimits,
+    ObservationError,
+    PolicySpec,
+    request_bytes,
+    validate_model_input,
+)
 from tvfdit.runtime.wire import WireError, pack, unpack
 
 # 2: request ids echoed, error codes, admission (connection cap, priority, Origin); 3: the optional
@@ -81,7 +87,9 @@ class ServerConfig:
     ``max_priority_connections``: reserved slots for clients that claim priority (the robot), and
     ``priority_token`` the secret such a claim must carry (None: any client may claim a free slot).
     ``allowed_origins``: browser origins (``"http://localhost:3000"``) allowed to connect; none by
-    default."""
+    default. ``action_limits``: the range the actions must lie in (``tvfdit serve``: the robot's joint
+    limits, or the checkpoint's action range); outputs beyond it are ``inference_failed`` and
+    ``previous_actions`` beyond it ``bad_request``, never a success (None: finite is enough)."""
 
     host: str = "127.0.0.1"
     port: int = 8000
@@ -92,6 +100,7 @@ class ServerConfig:
     max_priority_connections: int = 1
     priority_token: str | None = None
     allowed_origins: tuple[str, ...] = ()
+    action_limits: ActionLimits | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "allowed_origins", tuple(self.allowed_origins))
@@ -147,8 +156,9 @@ def request_id(msg: dict[Any, Any]) -> int | str | None:
     return rid
 
 
-def checked_actions(actions: Any, spec: PolicySpec) -> np.ndarray:
-    """The model's output as float32 (H, A), all finite, or :class:`RequestFailed` (``inference_failed``)."""
+def checked_actions(actions: Any, spec: PolicySpec, limits: ActionLimits | None = None) -> np.ndarray:
+    """The model's output as float32 (H, A), all finite and within ``limits`` (if given), or
+    :class:`RequestFailed` (``inference_failed``)."""
     try:
         with np.errstate(over="ignore"):
             out = np.asarray(actions, dtype=np.float32)
@@ -170,6 +180,13 @@ def checked_actions(actions: Any, spec: PolicySpec) -> np.ndarray:
             f"joint {col}); none were sent. The observation passed the input checks: check the policy's "
             "normalisation statistics and inference dtype",
         )
+    problem = None if limits is None else limits.problem(out, "the policy's chunk")
+    if problem is not None:
+        raise RequestFailed(
+            "inference_failed",
+            f"{problem}; none were sent. Check that the checkpoint was trained for this robot and its "
+            "normalisation statistics",
+        )
     return out
 
 
@@ -182,6 +199,12 @@ class PolicyServer:
         from tvfdit import __version__
 
         self.infer, self.spec, self.config = infer, spec, config or ServerConfig()
+        limits = self.config.action_limits
+        if limits is not None and len(limits.low) != spec.action_dim:
+            raise ConfigError(
+                f"ServerConfig.action_limits cover {len(limits.low)} joints, the policy outputs "
+                f"{spec.action_dim}: serve it with the limits of the robot it was trained for"
+            )
         limit = self.config.max_message_bytes
         self.max_message_bytes = 2 * request_bytes(spec) if limit is None else limit
         self._metadata = {
@@ -340,6 +363,13 @@ class PolicyServer:
         if kind != "infer":
             raise WireError(f"unknown request type {kind!r}; use 'infer', 'ping' or 'metadata'")
         obs = validate_model_input(msg.get("observation"), self.spec)
+        limits = self.config.action_limits
+        if limits is not None and "previous_actions" in obs:
+            problem = limits.problem(obs["previous_actions"], "observation['previous_actions']")
+            if problem is not None:
+                raise ObservationError(
+                    f"{problem}; send the previous chunk's remaining actions as the robot would take them"
+                )
         t_q = time.perf_counter()
         try:
             actions, t0, t1 = await self._worker.submit(obs, priority, wanted)
@@ -348,7 +378,8 @@ class PolicyServer:
         except Exception as exc:  # the model failed on this request; keep serving the next one
             raise RequestFailed("inference_failed", f"{type(exc).__name__}: {exc}") from exc
         timing["queue_ms"], timing["infer_ms"] = _ms(t_q, t0), _ms(t0, t1)
-        return {"type": "actions", "actions": checked_actions(actions, self.spec), "tick": obs.get("tick")}
+        actions = checked_actions(actions, self.spec, limits)
+        return {"type": "actions", "actions": actions, "tick": obs.get("tick")}
 
     def _serve(self) -> Any:
         c = self.config

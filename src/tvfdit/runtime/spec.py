@@ -137,6 +137,60 @@ def validate_model_input(obs: Any, spec: PolicySpec) -> dict[str, Any]:
     return out
 
 
+@dataclass(frozen=True)
+class ActionLimits:
+    """The joint range a policy's actions must lie in, widened by ``margin`` (a share of each joint's
+    range): what a robot's safety layer would refuse, the server refuses first. ``low``/``high``: (A,)
+    each, from a :class:`~tvfdit.runtime.robot.RobotDescription` (:meth:`of_robot`) or the training
+    data's action range (:meth:`of_data`)."""
+
+    low: tuple[float, ...]
+    high: tuple[float, ...]
+    margin: float = 0.25
+    source: str = "the robot's joint limits"
+
+    def __post_init__(self) -> None:
+        lo, hi = np.asarray(self.low, np.float64), np.asarray(self.high, np.float64)
+        if lo.shape != hi.shape or lo.ndim != 1 or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            raise ConfigError(f"ActionLimits: low and high must be finite (A,) vectors, got {lo.shape} {hi.shape}")
+        if not np.all(lo <= hi):
+            raise ConfigError("ActionLimits: low must be <= high for every joint")
+        if not (np.isfinite(self.margin) and 0 <= self.margin <= 10):
+            raise ConfigError(f"ActionLimits.margin={self.margin!r} must be a share in [0, 10] of each range")
+
+    @classmethod
+    def of_robot(cls, description: Any, margin: float = 0.25) -> ActionLimits:
+        return cls(tuple(description.joint_low), tuple(description.joint_high), margin,
+                   f"the {description.name} joint limits")  # fmt: skip
+
+    @classmethod
+    def of_data(cls, low: Any, high: Any, margin: float = 0.5) -> ActionLimits:
+        return cls(tuple(float(v) for v in low), tuple(float(v) for v in high), margin,
+                   "the training data's action range")  # fmt: skip
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(A,) float64 each: the range widened by the margin."""
+        lo, hi = np.asarray(self.low, np.float64), np.asarray(self.high, np.float64)
+        pad = self.margin * np.maximum(hi - lo, 1e-6)
+        return lo - pad, hi + pad
+
+    def problem(self, actions: np.ndarray, what: str) -> str | None:
+        """Why ``actions`` (..., A) lie beyond the widened range (naming the first joint), or None."""
+        lo, hi = self.bounds()
+        a = np.asarray(actions, np.float64)
+        if a.shape[-1:] != lo.shape:
+            return f"{what} has {a.shape[-1:]} joints, the limits {lo.shape}"
+        bad = ~((a >= lo) & (a <= hi))  # NaN counts as beyond
+        if not bad.any():
+            return None
+        idx = tuple(int(i) for i in np.argwhere(bad)[0])
+        j = idx[-1]
+        return (
+            f"{what} has {int(bad.sum())} values beyond {self.source} widened by {self.margin:g} of each "
+            f"range (first: {a[idx]:.6g} at joint {j}, allowed [{lo[j]:.4g}, {hi[j]:.4g}])"
+        )
+
+
 def check_prefix(actions: Any, delay: Any, spec: PolicySpec) -> tuple[np.ndarray, int]:
     """A real-time-chunking prefix: float (R, A) actions, 1 <= R <= H, finite and within
     ``STATE_ABS_LIMIT``, and an int delay 0 <= d <= H; returns (float32 (R, A), d)."""
