@@ -130,3 +130,78 @@ def test_tables_pool_cells_as_the_paper_counts():
     md = render_tables(spec, t, records, ["- test"])
     assert "| TVF-DiT | 8/10 = 80% (49%-94%) | 9/10 = 90% (60%-98%) | 17/20 = 85% (64%-95%) |" in md
     assert "## Training prompt x evaluation prompt" in md
+
+
+def _mt(name="both", tasks=("transfer_cube", "insertion")):
+    return {"name": name, "method": "TVF-DiT", "tasks": list(tasks)}
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda r: r["experiment"].update(lr=float("nan")), r"experiment\.lr = nan must be a finite number"),
+        (lambda r: r["experiment"].update(lr=float("inf")), r"experiment\.lr = inf must be a finite number"),
+        (lambda r: r["experiment"].update(lr=-1), r"experiment\.lr = -1\.0 must be > 0"),
+        (
+            lambda r: r["experiment"].update(approach_noise=float("nan")),
+            r"approach_noise = nan must be a finite",
+        ),
+        (lambda r: r["experiment"].update(approach_noise=-0.5), r"approach_noise = -0\.5 must be >= 0"),
+        (lambda r: r["experiment"].update(videos=-3), r"experiment\.videos = -3 must be >= 0"),
+        (
+            lambda r: r["experiment"].update(eval_seed=-1),
+            r"experiment\.eval_seed = -1 must be in \[0, 2\*\*32",
+        ),
+        (
+            lambda r: r["experiment"].update(fovy={"top": -10}),
+            r"experiment\.fovy\.top = -10 must be a field of view",
+        ),
+        (
+            lambda r: r["experiment"].update(fovy={"top": float("nan")}),
+            r"fovy\.top = nan must be a field of view",
+        ),
+        (
+            lambda r: r["experiment"].update(fovy={"top": "wide"}),
+            r"fovy\.top = 'wide' must be a field of view",
+        ),
+        (
+            lambda r: r["experiment"].update(fovy={"topp": 45}),
+            r"fovy names camera 'topp'.*Did you mean 'top'",
+        ),
+        (lambda r: r["method"][1].update(playback_episode=-1), r"playback_episode = -1 is not a recorded"),
+        (
+            lambda r: r["method"][1].update(playback_episode=999),
+            r"playback_episode = 999 is not a recorded demonstration \(the spec records 50",
+        ),
+        (lambda r: r["method"][0].update(set=[1, 2]), r"method\[0\]\.set has 1, which is not a KEY=VALUE"),
+        (lambda r: r["method"][0].update(set=["chunk_sise=4"]), r"method\[0\]\.set: .*no field 'chunk_sise'"),
+        (lambda r: r["experiment"].update(seeds=[True]), r"experiment\.seeds = \[True\] must be integers"),
+        (lambda r: r["experiment"].update(seeds=[2**64]), r"must be integers in \[0, 2\*\*32\)"),
+        (lambda r: r["experiment"].update(seeds=[0, 1, 0]), r"experiment\.seeds = \[0, 1, 0\] names 0 twice"),
+        (
+            lambda r: r.update(multitask=[_mt(tasks=["insertion", "transfer_cube", "insertion"])]),
+            r"multitask\[0\]\.tasks = .* names 'insertion' twice",
+        ),
+        (lambda r: r.update(multitask=[_mt(), _mt()]), r"multitask\[1\]\.name = 'both' is multitask\[0\]'s"),
+        (
+            lambda r: r.update(multitask=[_mt(), _mt("again", ["insertion", "transfer_cube"])]),
+            r"multitask\[1\] trains what multitask\[0\] \('both'\) trains.*drop the duplicate",
+        ),
+    ],
+)
+def test_spec_values_that_would_fail_later_are_refused_at_parse_time(change, message):
+    raw = _raw()
+    change(raw)
+    with pytest.raises(ConfigError, match=message) as err:
+        parse_spec(raw, "my.toml")
+    assert str(err.value).startswith("my.toml: ") and "\n" not in str(err.value)
+
+
+def test_every_cell_of_a_valid_grid_has_a_folder_of_its_own():
+    raw = _raw(seeds=[0, 3], fovy={"top": 45, "angle": 60.0})
+    raw["method"][0]["set"] = ["chunk_size=20"]
+    raw["multitask"].append(_mt("concise both", ["insertion", "transfer_cube"]) | {"prompt": "concise"})
+    spec = parse_spec(raw)
+    assert spec.fovy == (("angle", 60.0), ("top", 45.0))
+    slugs = [c.slug for c in plan_cells(spec)]
+    assert len(slugs) == len(set(slugs))

@@ -127,6 +127,15 @@ def test_fovy_narrows_the_camera() -> None:
         AlohaSim(SimConfig(cameras=("top",), image_size=(16, 16), fovy={"nope": 40}))
 
 
+@pytest.mark.parametrize("task", ["transfer_cube", "tube_cleaning"])
+def test_the_scene_camera_names_the_spec_checks_are_the_scenes(task: str) -> None:
+    from tvfdit.sim.names import SCENE_CAMERAS
+    from tvfdit.sim.render import camera_names
+    from tvfdit.sim.scenes import make_environment
+
+    assert sorted(camera_names(make_environment(task).physics.model.ptr)) == sorted(SCENE_CAMERAS)
+
+
 def test_threaded_rendering_gives_the_serial_images() -> None:
     import threading
 

@@ -36,6 +36,7 @@ Every key is checked: an unknown or mistyped key, a bad value or a missing one r
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -46,6 +47,7 @@ from tvfdit.config import ConfigError, did_you_mean
 
 PROMPT_VARIANTS = ("irrelevant", "concise", "detailed")
 DEVICES = ("cpu", "cuda", "auto")
+SEED_LIMIT = 2**32  # the simulator's object poses draw from np.random.RandomState(seed): seeds in [0, 2**32)
 
 
 @dataclass(frozen=True)
@@ -178,6 +180,11 @@ class _Reader:
                 self.fail(
                     f"{where}.{key} = {value!r} must be a {want.__name__}", f"write e.g. {_example(want)}"
                 )
+            if want is float and not math.isfinite(value):
+                self.fail(
+                    f"{where}.{key} = {value!r} must be a finite number",
+                    f"write e.g. {key} = {_example(want)}",
+                )
         self.table = table
 
     def fail(self, problem: str, fix: str) -> None:
@@ -242,14 +249,25 @@ def parse_spec(raw: dict[str, Any], source: str = "<spec>") -> ExperimentSpec:
         ex.fail(f"experiment.device = {device!r}", f"use one of {list(DEVICES)}")
     main_prompt = _variant(ex, "main_prompt", ex.get("main_prompt", "detailed"))
     seeds = tuple(ex.get("seeds", [0]))
-    if not seeds or not all(isinstance(s, int) and s >= 0 for s in seeds):
-        ex.fail(
-            f"experiment.seeds = {list(seeds)} must be non-negative integers", "write e.g. seeds = [0, 1, 2]"
-        )
+    if not seeds or not all(_is_int(s) and 0 <= s < SEED_LIMIT for s in seeds):
+        ex.fail(f"experiment.seeds = {list(seeds)} must be integers in [0, 2**32), at least one",
+                "write e.g. seeds = [0, 1, 2]")  # fmt: skip
+    _no_duplicates(ex, "experiment.seeds", seeds, "each seed trains its own policies: list each once")
     for key in ("demonstrations", "steps", "batch_size", "eval_episodes", "query_every", "eval_max_steps"):
         if ex.get(key, 1) < 1:
             ex.fail(f"experiment.{key} = {ex.get(key)} must be >= 1", f"set {key} to a positive number")
-    fovy = tuple(sorted((str(k), float(v)) for k, v in ex.get("fovy", {"top": 45.0}).items()))
+    if not ex.get("lr", 3e-4) > 0:
+        ex.fail(f"experiment.lr = {ex.get('lr')} must be > 0", "write e.g. lr = 3e-4")
+    if not ex.get("approach_noise", 0.05) >= 0:
+        ex.fail(f"experiment.approach_noise = {ex.get('approach_noise')} must be >= 0",
+                "write e.g. approach_noise = 0.05 (0: the expert's exact approach)")  # fmt: skip
+    if ex.get("videos", 0) < 0:
+        ex.fail(f"experiment.videos = {ex.get('videos')} must be >= 0", "write e.g. videos = 2 (0: none)")
+    eval_seed, eval_episodes = ex.get("eval_seed", 100_000), ex.get("eval_episodes", 20)
+    if not 0 <= eval_seed <= SEED_LIMIT - eval_episodes:
+        ex.fail(f"experiment.eval_seed = {eval_seed} must be in [0, 2**32 - eval_episodes] (episode i uses "
+                "eval_seed + i)", "write e.g. eval_seed = 100000")  # fmt: skip
+    fovy = _fovy(ex, ex.get("fovy", {"top": 45.0}))
 
     methods_raw = raw.get("method", [])
     if not isinstance(methods_raw, list) or not methods_raw:
@@ -277,16 +295,18 @@ def parse_spec(raw: dict[str, Any], source: str = "<spec>") -> ExperimentSpec:
         weights = r.get("weights", None)
         if weights not in (None, "random", "pretrained"):
             r.fail(f"method[{i}].weights = {weights!r}", 'use "random" or "pretrained"')
-        methods.append(
-            Method(
-                r.get("name"),
-                preset,
-                weights,
-                tuple(r.get("set", [])),
-                playback,
-                r.get("playback_episode", 0),
-            )
-        )
+        overrides = tuple(r.get("set", []))
+        if preset is not None:
+            _check_overrides(r, f"method[{i}].set", preset, weights, overrides)
+        elif overrides:
+            r.fail(f"method[{i}].set applies to a playback row, which has no policy", "drop set")
+        episode = r.get("playback_episode", 0)
+        demonstrations = ex.get("demonstrations", 50)
+        if not 0 <= episode < demonstrations:
+            r.fail(f"method[{i}].playback_episode = {episode} is not a recorded demonstration (the spec "
+                   f"records {demonstrations}, episodes 0 .. {demonstrations - 1})",
+                   f"write a playback_episode in 0 .. {demonstrations - 1}")  # fmt: skip
+        methods.append(Method(r.get("name"), preset, weights, overrides, playback, episode))
     names = [m.name for m in methods]
     if len({m.slug for m in methods}) != len(methods):
         raise ConfigError(f"{source}: method names {names} must differ (also as folder names)")
@@ -306,14 +326,21 @@ def parse_spec(raw: dict[str, Any], source: str = "<spec>") -> ExperimentSpec:
         if len(mt_tasks) < 2 or any(t not in tasks for t in mt_tasks):
             r.fail(f"multitask[{i}].tasks = {list(mt_tasks)} must name two or more of experiment.tasks {list(tasks)}",
                    "list tasks the experiment records")  # fmt: skip
-        multitask.append(
-            MultiTask(
-                r.get("name"),
-                _trained_method(r, f"multitask[{i}].method", r.get("method"), methods),
-                mt_tasks,
-                _variant(r, f"multitask[{i}].prompt", r.get("prompt", main_prompt)),
-            )
+        _no_duplicates(r, f"multitask[{i}].tasks", mt_tasks, "list each task once")
+        line = MultiTask(
+            r.get("name"),
+            _trained_method(r, f"multitask[{i}].method", r.get("method"), methods),
+            mt_tasks,
+            _variant(r, f"multitask[{i}].prompt", r.get("prompt", main_prompt)),
         )
+        for j, other in enumerate(multitask):
+            if other.slug == line.slug:
+                r.fail(f"multitask[{i}].name = {line.name!r} is multitask[{j}]'s {other.name!r} (also as a "
+                       "folder name)", "give each [[multitask]] a name of its own")  # fmt: skip
+            if (other.method, set(other.tasks), other.prompt) == (line.method, set(line.tasks), line.prompt):
+                r.fail(f"multitask[{i}] trains what multitask[{j}] ({other.name!r}) trains: {line.method} on "
+                       f"{list(line.tasks)} with the {line.prompt} prompt", "drop the duplicate [[multitask]]")  # fmt: skip
+        multitask.append(line)
     return ExperimentSpec(
         name=ex.get("name"),
         tasks=tasks,
@@ -337,6 +364,48 @@ def parse_spec(raw: dict[str, Any], source: str = "<spec>") -> ExperimentSpec:
         multitask=tuple(multitask),
         source=source,
     )
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _no_duplicates(r: _Reader, key: str, values: tuple[Any, ...], fix: str) -> None:
+    seen = set()
+    for v in values:
+        if v in seen:
+            r.fail(f"{key} = {list(values)} names {v!r} twice (two cells would share one folder)", fix)
+        seen.add(v)
+
+
+def _fovy(r: _Reader, fovy: dict[str, Any]) -> tuple[tuple[str, float], ...]:
+    """``experiment.fovy`` as sorted ``(camera, degrees)`` pairs: scene cameras, degrees in (0, 180)."""
+    from tvfdit.sim.names import SCENE_CAMERAS
+
+    for cam, deg in fovy.items():
+        if cam not in SCENE_CAMERAS:
+            r.fail(f"experiment.fovy names camera {cam!r}, which the scenes do not have",
+                   f"cameras are {list(SCENE_CAMERAS)}.{did_you_mean(cam, SCENE_CAMERAS)}")  # fmt: skip
+        number = isinstance(deg, int | float) and not isinstance(deg, bool)
+        if not (number and 0.0 < deg < 180.0):
+            r.fail(f"experiment.fovy.{cam} = {deg!r} must be a field of view in degrees, in (0, 180)",
+                   f"write e.g. fovy = {{ {cam} = 45.0 }}")  # fmt: skip
+    return tuple(sorted((cam, float(deg)) for cam, deg in fovy.items()))
+
+
+def _check_overrides(r: _Reader, key: str, preset: str, weights: str | None, items: tuple[Any, ...]) -> None:
+    """Apply ``set`` to the preset now, so a bad override is refused before anything runs."""
+    from tvfdit.config import default_weights, get_preset
+
+    for item in items:
+        if not isinstance(item, str) or "=" not in item:
+            r.fail(
+                f"{key} has {item!r}, which is not a KEY=VALUE string", 'write e.g. set = ["chunk_size=50"]'
+            )
+    try:
+        get_preset(preset, weights=weights or default_weights(preset)).with_overrides(items)
+    except ConfigError as err:
+        r.fail(f"{key}: {err}", "fix or drop that override (the keys are PolicyConfig's fields)")
 
 
 def _variant(r: _Reader, key: str, value: Any) -> str:
