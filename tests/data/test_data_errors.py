@@ -102,6 +102,31 @@ def test_nan_in_actions(make_v3):
         LeRobotV3Dataset(root)
 
 
+@pytest.mark.parametrize("bad", [-1, 2, 99])
+def test_task_index_outside_the_tasks_table_fails_at_open(make_v3, bad):
+    root, _ = make_v3(lengths=(12, 20, 7))  # two tasks: "task 0", "task 1"
+
+    def retask(t):
+        idx = np.asarray(t.column("task_index").to_pylist())
+        idx[12 + 4] = bad  # episode 1, frame 4
+        return t.set_column(t.schema.get_field_index("task_index"), "task_index", pa.array(idx, pa.int64()))
+
+    rewrite_data(root, retask)
+    with pytest.raises(DatasetFormatError) as err:
+        LeRobotV3Dataset(root)
+    msg = str(err.value)
+    assert re.search(rf"episode 1, frame 4 has task_index {bad} in .*file-000\.parquet", msg), msg
+    assert str(root) in msg and "lists 2 tasks (0..1); re-convert the dataset" in msg and "\n" not in msg
+
+
+def test_the_reference_fixture_still_opens_with_its_tasks():
+    fixture = Path(__file__).resolve().parents[1] / "fixtures" / "lerobot_v3_aloha_small"
+    if not fixture.exists():
+        pytest.skip("lerobot fixture not available")
+    ds = LeRobotV3Dataset(fixture, check_videos=False)
+    assert ds.frame_task(3, 0) == "insert the peg into the socket."
+
+
 def test_not_a_v3_dataset(tmp_path, make_v3):
     with pytest.raises(DatasetFormatError, match=r"info\.json is missing"):
         LeRobotV3Dataset(tmp_path)

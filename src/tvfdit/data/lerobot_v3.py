@@ -389,6 +389,8 @@ class LeRobotV3Dataset:
                     f"episode {ep} in {e.data_file}: frame_index is not 0..{e.length - 1} "
                     f"(first gap at frame {int(wrong[0])}); frames are missing or duplicated"
                 )
+        if "task_index" in cols:
+            self._check_task_index(cols, files, row_file)
         for k in keys:
             v = cols[k]
             if np.issubdtype(v.dtype, np.floating) and not np.isfinite(v).all():
@@ -399,6 +401,19 @@ class LeRobotV3Dataset:
                     "fix or drop that episode before training"
                 )
         return cols, starts
+
+    def _check_task_index(self, cols: dict[str, np.ndarray], files: list[Path], row_file: np.ndarray) -> None:
+        """Every frame's ``task_index`` names a row of ``meta/tasks.parquet`` (a -1 would read the last)."""
+        v = cols["task_index"].reshape(len(cols["task_index"]), -1)[:, 0]
+        bad = np.nonzero((v < 0) | (v >= len(self.tasks)))[0]
+        if len(bad):
+            row = int(bad[0])
+            ep, frame = int(cols["episode_index"][row]), int(cols["frame_index"][row])
+            raise DatasetFormatError(
+                f"{self.root}: episode {ep}, frame {frame} has task_index {int(v[row])} in "
+                f"{files[row_file[row]]}, but {fmt.TASKS_PATH} lists {len(self.tasks)} tasks "
+                f"(0..{len(self.tasks) - 1}); re-convert the dataset or fix that episode's task_index"
+            )
 
     def _read_stats(self) -> dict[str, dict[str, np.ndarray]]:
         path = self.root / fmt.STATS_PATH
