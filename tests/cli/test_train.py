@@ -48,6 +48,25 @@ def two_cameras(tmp_path_factory) -> Path:
     return root
 
 
+@pytest.fixture(scope="module")
+def with_state(tmp_path_factory) -> Path:
+    """A LeRobot v3 dataset with the cameras cam_high and cam_left_wrist and a 14-dim observation.state."""
+    from tvfdit.data.lerobot_v3_write import LeRobotV3Writer, vector_feature, video_feature
+    from tvfdit.data.video import VideoEncoding
+
+    root = tmp_path_factory.mktemp("cli") / "with-state"
+    feats = {key: video_feature(*SIZE) for key in KEYS}
+    feats |= {"action": vector_feature(14), "observation.state": vector_feature(14)}
+    with LeRobotV3Writer(root, 50, feats, robot_type="aloha", encoding=VideoEncoding(lossless=True)) as w:
+        for ep in range(2):
+            t = np.arange(8)[:, None]
+            data = {key: np.full((8, *SIZE, 3), 30 * ep + 60 * c, np.uint8) for c, key in enumerate(KEYS)}
+            data["action"] = np.sin(0.3 * t + ep + np.arange(14)[None]).astype(np.float32)
+            data["observation.state"] = data["action"] - 0.1
+            w.add_episode(data, task="transfer the cube")
+    return root
+
+
 def _train(dataset: Path, out: Path, *extra: str) -> list[str]:
     return ["train", "--dataset", str(dataset), "--out", str(out), *FAST, "--steps", "2", "--batch-size", "2",
             "--val-every", "0", "--checkpoint-every", "1", "--no-progress", "--no-cache", *extra]  # fmt: skip
@@ -150,6 +169,22 @@ def test_too_few_samples_for_a_batch_is_one_line(two_cameras, tmp_path, capsys):
     cams = ["--camera", "top=cam_high", "--camera", "left_wrist=cam_left_wrist"]
     assert main(_train(two_cameras, tmp_path / "run", *cams, "--batch-size", "64")) == 2
     assert "fewer than one micro-batch of 64" in _error_line(capsys)
+
+
+def test_a_state_dim_unlike_the_datasets_is_one_line_naming_the_option(
+    with_state, two_cameras, tmp_path, capsys
+):
+    cams = ["--camera", "top=cam_high", "--camera", "left_wrist=cam_left_wrist"]
+    assert main(_train(with_state, tmp_path / "run", *cams, "--state-dim", "7")) == 2
+    err = _error_line(capsys)
+    assert "--state-dim 7" in err and "observation.state has 14 dimensions" in err and str(with_state) in err
+    assert "--state-dim 14" in err and "--state-dim 0" in err
+    assert not (tmp_path / "run").exists()  # refused before the run directory is made
+    assert main(_train(two_cameras, tmp_path / "run", *cams, "--state-dim", "14")) == 2
+    err = _error_line(capsys)
+    assert "--state-dim 14" in err and "has no observation.state" in err and "--state-dim 0" in err
+    assert main(_train(with_state, tmp_path / "run", *cams, "--set", "action_dim=7")) == 2
+    assert "has 14 dimensions; give --set action_dim=14" in _error_line(capsys)
 
 
 def test_train_cli_set_reaches_the_policy_config(tmp_path):

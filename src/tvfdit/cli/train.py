@@ -4,6 +4,7 @@ repeated: multi-task, see :mod:`tvfdit.train.datasets`); one process, or ``accel
 from __future__ import annotations
 
 import argparse
+import math
 from typing import Any
 
 from tvfdit.cli.cameras import add_camera_option
@@ -123,10 +124,39 @@ def _dataset_specs(args: argparse.Namespace, policy_config: Any, prompt: str | N
     specs, cameras = [], []
     for root, cache in zip(args.dataset, _caches(args), strict=True):
         dataset = LeRobotV3Dataset(root)
+        _check_widths(args, policy_config, dataset)
         cameras.append(dataset_cameras(policy_config, dataset, mapping))  # every dataset has the cameras
         own = variant_prompts(args, dataset) if args.prompt_variant is not None else prompt
         specs.append(DatasetSpec(dataset, own, cache))
     return specs, cameras[0]
+
+
+def _check_widths(args: argparse.Namespace, policy_config: Any, dataset: Any) -> None:
+    """:class:`ConfigError` naming the option and the fix when the policy's state token or action
+    width does not fit ``dataset``'s ``observation.state`` / ``action`` (before anything is built)."""
+    from tvfdit.config import ConfigError
+
+    option = (f"--state-dim {args.state_dim}" if args.state_dim is not None
+              else f"--preset {args.preset}'s state_dim={policy_config.state_dim}")  # fmt: skip
+    feature = dataset.features.get("observation.state")
+    width = int(math.prod(feature.get("shape") or (1,))) if feature is not None else None
+    if policy_config.state_dim > 0 and width is None:
+        raise ConfigError(
+            f"{option} adds a state token, but {dataset.root} has no observation.state; give --state-dim 0 "
+            "(images and prompt only) or a dataset that records the joints"
+        )
+    if policy_config.state_dim > 0 and width != policy_config.state_dim:
+        raise ConfigError(
+            f"{option} does not fit {dataset.root}: its observation.state has {width} dimensions; give "
+            f"--state-dim {width} (a state token over all of them) or --state-dim 0 (none)"
+        )
+    action = dataset.features.get("action")
+    a_width = int(math.prod(action.get("shape") or (1,))) if action is not None else None
+    if a_width is not None and a_width != policy_config.action_dim:
+        raise ConfigError(
+            f"--preset {args.preset} predicts {policy_config.action_dim}-dim actions, but the action of "
+            f"{dataset.root} has {a_width} dimensions; give --set action_dim={a_width}"
+        )
 
 
 def run(args: argparse.Namespace) -> int:
