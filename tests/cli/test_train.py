@@ -184,7 +184,9 @@ def test_a_state_dim_unlike_the_datasets_is_one_line_naming_the_option(
     err = _error_line(capsys)
     assert "--state-dim 14" in err and "has no observation.state" in err and "--state-dim 0" in err
     assert main(_train(with_state, tmp_path / "run", *cams, "--set", "action_dim=7")) == 2
-    assert "has 14 dimensions; give --set action_dim=14" in _error_line(capsys)
+    err = _error_line(capsys)
+    assert err.endswith("--set action_dim=7 predicts 7-dim actions, but the action of "
+                        f"{with_state} has 14 dimensions; give --set action_dim=14")  # fmt: skip
 
 
 def test_train_cli_set_reaches_the_policy_config(tmp_path):

@@ -153,8 +153,10 @@ def _check_widths(args: argparse.Namespace, policy_config: Any, dataset: Any) ->
     action = dataset.features.get("action")
     a_width = int(math.prod(action.get("shape") or (1,))) if action is not None else None
     if a_width is not None and a_width != policy_config.action_dim:
+        set_here = any(item.partition("=")[0].strip() == "action_dim" for item in args.policy_overrides)
+        who = f"--set action_dim={policy_config.action_dim}" if set_here else f"--preset {args.preset}"
         raise ConfigError(
-            f"--preset {args.preset} predicts {policy_config.action_dim}-dim actions, but the action of "
+            f"{who} predicts {policy_config.action_dim}-dim actions, but the action of "
             f"{dataset.root} has {a_width} dimensions; give --set action_dim={a_width}"
         )
 
