@@ -80,3 +80,58 @@ def test_estop_mode_and_speed_are_checked():
 def test_a_missing_file_points_at_the_example(tmp_path):
     with pytest.raises(ConfigError, match=r"robot\.example\.toml"):
         load_config(tmp_path / "robot.toml")
+
+
+@pytest.mark.parametrize("value", [True, False, 50.0, "50"])
+def test_speed_percent_takes_an_integer_not_a_bool(value):
+    raw = example()
+    raw["safety"]["speed_percent"] = value
+    assert f"safety.speed_percent={value!r} must be an integer in 1..100" in _error(raw)
+
+
+@pytest.mark.parametrize("key", ["open_um", "closed_um"])
+def test_a_bool_is_no_gripper_reading(key):
+    raw = example()
+    raw["gripper"]["right_leader"][key] = True
+    assert f"[gripper.right_leader] gripper {key}=True must be an integer" in _error(raw)
+
+
+def test_a_missing_gripper_table_or_key_is_an_error_naming_it():
+    raw = example()
+    del raw["gripper"]
+    msg = _error(raw)
+    assert msg.startswith("robot.toml: [gripper.left_follower] is missing") and "\n" not in msg
+    assert "measure the open and closed positions and write [gripper.left_follower]" in msg
+    raw = example()
+    del raw["gripper"]["right_leader"]
+    assert "[gripper.right_leader] is missing" in _error(raw)
+    raw = example()
+    del raw["gripper"]["left_leader"]["closed_um"]
+    msg = _error(raw)
+    assert "gripper.left_leader.closed_um is missing; measure the open and closed positions" in msg
+
+
+def test_a_config_built_without_calibration_is_refused():
+    from tvfdit.robots.cobotmagic.config import CobotMagicConfig
+
+    can = {"left_follower": "a", "right_follower": "b", "left_leader": "c", "right_leader": "d"}
+    with pytest.raises(
+        ConfigError, match=r"gripper calibration missing for \['left_follower'.*write \[gripper"
+    ):
+        CobotMagicConfig(can=can, home=(0.0, 0.2, -0.2, 0.0, 0.3, 0.0, 0.5) * 2)
+
+
+@pytest.mark.parametrize(
+    ("table", "key", "limit"),
+    [
+        ("home", "timeout_s", "3600.0"),
+        ("safety", "enable_timeout_s", "60.0"),
+        ("safety", "feedback_timeout_s", "1.0"),
+    ],
+)
+@pytest.mark.parametrize("value", [1e300, float("nan"), float("inf"), 0.0, -1.0, True])
+def test_every_timeout_is_finite_positive_and_bounded(table, key, limit, value):
+    raw = example()
+    raw[table][key] = value
+    msg = _error(raw)
+    assert f"{table}.{key}={value!r} must be a number > 0 and at most {limit}" in msg and "\n" not in msg

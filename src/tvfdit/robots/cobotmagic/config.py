@@ -4,14 +4,18 @@ The file has five tables (the shipped ``robot.example.toml`` shows every key)::
 
     [can]       left_follower, right_follower, left_leader, right_leader   (port names, e.g. "can_left")
     [home]      pose = [14 values]: per arm 6 joints in rad then the gripper in 0..1 (left arm first);
-                max_speed (rad/s, the homing speed bound), timeout_s
+                max_speed (rad/s, the homing speed bound), timeout_s (<= 3600 s)
     [gripper.<arm>]   open_um, closed_um: the gripper's stroke fully open and closed, in micrometres as
                 the SDK reports it (GetArmGripperMsgs().gripper_state.grippers_angle), per arm
-                (<arm> is left_follower, right_follower, left_leader or right_leader)
-    [safety]    feedback_timeout_s, enable_timeout_s, estop ("hold" or "damped"), speed_percent
+                (<arm> is left_follower, right_follower, left_leader or right_leader); every arm's
+                table is required: there is no default calibration
+    [safety]    feedback_timeout_s (<= 1 s), enable_timeout_s (<= 60 s), estop ("hold" or "damped"),
+                speed_percent (an integer in 1..100)
     [cameras.<name>]  passed through untouched to the camera layer (``CameraSet.from_config``)
 
-Every bad value raises :class:`~tvfdit.config.ConfigError` naming the key and the fix.
+Every bad value raises :class:`~tvfdit.config.ConfigError` naming the key and the fix; a bool is
+never taken for an integer (``speed_percent = true`` is refused, not 1 %), and a timeout must be a
+finite number of seconds within its bound.
 """
 
 from __future__ import annotations
@@ -36,19 +40,21 @@ _SAFETY_KEYS = ("feedback_timeout_s", "enable_timeout_s", "estop", "speed_percen
 _GRIPPER_KEYS = ("open_um", "closed_um")
 # The Piper's gripper stroke is 0..70 mm (piper_sdk piper_param/piper_param_manager.py, "gripper_range").
 GRIPPER_MAX_UM = 70_000
+HOMING_TIMEOUT_MAX_S = 3600.0  # homing at the slowest useful speed still ends within minutes
+ENABLE_TIMEOUT_MAX_S = 60.0  # the Piper reports its motors enabled within a second or two
 
 
 @dataclass(frozen=True)
 class GripperCalibration:
     """The stroke reading (micrometres) of one gripper fully open and fully closed: normalised 1 and 0."""
 
-    open_um: int = GRIPPER_MAX_UM
-    closed_um: int = 0
+    open_um: int
+    closed_um: int
 
     def __post_init__(self) -> None:
         for name in _GRIPPER_KEYS:
             v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or not 0 <= v <= GRIPPER_MAX_UM:
+            if not _is_int(v) or not 0 <= v <= GRIPPER_MAX_UM:
                 raise ConfigError(
                     f"gripper {name}={v!r} must be an integer number of micrometres in [0, {GRIPPER_MAX_UM}] "
                     "(the Piper's stroke is 0..70 mm); read it from GetArmGripperMsgs() with the gripper there"
@@ -68,9 +74,7 @@ class CobotMagicConfig:
     home: tuple[float, ...] = (0.0,) * 6 + (0.0,) + (0.0,) * 6 + (0.0,)
     homing_speed: float = 0.5  # rad/s, the bound on every joint while homing; the gripper: 1 /s
     homing_timeout_s: float = 20.0
-    gripper: dict[str, GripperCalibration] = field(
-        default_factory=lambda: {a: GripperCalibration() for a in ARMS}
-    )
+    gripper: dict[str, GripperCalibration] = field(default_factory=dict)  # every arm's, from the file
     feedback_timeout_s: float = 0.1
     enable_timeout_s: float = 3.0
     estop: Literal["hold", "damped"] = "hold"
@@ -86,11 +90,6 @@ class CobotMagicConfig:
                 raise ConfigError(
                     f"can.{arm}={port!r} has {len(port)} characters; Linux names a network interface in at "
                     "most 15 (rename the port with the SDK's can_activate.sh, or choose a shorter name)"
-                )
-            if len(port) > 15:
-                raise ConfigError(
-                    f"can.{arm}={port!r} is {len(port)} characters; Linux names network interfaces in at most "
-                    "15 (rename it: ip link set <old> down; ip link set <old> name <new>)"
                 )
         if len(set(self.can[a] for a in ARMS)) != len(ARMS):
             raise ConfigError(f"[can] names a port twice ({dict(self.can)}); each arm has its own CAN port")
@@ -109,24 +108,35 @@ class CobotMagicConfig:
                     f"{'left' if i < 7 else 'right'} {'gripper' if i % 7 == 6 else f'joint {i % 7 + 1}'}"
                 )
         _positive("home.max_speed", self.homing_speed, upper=3.0, why="the Piper's joints top out at 3 rad/s")
-        _positive("home.timeout_s", self.homing_timeout_s)
+        _positive("home.timeout_s", self.homing_timeout_s, upper=HOMING_TIMEOUT_MAX_S,
+                  why="a homing that has not arrived by then will not")  # fmt: skip
         _positive(
             "safety.feedback_timeout_s",
             self.feedback_timeout_s,
             upper=1.0,
             why="a watchdog this slow is no watchdog",
         )
-        _positive("safety.enable_timeout_s", self.enable_timeout_s)
+        _positive("safety.enable_timeout_s", self.enable_timeout_s, upper=ENABLE_TIMEOUT_MAX_S,
+                  why="the Piper enables its motors within seconds")  # fmt: skip
         if self.estop not in ("hold", "damped"):
             raise ConfigError(
                 f'safety.estop={self.estop!r} must be "hold" (joints hold the measured position, motors on) '
                 'or "damped" (the firmware\'s emergency stop: the arm sinks slowly)'
             )
-        if not isinstance(self.speed_percent, int) or not 1 <= self.speed_percent <= 100:
+        if not _is_int(self.speed_percent) or not 1 <= self.speed_percent <= 100:
             raise ConfigError(f"safety.speed_percent={self.speed_percent!r} must be an integer in 1..100")
         missing = [a for a in ARMS if a not in self.gripper]
         if missing:
-            raise ConfigError(f"gripper calibration missing for {missing}; add [gripper.{missing[0]}]")
+            raise ConfigError(f"gripper calibration missing for {missing}; {_measure(missing[0])}")
+
+
+def _is_int(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _measure(arm: str) -> str:
+    return (f"measure the open and closed positions and write [gripper.{arm}] open_um = ..., closed_um = ... "
+            "(micrometres, as the SDK reads them: docs/cobotmagic.md, step 3)")  # fmt: skip
 
 
 def _positive(key: str, value: object, upper: float | None = None, why: str = "") -> None:
@@ -166,10 +176,15 @@ def parse_config(raw: dict[str, Any], source: str = "<robot.toml>") -> CobotMagi
     _known(grippers, ARMS, "gripper", source)
     calibration = {}
     for arm in ARMS:
-        t = grippers.get(arm, {})
+        if arm not in grippers:
+            raise ConfigError(f"{source}: [gripper.{arm}] is missing (no calibration); {_measure(arm)}")
+        t = grippers[arm]
         if not isinstance(t, dict):
             raise ConfigError(f"{source}: gripper.{arm} must be a table [gripper.{arm}]")
         _known(t, _GRIPPER_KEYS, f"gripper.{arm}", source)
+        absent = [k for k in _GRIPPER_KEYS if k not in t]
+        if absent:
+            raise ConfigError(f"{source}: gripper.{arm}.{absent[0]} is missing; {_measure(arm)}")
         try:
             calibration[arm] = GripperCalibration(**t)
         except ConfigError as err:
