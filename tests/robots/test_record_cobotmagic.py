@@ -141,8 +141,8 @@ def _emulated_toml(tmp_path):
 def test_record_cli_on_the_emulated_robot_stops_with_one_line_when_feedback_stops(
     tmp_path, capsys, monkeypatch
 ):
-    """``--config`` with generated cameras; a follower's feedback stops after the first episode: the
-    run ends with exit 1, the fault on one line, and the kept episode in the dataset."""
+    """``--config`` (its watchdog; the cameras are generated); a follower's feedback stops after the
+    first episode: the run ends with exit 1, the fault on one line, and the kept episode in the dataset."""
     import threading
 
     toml = _emulated_toml(tmp_path)
@@ -175,6 +175,24 @@ def test_record_cli_on_the_emulated_robot_stops_with_one_line_when_feedback_stop
         ds.episode(0).length
         + json.loads((ds_dir / "meta" / "info.json").read_text())["tvfdit"]["episodes"][0]["missed"]
         == 25
+    )
+
+
+def test_record_on_the_emulated_robot_never_opens_the_configs_cameras(tmp_path, capsys):
+    """As ``tvfdit run``'s emulated robot: generated cameras, whatever ``--config``'s [cameras] name
+    (here devices that do not exist, which would fail to open)."""
+    toml = _emulated_toml(tmp_path)
+    toml.write_text(toml.read_text().replace('source = "generated"', 'source = "/dev/tvfdit-no-such-camera"'))
+    ds_dir = tmp_path / "ds"
+    argv = ["record", "--robot", "cobotmagic-emulated", "--config", str(toml), "--task", "pick up the tube",
+            "--episodes", "1", "--dataset", str(ds_dir), "--no-keys", "--episode-seconds", "0.3",
+            "--image-size", "32", "--no-display"]  # fmt: skip
+    assert main(argv) == 0
+    err = capsys.readouterr().err
+    assert f"the [cameras] of {toml} are not opened" in err
+    ds = LeRobotV3Dataset(ds_dir)
+    assert ds.num_episodes == 1 and sorted(ds.camera_keys) == sorted(
+        f"observation.images.{n}" for n in generated_tables()
     )
 
 

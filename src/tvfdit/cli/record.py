@@ -4,7 +4,7 @@
 ``--robot sim``: the ALOHA sim with the task's scripted expert as the leader (``--task`` is a sim
 task; episodes are the task's length, seeds ``--seed + i``). ``--robot cobotmagic``: the real arms and
 cameras of ``--config robot.toml``. ``--robot cobotmagic-emulated``: the same driver on emulated
-Pipers and generated cameras (no hardware).
+Pipers and generated cameras (no hardware; ``--config``'s ports, home and calibration, never its cameras).
 """
 
 from __future__ import annotations
@@ -87,10 +87,13 @@ def _cobotmagic_source(args: argparse.Namespace) -> tuple[Any, str, float | None
             f"--robot cobotmagic needs --config robot.toml (start from {EXAMPLE.name} in the package)"
         )
     config = load_config(args.config if args.config is not None else EXAMPLE)
-    if args.config is not None and config.cameras:
-        tables = config.cameras
-    elif emulated:  # three test patterns at a USB camera's rate
+    if emulated:  # three test patterns at a USB camera's rate, as run's emulated robot: never --config's
         tables = generated_tables()
+        if args.config is not None and config.cameras:
+            print(f"note: --robot cobotmagic-emulated records generated cameras; the [cameras] of {args.config} "
+                  "are not opened (record with --robot cobotmagic to use them)", file=sys.stderr)  # fmt: skip
+    elif config.cameras:
+        tables = config.cameras
     else:
         raise ConfigError(
             f"{args.config} has no [cameras.<name>] tables; add one per camera (see {EXAMPLE.name})"
