@@ -87,8 +87,8 @@ def _cobotmagic_source(args: argparse.Namespace) -> tuple[Any, str, float | None
             f"--robot cobotmagic needs --config robot.toml (start from {EXAMPLE.name} in the package)"
         )
     config = load_config(args.config if args.config is not None else EXAMPLE)
-    if emulated:  # three test patterns at a USB camera's rate, as run's emulated robot: never --config's
-        tables = generated_tables()
+    if emulated:  # three test patterns at the policy's size, as run's emulated robot: never --config's
+        tables = generated_tables(width=args.image_size, height=args.image_size)
         if args.config is not None and config.cameras:
             print(f"note: --robot cobotmagic-emulated records generated cameras; the [cameras] of {args.config} "
                   "are not opened (record with --robot cobotmagic to use them)", file=sys.stderr)  # fmt: skip
