@@ -151,3 +151,4 @@ def test_random_faults_never_reach_the_robot():
     assert s.watchdog_trips > 0 and s.clamped_ticks > 0 and s.rate_limited_ticks > 0
     assert s.sensor_faults > TICKS // 50  # the finite glitches were seen and refused
     assert {"chunk", "watchdog"} <= set(stats.sources)
+    print(f"\n{stats.summary()}\ncommands sent {len(robot.commands)}, all checked")  # pytest -s shows it
