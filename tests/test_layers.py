@@ -40,6 +40,8 @@ FLOORS: list[tuple[str, tuple[str, ...]]] = [
         "train, sim, robots, deployment",
         ("tvfdit.train", "tvfdit.sim", "tvfdit.robots", "tvfdit.runtime.policy_io"),
     ),
+    # encoders pretrained on the simulator's renders (sim + encoders below; demo and CLI above)
+    ("pretrain", ("tvfdit.pretrain",)),
     ("eval", ("tvfdit.eval",)),
     # the experiment harness runs the demo's stages over a grid
     ("demo", ("tvfdit.demo",)),

@@ -22,6 +22,7 @@ Weights = Literal["random", "pretrained"]
 Activation = Literal["leaky_gelu", "gelu", "silu"]
 
 _ACTIVATIONS = ("leaky_gelu", "gelu", "silu")
+TOWERS = ("dinov3", "siglip2", "smollm2", "smolvlm2")  # the encoder towers, by EncoderConfig field
 _WEIGHTS = ("random", "pretrained")
 
 
@@ -173,9 +174,19 @@ class EncoderConfig:
     siglip2: Siglip2Config | None = field(default_factory=Siglip2Config)
     smollm2: SmolLM2Config | None = None
     smolvlm2: SmolVLM2Config | None = None
+    # towers built with random weights whatever ``weights`` says, named explicitly (a weights folder
+    # that holds some towers only: :meth:`PolicyConfig.with_weights_dir`)
+    random_towers: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         check_choice("EncoderConfig.weights", self.weights, _WEIGHTS)
+        object.__setattr__(self, "random_towers", tuple(self.random_towers))
+        for name in self.random_towers:
+            check_choice("EncoderConfig.random_towers entry", name, TOWERS)
+            check(
+                getattr(self, name) is not None,
+                f"EncoderConfig.random_towers names {name!r}, which this config does not build",
+            )
         if self.smolvlm2 is not None:
             check(
                 self.dinov3 is None and self.siglip2 is None and self.smollm2 is None,
@@ -197,6 +208,15 @@ class EncoderConfig:
                 f"EncoderConfig: DINOv3 gives a {p_dino}x{p_dino} patch grid and SigLIP2 {p_sig}x{p_sig}; "
                 "their tokens are concatenated per patch, so the grids must match",
             )
+
+    def tower_weights(self, name: str) -> str:
+        """The weights tower ``name`` is built with: ``random`` if in :attr:`random_towers`, else ``weights``."""
+        return "random" if name in self.random_towers else self.weights
+
+    @property
+    def towers(self) -> tuple[str, ...]:
+        """The towers this config builds (of :data:`TOWERS`)."""
+        return tuple(n for n in TOWERS if getattr(self, n) is not None)
 
     @property
     def per_frame_features(self) -> bool:
@@ -380,6 +400,36 @@ class PolicyConfig:
 
     def with_weights(self, weights: str) -> PolicyConfig:
         return self.replace(encoder=dataclasses.replace(self.encoder, weights=weights))
+
+    def with_weights_dir(self, folder: str) -> PolicyConfig:
+        """A copy whose encoders load pretrained weights from the local folder ``folder``: each tower
+        from its own subfolder (``folder/dinov3``, ``folder/siglip2``, ...; ``tvfdit pretrain`` writes
+        them). A tower with no subfolder there is an error, unless :attr:`EncoderConfig.random_towers`
+        names it: nothing falls back to random weights unasked."""
+        from pathlib import Path
+
+        root = Path(folder).expanduser()
+        check(
+            root.is_dir(), f"--weights {folder}: no such folder (give random, pretrained or a weights folder)"
+        )
+        enc = self.encoder
+        changes: dict[str, Any] = {}
+        for name in enc.towers:
+            if name in enc.random_towers:
+                continue
+            sub = root / name
+            check(
+                sub.is_dir(),
+                f"--weights {folder}: the folder holds no {name}/ for this preset's {name} tower; pretrain it "
+                f"(tvfdit pretrain --preset {self.name}) or keep it random: "
+                f'--set encoder.random_towers=["{name}"]',
+            )
+            changes[name] = dataclasses.replace(getattr(enc, name), hub_id=str(sub.resolve()))
+        return self.replace(encoder=dataclasses.replace(enc, weights="pretrained", **changes))
+
+    def with_weights_choice(self, weights: str) -> PolicyConfig:
+        """``random`` / ``pretrained`` (:meth:`with_weights`) or a weights folder (:meth:`with_weights_dir`)."""
+        return self.with_weights(weights) if weights in _WEIGHTS else self.with_weights_dir(weights)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -27,6 +27,7 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "tvfdit.cli.demo",
     "tvfdit.cli.experiment",
     "tvfdit.cli.sim",
+    "tvfdit.cli.pretrain",
     "tvfdit.cli.record",
     "tvfdit.cli.bench",
 )

@@ -49,18 +49,22 @@ class VisionLanguageEncoders(FrozenModule):
     def __init__(self, cfg: EncoderConfig, saved: Path | None = None, with_text: bool = True) -> None:
         super().__init__()
         self.cfg = cfg
-        w = cfg.weights
+        w = cfg.tower_weights  # per tower: random if cfg.random_towers names it, else cfg.weights
         sub = (lambda name: saved / name) if saved is not None else (lambda name: None)
         # timm: model name + kwargs fix the architecture, so a saved policy needs no extra files for it
-        dino_weights = "random" if saved is not None else w
+        dino_weights = "random" if saved is not None else w("dinov3")
         self.dinov3 = DinoV3Encoder(cfg.dinov3, dino_weights) if cfg.dinov3 is not None else None
         self.siglip2_vision, self.siglip2_text = (None, None)
         if cfg.siglip2 is not None:
-            self.siglip2_vision, self.siglip2_text = build_siglip2(cfg.siglip2, w, sub("siglip2"), with_text)
+            self.siglip2_vision, self.siglip2_text = build_siglip2(
+                cfg.siglip2, w("siglip2"), sub("siglip2"), with_text
+            )
         use_smollm2 = cfg.smollm2 is not None and with_text
-        self.smollm2 = SmolLM2TextEncoder(cfg.smollm2, w, sub("smollm2")) if use_smollm2 else None
+        self.smollm2 = SmolLM2TextEncoder(cfg.smollm2, w("smollm2"), sub("smollm2")) if use_smollm2 else None
         self.smolvlm2 = (
-            SmolVLM2Encoder(cfg.smolvlm2, w, sub("smolvlm2")) if cfg.smolvlm2 is not None else None
+            SmolVLM2Encoder(cfg.smolvlm2, w("smolvlm2"), sub("smolvlm2"))
+            if cfg.smolvlm2 is not None
+            else None
         )
 
         towers = self.vision_towers

@@ -1,0 +1,150 @@
+"""tvfdit.pretrain: frames with kinds and depth, the dense objective, the probe, the weights folder."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from tvfdit.config import ConfigError, get_preset
+from tvfdit.pretrain import frames as fr
+from tvfdit.pretrain.kinds import KINDS, geom_kind
+from tvfdit.pretrain.run import PretrainConfig, run_pretrain
+from tvfdit.pretrain.vision import VisionPretrainConfig, dense_targets
+from tvfdit.sim.names import TASKS
+
+
+def test_kinds_name_things_not_roles():
+    assert geom_kind("vx300s_left/gripper_link", "vx300s_left/10_left_gripper_finger") == "gripper"
+    assert geom_kind("vx300s_right/upper_arm_link", "vx300s_right/3_upper_arm/visual") == "arm"
+    assert geom_kind("rack", "rack/hole2/wall3") == "rack hole 3"
+    assert geom_kind("tube3", "tube3/cap") == "tube"
+    assert geom_kind("powder_bowl", "bowl/floor") == "bowl"
+    with pytest.raises(ValueError, match="no kind"):
+        geom_kind("mystery", "mystery/geom")
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_every_geom_of_every_task_has_a_kind(task):
+    from tvfdit.pretrain.kinds import geom_kind_table
+    from tvfdit.sim import scenes
+
+    table = geom_kind_table(scenes.make_environment(task).physics.model.ptr)
+    assert {KINDS[i] for i in table} >= {"table", "arm", "gripper"}
+
+
+def test_pretraining_seeds_are_disjoint_from_every_evaluation_and_recording_range():
+    from tvfdit.demo import DemoConfig
+    from tvfdit.eval.evaluate import EvalConfig
+    from tvfdit.experiment.spec import ExperimentSpec
+    from tvfdit.sim.record import RecordConfig
+
+    starts = {
+        "eval": EvalConfig.__dataclass_fields__["seed"].default,
+        "demo eval": DemoConfig.__dataclass_fields__["eval_seed"].default,
+        "experiment eval": ExperimentSpec.__dataclass_fields__["eval_seed"].default,
+        "demo record": DemoConfig.__dataclass_fields__["seed"].default,
+        "record": RecordConfig.__dataclass_fields__["seed"].default,
+    }
+    lo, hi = fr.PRETRAIN_SEED_BASE, fr.PRETRAIN_SEED_BASE + fr.PRETRAIN_SEED_SPAN
+    for name, start in starts.items():  # each range generously wide: a million episodes
+        assert start + 1_000_000 <= lo or start >= hi, (
+            f"{name} seeds from {start} reach the pretraining range"
+        )
+    ranges = fr.seed_ranges()
+    assert ranges["train"][1] <= ranges["heldout"][0] and ranges["heldout"][1] == hi
+    cfg = fr.FrameSetConfig(scenes=3)
+    train, held = cfg.seeds(), dataclasses.replace(cfg, split="heldout").seeds()
+    assert not set(train) & set(held) and min(train) >= lo and max(held) < hi
+
+
+def test_a_shard_holds_images_kinds_and_depth_of_every_camera_and_pose(tmp_path):
+    cfg = fr.FrameSetConfig(image_size=64, scenes=1, poses=2, tasks=("tube_cleaning",), perturbed=1.0)
+    root = fr.render_frames(cfg, tmp_path / "frames", progress=False)
+    data = fr.load_frames(cfg, root)
+    assert data["rgb"].shape == (6, 64, 64, 3) and data["kinds"].shape == (6, 64, 64)
+    assert list(data["camera"]) == [0, 1, 2, 0, 1, 2] and data["posed"].all()
+    seen = {KINDS[i] for i in np.unique(data["kinds"][data["camera"] == 0])}
+    assert {"table", "tube", "brush", "rack"} <= seen  # the top camera sees the scene's objects
+    table = data["kinds"] == KINDS.index("table")
+    assert 200 < np.median(data["depth"][table]) < 3000  # millimetres
+    # resumable: a rerun renders nothing (the shard's bytes stay), other settings are refused
+    shard = fr.shard_path(root, "tube_cleaning", cfg.seeds()[0])
+    before = shard.stat().st_mtime_ns
+    fr.render_frames(cfg, root, progress=False)
+    assert shard.stat().st_mtime_ns == before
+    with pytest.raises(ConfigError, match="other settings"):
+        fr.render_frames(dataclasses.replace(cfg, poses=3), root, progress=False)
+
+
+def test_dense_targets_put_each_sub_cell_where_its_pixels_are():
+    kinds = torch.zeros(1, 32, 32, dtype=torch.uint8)
+    kinds[0, 20:24, 4:8] = KINDS.index("tube")  # patch row 1, col 0; sub-cell row 1, col 1 of 4
+    depth = torch.full((1, 32, 32), 1000, dtype=torch.int32)
+    shares, d, fg = dense_targets(kinds, depth, grid=4)
+    assert shares.shape == (1, 4, 16, len(KINDS))
+    tube = shares[0, :, :, KINDS.index("tube")]
+    assert tube[2, 5] == 1.0 and tube.sum() == 1.0  # patch 2 = (row 1, col 0), cell 5 = (1, 1)
+    assert torch.allclose(d[0, 2, 5], torch.tensor(0.0)) and fg[0, 2, 5] == 1 and fg[0, 0, 0] == 0
+
+
+def _tiny_run(tmp_path, steps=3):
+    cfg = PretrainConfig(
+        frames=12, heldout_scenes=1, poses=2, tasks=("transfer_cube", "insertion"),
+        vision=VisionPretrainConfig(steps=steps, batch_size=4),
+    )  # fmt: skip
+    return cfg, run_pretrain(cfg, tmp_path / "weights", tmp_path / "frames", command="test", progress=False)
+
+
+def test_pretrained_weights_load_through_the_policys_encoders(tmp_path):
+    from tvfdit.encoders import VisionLanguageEncoders
+
+    cfg, folder = _tiny_run(tmp_path)
+    assert (folder / "dinov3" / "model.safetensors").is_file() and (
+        folder / "dinov3" / "config.json"
+    ).is_file()
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert manifest["config_hash"] == cfg.hash() and manifest["command"] == "test"
+    assert manifest["seed_ranges"]["train"][0] == fr.PRETRAIN_SEED_BASE
+    assert {"render", "train", "probe", "total"} <= set(manifest["wall_seconds"])
+    assert set(manifest["probe"]) == {"random", "pretrained"} and manifest["commit"]
+
+    policy_cfg = (
+        get_preset("tiny").with_overrides(['encoder.random_towers=["siglip2"]']).with_weights_dir(folder)
+    )
+    encoders = VisionLanguageEncoders(policy_cfg.encoder)
+    from safetensors.torch import load_file
+
+    trained = load_file(str(folder / "dinov3" / "model.safetensors"))
+    loaded = encoders.dinov3.model.state_dict()
+    assert all(torch.equal(trained[k], loaded[k]) for k in trained) and set(trained) == set(loaded)
+    random = VisionLanguageEncoders(get_preset("tiny").encoder)
+    images = torch.randint(0, 255, (2, 3, 112, 112), dtype=torch.uint8)
+    assert not torch.allclose(encoders.encode_images(images), random.encode_images(images))
+
+    # a rerun finds the finished folder and leaves it alone
+    before = (folder / "manifest.json").stat().st_mtime_ns
+    run_pretrain(cfg, folder, tmp_path / "frames", progress=False)
+    assert (folder / "manifest.json").stat().st_mtime_ns == before
+
+
+def test_a_weights_folder_without_a_tower_is_refused_not_replaced_by_random(tmp_path):
+    (tmp_path / "dinov3").mkdir()
+    with pytest.raises(ConfigError, match=r"holds no siglip2/.*random_towers"):
+        get_preset("tiny").with_weights_dir(tmp_path)
+    with pytest.raises(ConfigError, match="no such folder"):
+        get_preset("tiny").with_weights_dir(tmp_path / "missing")
+    cfg = get_preset("tiny").with_overrides(['encoder.random_towers=["siglip2"]']).with_weights_dir(tmp_path)
+    assert (
+        cfg.encoder.tower_weights("dinov3") == "pretrained"
+        and cfg.encoder.tower_weights("siglip2") == "random"
+    )
+    assert cfg.encoder.dinov3.hub_id == str((tmp_path / "dinov3").resolve())
+
+
+def test_pretrain_refuses_presets_with_real_weights():
+    with pytest.raises(ConfigError, match="shrunk presets"):
+        PretrainConfig(preset="paper")
