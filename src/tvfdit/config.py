@@ -686,6 +686,15 @@ def get_preset(name: str, weights: str | None = None) -> PolicyConfig:
     return cfg.with_weights(weights) if weights is not None else cfg
 
 
+def preset_with_weights(name: str, weights: str, overrides: Sequence[str] = ()) -> PolicyConfig:
+    """The preset ``name`` with ``overrides`` (:meth:`PolicyConfig.with_overrides`) and encoder
+    ``weights``: ``random``, ``pretrained``, or a weights folder (:meth:`PolicyConfig.with_weights_dir`,
+    applied after the overrides, so that ``encoder.random_towers`` can name the towers it lacks)."""
+    if weights in _WEIGHTS:
+        return get_preset(name, weights=weights).with_overrides(overrides)
+    return get_preset(name).with_overrides(overrides).with_weights_dir(weights)
+
+
 def default_weights(preset: str) -> str:
     """The encoder weights a preset is built with when none are named: the shrunk presets
     (:data:`SMALL_PRESETS`) have no pretrained weights, every other preset uses them."""

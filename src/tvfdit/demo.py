@@ -84,9 +84,9 @@ def _stage(name: str, timings: dict[str, float], log: Any) -> Iterator[None]:
 
 def demo_policy_config(cfg: DemoConfig) -> Any:
     """The policy config the demo trains: the preset with the encoder weights and the overrides."""
-    from tvfdit.config import get_preset
+    from tvfdit.config import preset_with_weights
 
-    return get_preset(cfg.preset, weights=cfg.weights).with_overrides(cfg.policy_overrides)
+    return preset_with_weights(cfg.preset, cfg.weights, cfg.policy_overrides)
 
 
 def record_stage(
@@ -314,7 +314,7 @@ def _report(cfg, timings, wall, expert, episodes, history, evaluation, prompt, p
         "encoder_weights": cfg.weights,
         "encoder_weights_note": "random-initialised frozen encoders (offline demo)"
         if cfg.weights == "random"
-        else "pretrained",
+        else "pretrained" if cfg.weights == "pretrained" else f"pretrained, from the weights folder {cfg.weights}",
         "prompt": prompt,
         "prompt_variant": cfg.prompt_variant,
         "dataset": {

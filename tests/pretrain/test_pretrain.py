@@ -148,3 +148,23 @@ def test_a_weights_folder_without_a_tower_is_refused_not_replaced_by_random(tmp_
 def test_pretrain_refuses_presets_with_real_weights():
     with pytest.raises(ConfigError, match="shrunk presets"):
         PretrainConfig(preset="paper")
+
+
+def test_train_and_demo_take_a_weights_folder(tmp_path, capsys):
+    from tvfdit.cli import build_parser, main
+    from tvfdit.cli.train import _configs
+    from tvfdit.demo import DemoConfig, demo_policy_config
+
+    (tmp_path / "dinov3").mkdir()
+    argv = ["train", "--dataset", "d", "--out", str(tmp_path / "run"), "--preset", "tiny",
+            "--weights", str(tmp_path), "--set", 'encoder.random_towers=["siglip2"]']  # fmt: skip
+    _, policy_cfg, _ = _configs(build_parser().parse_args(argv))
+    assert policy_cfg.encoder.weights == "pretrained"
+    assert policy_cfg.encoder.dinov3.hub_id == str((tmp_path / "dinov3").resolve())
+    demo = DemoConfig(
+        preset="tiny", weights=str(tmp_path), policy_overrides=('encoder.random_towers=["siglip2"]',)
+    )
+    assert demo_policy_config(demo).encoder.tower_weights("dinov3") == "pretrained"
+    # without naming the tower it lacks: one line that says what to do, exit 2
+    assert main(argv[:-2]) == 2
+    assert "holds no siglip2/" in capsys.readouterr().err

@@ -21,8 +21,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--weights",
         default=None,
-        choices=("pretrained", "random"),
-        help="encoder weights (default: random for tiny, pretrained otherwise; as tvfdit train)",
+        metavar="random|pretrained|FOLDER",
+        help="random | pretrained | a weights folder (tvfdit pretrain writes one); default: random for the small presets, pretrained otherwise",
     )
     p.add_argument(
         "--seed", type=int, default=0, help="seed of the policy build (random encoder weights come from it)"
@@ -45,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
 
     from tvfdit.cli.cameras import dataset_cameras, parse_cameras, with_cameras
     from tvfdit.cli.options import variant_prompts
-    from tvfdit.config import default_weights, get_preset
+    from tvfdit.config import default_weights, preset_with_weights
     from tvfdit.data.feature_cache import build_cache, default_cache_root
     from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
     from tvfdit.data.windows import SampleConfig, TrainingSamples
@@ -53,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
 
     weights = args.weights or default_weights(args.preset)
     mapping = parse_cameras(args.cameras)
-    cfg = with_cameras(get_preset(args.preset, weights=weights), mapping)  # as tvfdit train --camera
+    cfg = with_cameras(preset_with_weights(args.preset, weights), mapping)  # as tvfdit train --camera
     ds = LeRobotV3Dataset(args.dataset)
     prompt = variant_prompts(args, ds) if args.prompt_variant is not None else args.prompt
     sample_config = SampleConfig.from_policy(cfg, prompt=prompt, cameras=dataset_cameras(cfg, ds, mapping))

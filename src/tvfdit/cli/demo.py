@@ -48,8 +48,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--weights",
         default=None,
-        choices=("random", "pretrained"),
-        help="default: random for tiny and tiny-demo, pretrained otherwise",
+        metavar="random|pretrained|FOLDER",
+        help="random | pretrained | a weights folder (tvfdit pretrain writes one); default: random for the small presets, pretrained otherwise",
     )
     p.add_argument("--episodes", type=int, default=d.episodes, help="demonstrations to record")
     p.add_argument("--steps", type=int, default=d.steps, help="training micro-batches")

@@ -46,8 +46,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--preset", default="paper", help="policy preset: paper | tiny | smolvlm2 | dinov3-smollm2"
     )
     p.add_argument("--recipe", default=None, help="training recipe: paper | tiny (default: the preset's)")
-    p.add_argument("--weights", default=None, choices=("pretrained", "random"),
-                   help="encoder weights (default: random for tiny, pretrained otherwise)")  # fmt: skip
+    p.add_argument("--weights", default=None, metavar="random|pretrained|FOLDER",
+                   help="random | pretrained | a weights folder (tvfdit pretrain writes one); default: random for the small presets, pretrained otherwise")  # fmt: skip
     p.add_argument("--prompt", default=None,
                    help="replace every task (of every dataset: the prompt then cannot tell them apart) by this "
                         "prompt")  # fmt: skip
@@ -79,7 +79,7 @@ def _configs(args: argparse.Namespace):
     """The recipe and policy config the options name. A resume resolves them the same way and the
     trainer refuses any difference from the run's (naming it): nothing given is silently replaced."""
     from tvfdit.cli.cameras import parse_cameras, with_cameras
-    from tvfdit.config import default_weights, get_preset
+    from tvfdit.config import default_weights, preset_with_weights
     from tvfdit.train.config import get_train_preset
 
     overrides = {f: getattr(args, f) for f, _ in _OVERRIDES.values() if getattr(args, f) is not None}
@@ -87,10 +87,9 @@ def _configs(args: argparse.Namespace):
         overrides["compile"] = True
     weights = args.weights or default_weights(args.preset)
     cfg = get_train_preset(args.recipe or args.preset).replace(**overrides)
-    policy_config = get_preset(args.preset, weights=weights)
+    policy_config = preset_with_weights(args.preset, weights, args.policy_overrides)
     if args.state_dim is not None:
         policy_config = policy_config.replace(state_dim=args.state_dim)
-    policy_config = policy_config.with_overrides(args.policy_overrides)
     policy_config = with_cameras(policy_config, parse_cameras(args.cameras), args.policy_overrides)
     return cfg, policy_config, args.prompt
 
