@@ -80,6 +80,21 @@ def test_a_shard_holds_images_kinds_and_depth_of_every_camera_and_pose(tmp_path)
         fr.render_frames(dataclasses.replace(cfg, poses=3), root, progress=False)
 
 
+def test_the_top_cameras_field_of_view_varies_per_pose_and_shows_the_objects_larger_when_narrow():
+    narrow = fr.FrameSetConfig(image_size=64, scenes=1, poses=2, tasks=("transfer_cube",), perturbed=0.0,
+                               top_fovy=(40.0, 40.0))  # fmt: skip
+    wide = dataclasses.replace(narrow, top_fovy=(80.0, 80.0))
+    seed = narrow.seeds()[0]
+    a, b = fr.render_scene(narrow, "transfer_cube", seed), fr.render_scene(wide, "transfer_cube", seed)
+    top = a["camera"] == 0
+    assert np.all(a["fovy"][top] == 40.0) and np.all(b["fovy"][top] == 80.0)
+    assert np.all(a["fovy"][~top] == b["fovy"][~top])  # the wrist cameras keep the scene's
+    cube = KINDS.index("cube")
+    assert (a["kinds"][top] == cube).sum() > 2 * (b["kinds"][top] == cube).sum()  # about 4x the pixels
+    with pytest.raises(ConfigError, match="top_fovy"):
+        fr.FrameSetConfig(top_fovy=(90.0, 30.0))
+
+
 def test_dense_targets_put_each_sub_cell_where_its_pixels_are():
     kinds = torch.zeros(1, 32, 32, dtype=torch.uint8)
     kinds[0, 20:24, 4:8] = KINDS.index("tube")  # patch row 1, col 0; sub-cell row 1, col 1 of 4

@@ -45,7 +45,9 @@ class FrameSetConfig:
 
     ``split``: ``train`` scenes from :data:`PRETRAIN_SEED_BASE`, ``heldout`` from base +
     :data:`HELDOUT_OFFSET`. ``perturbed``: the fraction of poses moved off the expert's by up to
-    ``perturb_rad`` per arm joint (uniform).
+    ``perturb_rad`` per arm joint (uniform). ``top_fovy``: each pose's top camera has a vertical field
+    of view drawn uniformly from this range in degrees (the scene's is 78, the demo's 45), so the
+    encoder sees the objects at the sizes the policies' cameras show them.
     """
 
     image_size: int = 112
@@ -56,9 +58,14 @@ class FrameSetConfig:
     split: str = "train"
     perturbed: float = 0.5
     perturb_rad: float = 0.2
+    top_fovy: tuple[float, float] = (40.0, 80.0)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tasks", tuple(self.tasks))
+        object.__setattr__(self, "top_fovy", tuple(float(v) for v in self.top_fovy))
+        lo, hi = self.top_fovy if len(self.top_fovy) == 2 else (0.0, -1.0)
+        if not (0 < lo <= hi < 180):
+            raise ConfigError(f"FrameSetConfig.top_fovy={self.top_fovy} must be (low, high) degrees in (0, 180)")
         object.__setattr__(self, "cameras", tuple(self.cameras))
         if self.image_size < 16 or self.image_size % 16:
             raise ConfigError(f"FrameSetConfig.image_size={self.image_size} must be a multiple of 16")
@@ -147,7 +154,8 @@ def render_scene(cfg: FrameSetConfig, task: str, seed: int, expert=None, sim=Non
 
     Returns ``rgb`` (F, S, S, 3) uint8, ``kinds`` (F, S, S) uint8, ``depth`` (F, S, S) uint16 mm,
     ``camera`` (F,) uint8 (index in ``cfg.cameras``), ``posed`` (F,) uint8 (1: arm joints perturbed),
-    ``step`` (F,) int32 (the replay's control step), F = poses x cameras. ``expert`` / ``sim``: a
+    ``step`` (F,) int32 (the replay's control step), ``fovy`` (F,) float32 (the camera's vertical
+field of view, degrees), F = poses x cameras. ``expert`` / ``sim``: a
     :class:`~tvfdit.sim.expert.ScriptedExpert` and a camera-less ``AlohaSim`` of ``task`` to reuse.
     """
     from tvfdit.sim.aloha import AlohaSim, SimConfig
@@ -162,8 +170,11 @@ def render_scene(cfg: FrameSetConfig, task: str, seed: int, expert=None, sim=Non
     steps = np.resize(steps, cfg.poses)  # a task shorter than cfg.poses steps repeats steps
     posed = rng.uniform(size=cfg.poses) < cfg.perturbed
     renderer = LabelRenderer(sim.physics, cfg.cameras, cfg.image_size)
-    out: dict[str, list] = {k: [] for k in ("rgb", "kinds", "depth", "camera", "posed", "step")}
+    out: dict[str, list] = {k: [] for k in ("rgb", "kinds", "depth", "camera", "posed", "step", "fovy")}
     physics = sim.physics
+    cam_ids = [physics.model.name2id(c, "camera") for c in cfg.cameras]
+    fovy0 = physics.model.cam_fovy.copy()
+    fovys = rng.uniform(*cfg.top_fovy, size=cfg.poses)
     try:
         sim.reset(seed)
         t = 0
@@ -179,6 +190,8 @@ def render_scene(cfg: FrameSetConfig, task: str, seed: int, expert=None, sim=Non
                 physics.forward()
             else:
                 physics.forward()
+            if "top" in cfg.cameras:
+                physics.model.cam_fovy[cam_ids[cfg.cameras.index("top")]] = fovys[k]
             rgb, kinds, depth = renderer.render(physics)
             physics.data.qpos[:], physics.data.qvel[:] = qpos, qvel
             physics.forward()
@@ -189,7 +202,9 @@ def render_scene(cfg: FrameSetConfig, task: str, seed: int, expert=None, sim=Non
             out["camera"].append(np.arange(n, dtype=np.uint8))
             out["posed"].append(np.full(n, posed[k], np.uint8))
             out["step"].append(np.full(n, step, np.int32))
+            out["fovy"].append(physics.model.cam_fovy[cam_ids].astype(np.float32))
     finally:
+        physics.model.cam_fovy[:] = fovy0
         renderer.close()
         if own_sim:
             sim.close()
