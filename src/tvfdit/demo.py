@@ -82,11 +82,35 @@ def _stage(name: str, timings: dict[str, float], log: Any) -> Iterator[None]:
     log(f"== {name}: {timings[name]:.0f} s")
 
 
-def demo_policy_config(cfg: DemoConfig) -> Any:
-    """The policy config the demo trains: the preset with the encoder weights and the overrides."""
-    from tvfdit.config import preset_with_weights
+SIM_WEIGHTS = "sim"  # DemoConfig.weights: encoders pretrained here on the simulator (tvfdit pretrain)
 
-    return preset_with_weights(cfg.preset, cfg.weights, cfg.policy_overrides)
+
+def demo_policy_config(cfg: DemoConfig, weights_folder: Path | None = None) -> Any:
+    """The policy config the demo trains: the preset with the encoder weights and the overrides.
+    With ``weights="sim"``, ``weights_folder`` is the folder :func:`pretrain_stage` made: its towers
+    load from it and the preset's towers it does not hold stay random, named in
+    ``encoder.random_towers`` (and so in the checkpoint and the report). Without the folder yet, the
+    config is checked at random weights."""
+    from tvfdit.config import get_preset, preset_with_weights
+
+    if cfg.weights != SIM_WEIGHTS:
+        return preset_with_weights(cfg.preset, cfg.weights, cfg.policy_overrides)
+    if weights_folder is None:
+        return preset_with_weights(cfg.preset, "random", cfg.policy_overrides)
+    held = {p.name for p in Path(weights_folder).iterdir() if p.is_dir()}
+    random = [t for t in get_preset(cfg.preset).encoder.towers if t not in held]
+    overrides = (*cfg.policy_overrides, f"encoder.random_towers={json.dumps(random)}")
+    return preset_with_weights(cfg.preset, str(weights_folder), overrides)
+
+
+def pretrain_stage(preset: str, progress: bool = True, log: Any = print) -> Path:
+    """The sim-pretrained encoders of ``preset`` (``tvfdit pretrain``'s defaults), built where
+    ``tvfdit pretrain`` keeps them (keyed by the config's hash) if they are not there yet; every stage
+    of it resumes."""
+    from tvfdit.pretrain.run import PretrainConfig, run_pretrain
+
+    cfg = PretrainConfig(preset=preset)
+    return run_pretrain(cfg, command=f"tvfdit demo --weights sim --preset {preset}", progress=progress, log=log)
 
 
 def record_stage(
@@ -241,7 +265,11 @@ def run_demo(cfg: DemoConfig, log: Any = print, progress: bool = True) -> dict[s
     out = cfg.out
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
-    policy_cfg = demo_policy_config(cfg)
+    folder = None
+    if cfg.weights == SIM_WEIGHTS:
+        with _stage("pretrain encoders on the simulator", timings, log):
+            folder = pretrain_stage(cfg.preset, progress, log)
+    policy_cfg = demo_policy_config(cfg, folder)
     prompt = prompt_variants(cfg.task)[cfg.prompt_variant]
     data_dir, train_dir, eval_dir = out / "dataset", out / "train", out / "eval"
     start = time.perf_counter()
@@ -314,7 +342,10 @@ def _report(cfg, timings, wall, expert, episodes, history, evaluation, prompt, p
         "encoder_weights": cfg.weights,
         "encoder_weights_note": "random-initialised frozen encoders (offline demo)"
         if cfg.weights == "random"
-        else "pretrained" if cfg.weights == "pretrained" else f"pretrained, from the weights folder {cfg.weights}",
+        else "pretrained" if cfg.weights == "pretrained"
+        else (f"pretrained here on the simulator's renders (tvfdit pretrain), random: "
+              f"{list(policy_cfg.encoder.random_towers) or 'none'}") if cfg.weights == SIM_WEIGHTS
+        else f"pretrained, from the weights folder {cfg.weights}",
         "prompt": prompt,
         "prompt_variant": cfg.prompt_variant,
         "dataset": {

@@ -183,3 +183,21 @@ def test_train_and_demo_take_a_weights_folder(tmp_path, capsys):
     # without naming the tower it lacks: one line that says what to do, exit 2
     assert main(argv[:-2]) == 2
     assert "holds no siglip2/" in capsys.readouterr().err
+
+
+def test_demo_weights_sim_builds_the_weights_as_a_stage_and_keeps_the_missing_towers_random(tmp_path, monkeypatch):
+    from tvfdit import demo as demo_mod
+    from tvfdit.demo import SIM_WEIGHTS, DemoConfig, demo_policy_config
+    from tvfdit.pretrain.run import PretrainConfig
+
+    cfg = DemoConfig(preset="tiny-demo", weights=SIM_WEIGHTS)
+    assert demo_policy_config(cfg).encoder.weights == "random"  # checked before the stage ran
+    (tmp_path / "dinov3").mkdir()
+    built = demo_policy_config(cfg, tmp_path)
+    assert built.encoder.tower_weights("dinov3") == "pretrained" and built.encoder.random_towers == ("siglip2",)
+    assert built.encoder.dinov3.hub_id == str((tmp_path / "dinov3").resolve())
+    # the stage is tvfdit pretrain's own run, at its defaults, whatever small preset shares the ViT
+    seen = {}
+    monkeypatch.setattr("tvfdit.pretrain.run.run_pretrain", lambda c, **kw: seen.setdefault("cfg", c) and tmp_path)
+    assert demo_mod.pretrain_stage("tiny-demo", progress=False, log=lambda *_: None) == tmp_path
+    assert seen["cfg"].hash() == PretrainConfig(preset="tiny").hash()  # one set for tiny and tiny-demo

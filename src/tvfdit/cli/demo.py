@@ -48,8 +48,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--weights",
         default=None,
-        metavar="random|pretrained|FOLDER",
-        help="random | pretrained | a weights folder (tvfdit pretrain writes one); default: random for the small presets, pretrained otherwise",
+        metavar="random|pretrained|sim|FOLDER",
+        help="random | pretrained | sim (encoders pretrained here on the simulator's renders, built as a "
+        "resumable stage when missing: tvfdit pretrain's defaults) | a weights folder (tvfdit pretrain "
+        "writes one); default: random for the small presets, pretrained otherwise",
     )
     p.add_argument("--episodes", type=int, default=d.episodes, help="demonstrations to record")
     p.add_argument("--steps", type=int, default=d.steps, help="training micro-batches")

@@ -84,7 +84,9 @@ class PretrainConfig:
         }
 
     def hash(self) -> str:
-        return config_hash(self.to_dict())
+        """Keyed by what the weights depend on: the ViT, the frames and the training (not the preset's
+        name: ``tiny``, ``tiny-demo`` and ``dinov3-smollm2-tiny`` share one ViT and so one set)."""
+        return config_hash({k: v for k, v in self.to_dict().items() if k != "preset"})
 
 
 def weights_folder(cfg: PretrainConfig, out: str | Path | None) -> Path:
