@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from tvfdit.cli.cameras import add_camera_option
-from tvfdit.cli.options import add_prompt_variant
+from tvfdit.cli.options import add_prompt_variant, preset_help
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -17,7 +17,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "an interruption and only the missing units are computed.",
     )
     p.add_argument("--dataset", required=True, help="LeRobotDataset v3 directory or hub repo id")
-    p.add_argument("--preset", default="paper", help="policy preset: paper | tiny | dinov3-smollm2")
+    p.add_argument("--preset", default="paper", help=preset_help())
     p.add_argument(
         "--weights",
         default=None,

@@ -5,10 +5,12 @@ from __future__ import annotations
 import argparse
 import json
 
+from tvfdit.cli.options import preset_help
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("info", help="parameters per component and weight memory of a preset")
-    p.add_argument("--preset", default="paper", help="paper | tiny | smolvlm2 | dinov3-smollm2")
+    p.add_argument("--preset", default="paper", help=preset_help("preset"))
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
 

@@ -11,6 +11,13 @@ DTYPES = ("auto", "fp32", "bf16", "fp16")  # inference dtypes (tvfdit.hardware.r
 ENSEMBLES = ("temporal", "newest", "rtc")  # tvfdit.runtime.ensemble.EnsembleConfig.mode
 
 
+def preset_help(prefix: str = "policy preset") -> str:
+    """``--preset``'s help: every preset :data:`tvfdit.config.PRESETS` knows."""
+    from tvfdit.config import PRESETS
+
+    return f"{prefix}: {' | '.join(PRESETS)} (default: paper)"
+
+
 def add_ensemble_args(p: argparse.ArgumentParser, default: str = "temporal") -> None:
     """``--ensemble`` and ``--m``: how the chunks that cover a tick are combined."""
     p.add_argument("--ensemble", choices=ENSEMBLES, default=default,

@@ -8,7 +8,7 @@ import math
 from typing import Any
 
 from tvfdit.cli.cameras import add_camera_option
-from tvfdit.cli.options import add_policy_overrides, add_prompt_variant
+from tvfdit.cli.options import add_policy_overrides, add_prompt_variant, preset_help
 
 # CLI flag -> TrainConfig field (all default to None: "take the recipe's value")
 _OVERRIDES: dict[str, tuple[str, type]] = {
@@ -43,9 +43,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="LeRobotDataset v3 directory or hub repo id; repeat it to train one policy on several "
                         "datasets (multi-task: each keeps its tasks' prompts, cache and validation episodes)")  # fmt: skip
     p.add_argument("--out", required=True, help="run directory (checkpoints, tensorboard, policy/)")
-    p.add_argument(
-        "--preset", default="paper", help="policy preset: paper | tiny | smolvlm2 | dinov3-smollm2"
-    )
+    p.add_argument("--preset", default="paper", help=preset_help())
     p.add_argument("--recipe", default=None, help="training recipe: paper | tiny (default: the preset's)")
     p.add_argument("--weights", default=None, choices=("pretrained", "random"),
                    help="encoder weights (default: random for tiny, pretrained otherwise)")  # fmt: skip
