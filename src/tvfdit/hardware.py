@@ -14,6 +14,25 @@ DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 MATMUL_BUDGET_S = 20.0  # seconds one dtype's matmul measurement may take (about)
 
 
+def resolve_device(name: str | torch.device | None = "auto") -> torch.device:
+    """The device ``name`` means: ``auto`` (or None) is CUDA when a CUDA device is visible, else the CPU;
+    any other name is taken as it is. :class:`~tvfdit.config.ConfigError` naming ``--device`` and the fix
+    for a name torch does not know, or CUDA asked for where there is none."""
+    from tvfdit.config import ConfigError
+
+    if name is None or name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError) as err:
+        raise ConfigError(f"--device {name!r} is not a torch device; use auto, cpu, cuda or cuda:N") from err
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(
+            f"--device {name} asks for CUDA, but no CUDA device is visible; use --device cpu or auto"
+        )
+    return device
+
+
 def cpu_has_bf16_matmul() -> bool:
     """True when this CPU multiplies bf16 matrices in hardware (AMX or AVX512-BF16)."""
     cpu = torch.cpu

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from tvfdit.cli.cameras import add_camera_option
-from tvfdit.cli.options import add_prompt_variant, preset_help
+from tvfdit.cli.options import add_device_arg, add_prompt_variant, preset_help
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -35,7 +35,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--out", default=None, help="cache root (default: <dataset>.tvfdit-cache next to the dataset)"
     )
     p.add_argument("--batch-size", type=int, default=64, help="frames per encoder call")
-    p.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
+    add_device_arg(p, "the encoders")
     add_camera_option(p)
     p.set_defaults(func=run)
 
@@ -49,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
     from tvfdit.data.feature_cache import build_cache, default_cache_root
     from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
     from tvfdit.data.windows import SampleConfig, TrainingSamples
+    from tvfdit.hardware import resolve_device
     from tvfdit.models import TVFDiTPolicy
 
     weights = args.weights or default_weights(args.preset)
@@ -58,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     prompt = variant_prompts(args, ds) if args.prompt_variant is not None else args.prompt
     sample_config = SampleConfig.from_policy(cfg, prompt=prompt, cameras=dataset_cameras(cfg, ds, mapping))
     samples = TrainingSamples(ds, sample_config, load_images=False)
-    device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    device = resolve_device(args.device)
     torch.manual_seed(args.seed)  # same seed -> same policy build as `tvfdit train --seed`
     policy = TVFDiTPolicy(cfg).to(device)
     root = args.out or default_cache_root(ds.root)

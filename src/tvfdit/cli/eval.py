@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from tvfdit.cli.cameras import VIDEO_PREFIX, add_camera_option, parse_cameras
-from tvfdit.cli.options import DTYPES, add_ensemble_args, add_guidance_arg
+from tvfdit.cli.options import DTYPES, add_device_arg, add_ensemble_args, add_guidance_arg
 from tvfdit.sim.names import TASKS
 
 
@@ -73,7 +73,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "(top, left_wrist, right_wrist, angle, ...) or recorded key (cam_high, cam_left_wrist, "
         "cam_right_wrist), repeatable; default: the scene camera of the policy camera's name",
     )
-    p.add_argument("--device", default=None)
+    add_device_arg(p)
     p.add_argument("--dtype", default="auto", choices=DTYPES)
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
     p.set_defaults(func=run)

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from tvfdit.cli.cameras import add_camera_option
+from tvfdit.cli.options import add_device_arg
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -36,7 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--video", action="store_true", help="also write an MP4 of the mean map over the episode")
     p.add_argument("--video-stride", type=int, default=1, metavar="N", help="every N-th frame in the video")
     add_camera_option(p)
-    p.add_argument("--device", default="cpu")
+    add_device_arg(p)
     p.set_defaults(func=run)
 
 
@@ -52,10 +53,11 @@ def run(args: argparse.Namespace) -> int:
     from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
     from tvfdit.data.windows import SampleConfig, TrainingSamples
     from tvfdit.eval.attention_plots import plot_attention_row
+    from tvfdit.hardware import resolve_device
     from tvfdit.models import TVFDiTPolicy
     from tvfdit.models.attention_maps import adapter_attention
 
-    policy = TVFDiTPolicy.from_pretrained(args.checkpoint, device=args.device)
+    policy = TVFDiTPolicy.from_pretrained(args.checkpoint, device=resolve_device(args.device))
     cfg = policy.config
     dataset = LeRobotV3Dataset(args.dataset)
     cameras = dataset_cameras(cfg, dataset, parse_cameras(args.cameras))

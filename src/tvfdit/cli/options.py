@@ -18,6 +18,13 @@ def preset_help(prefix: str = "policy preset") -> str:
     return f"{prefix}: {' | '.join(PRESETS)} (default: paper)"
 
 
+def add_device_arg(p: argparse.ArgumentParser, what: str = "the model") -> None:
+    """``--device``, default ``auto`` (:func:`tvfdit.hardware.resolve_device`: CUDA when present)."""
+    p.add_argument("--device", default="auto",
+                   help=f"torch device of {what}: auto (default: CUDA when present, else the CPU), cpu, cuda "
+                        "or cuda:N")  # fmt: skip
+
+
 def add_ensemble_args(p: argparse.ArgumentParser, default: str = "temporal") -> None:
     """``--ensemble`` and ``--m``: how the chunks that cover a tick are combined."""
     p.add_argument("--ensemble", choices=ENSEMBLES, default=default,

@@ -52,7 +52,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--rate", type=float, default=None, help="control rate in Hz (default: the robot's, 50)")
     add_ensemble_args(run)
     add_guidance_arg(run)
-    run.add_argument("--device", default=None, help="torch device for --checkpoint (default: cpu)")
+    run.add_argument(
+        "--device",
+        default="auto",
+        help="torch device for --checkpoint: auto (default: CUDA when present, else the CPU), cpu, cuda or cuda:N",
+    )
     run.add_argument("--threads", type=int, default=None,
                      help="--checkpoint on the CPU: the model's torch threads (default: one fewer than the "
                      "cores, leaving one to the loop)")  # fmt: skip

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from tvfdit.cli.options import DTYPES, add_guidance_arg, add_token_args, secret, token
+from tvfdit.cli.options import DTYPES, add_device_arg, add_guidance_arg, add_token_args, secret, token
 
 if TYPE_CHECKING:
     from tvfdit.runtime.spec import ActionLimits
@@ -36,7 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     serve.add_argument("--action-margin", type=float, default=None,
                        help="share of each joint's range by which actions may pass the limits before they "
                        "are refused (default: 0.25 of a robot's limits, 0.5 of the data's range)")  # fmt: skip
-    serve.add_argument("--device", default=None, help="torch device (default: cpu)")
+    add_device_arg(serve)
     serve.add_argument("--dtype", default="auto", choices=DTYPES, help="inference dtype")
     serve.add_argument("--seed", type=int, default=0, help="seed of the sampling noise")
     add_guidance_arg(serve)  # for clients that run --ensemble rtc

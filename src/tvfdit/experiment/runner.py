@@ -203,8 +203,11 @@ class ExperimentRunner:
 
         return Accelerator(cpu=True)
 
-    def _eval_device(self) -> str | None:
-        return "cpu" if self.spec.device == "cpu" else None
+    def _eval_device(self) -> str:
+        """The spec's device (``auto``: CUDA when present), where the policies are evaluated."""
+        from tvfdit.hardware import resolve_device
+
+        return str(resolve_device(self.spec.device))
 
     def _evaluate(self, cell: Cell) -> dict[str, Any]:
         from tvfdit.demo import eval_stage

@@ -73,7 +73,7 @@ def _rss_peak_bytes() -> int:
 
 
 def bench_inference(
-    preset: str = "paper", device: str = "cpu", weights: str = "random", iters: int = 10, warmup: int = 2,
+    preset: str = "paper", device: str = "auto", weights: str = "random", iters: int = 10, warmup: int = 2,
     dtype: str = "auto", compile: bool = False, cuda_graphs: bool = False, skip_plain: bool = False,
     rtc: bool = False,
 ) -> dict:  # fmt: skip
@@ -88,11 +88,11 @@ def bench_inference(
     import torch
 
     from tvfdit.config import get_preset
-    from tvfdit.hardware import cpu_has_bf16_matmul, matmul_gflops
+    from tvfdit.hardware import cpu_has_bf16_matmul, matmul_gflops, resolve_device
     from tvfdit.models import TVFDiTPolicy
     from tvfdit.models.inference import PLAIN, InferenceEngine, InferenceOptions
 
-    device = torch.device(device)
+    device = resolve_device(device)
     cfg = get_preset(preset, weights=weights)
     result: dict = {"preset": preset, "device": str(device), "weights": weights}
     result["device_name"] = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"

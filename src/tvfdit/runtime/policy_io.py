@@ -162,18 +162,20 @@ def frame_ids(images: dict[str, np.ndarray]) -> dict[str, list[bytes]]:
 
 def load_inference(
     checkpoint: Any,
-    device: str | None = None,
+    device: str | None = "auto",
     seed: int | None = 0,
     dtype: str = "auto",
     max_guidance: float = 5.0,
 ) -> PolicyInference:
-    """A checkpoint behind the optimised inference path (frame and prompt reuse, bf16 where it pays);
+    """A checkpoint behind the optimised inference path (frame and prompt reuse, bf16 where it pays) on
+    ``device`` (``auto`` or None: CUDA when present, :func:`~tvfdit.hardware.resolve_device`);
     ``max_guidance``: the real-time-chunking guidance clip (:class:`PolicyInference`)."""
+    from tvfdit.hardware import resolve_device
     from tvfdit.models.checkpoint_meta import read_checkpoint_meta
     from tvfdit.models.inference import InferenceEngine, InferenceOptions
     from tvfdit.models.policy import TVFDiTPolicy
 
     prompt = read_checkpoint_meta(checkpoint).default_prompt
-    policy = TVFDiTPolicy.from_pretrained(checkpoint, device=device)
+    policy = TVFDiTPolicy.from_pretrained(checkpoint, device=resolve_device(device))
     engine = InferenceEngine(policy, InferenceOptions(dtype=dtype))
     return PolicyInference(engine, seed=seed, default_prompt=prompt, max_guidance=max_guidance)

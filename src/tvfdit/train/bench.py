@@ -85,20 +85,20 @@ def measure(trainers: dict[str, Any], warmup: int, steps: int, rounds: int = 4) 
 def bench(preset: str, dataset: str | None = None, batch: int | None = None, warmup: int | None = None,
           steps: int | None = None, device: str | None = None, weights: str = "random",
           compile: bool = False, overrides: Sequence[str] = ()) -> dict[str, Any]:  # fmt: skip
-    import torch
     from accelerate import Accelerator
 
     from tvfdit.config import get_preset
     from tvfdit.data.feature_cache import build_cache
     from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
     from tvfdit.data.windows import SampleConfig, TrainingSamples
+    from tvfdit.hardware import resolve_device
     from tvfdit.train.config import get_train_preset
     from tvfdit.train.trainer import Trainer, seeded_policy
 
     d_batch, d_warm, d_steps, episodes, frames = _DEFAULTS.get(preset, _DEFAULTS["paper"])
     batch, warmup, steps = batch or d_batch, warmup or d_warm, steps or d_steps
     cfg = get_preset(preset, weights=weights).with_overrides(overrides)
-    use_cpu = (device or ("cuda" if torch.cuda.is_available() else "cpu")) == "cpu"
+    use_cpu = resolve_device(device).type == "cpu"
     # measure() drives the trainer's steps itself: no fit(), so no logging, validation or checkpoints
     recipe = get_train_preset(preset).replace(
         batch_size=batch, grad_accum=1, val_fraction=0.0, checkpoint_every=0, num_workers=0, warmup=0,

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from tvfdit.cli.options import DTYPES
+from tvfdit.cli.options import DTYPES, add_device_arg
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -14,7 +14,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "inference", help="chunk latency, memory and throughput of the plain and optimised paths"
     )
     p.add_argument("--preset", default="paper")
-    p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
+    add_device_arg(p)
     p.add_argument("--weights", default="random", choices=["random", "pretrained"])
     p.add_argument("--iters", type=int, default=10, help="timed chunks per path")
     p.add_argument("--warmup", type=int, default=2, help="untimed chunks per path")

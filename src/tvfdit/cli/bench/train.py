@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from tvfdit.cli.options import add_policy_overrides
+from tvfdit.cli.options import add_device_arg, add_policy_overrides
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -21,7 +21,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--warmup-steps", type=int, default=None, help="untimed steps first")
     p.add_argument("--steps", type=int, default=None, help="timed steps per mode")
-    p.add_argument("--device", default=None, help="cpu | cuda (default: cuda if available)")
+    add_device_arg(p)
     p.add_argument("--weights", default="random", choices=("random", "pretrained"),
                    help="encoder weights (default random: the speed does not depend on their values)")  # fmt: skip
     p.add_argument("--compile", action="store_true", help="torch.compile the training step (both modes)")
