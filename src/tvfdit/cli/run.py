@@ -67,6 +67,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help="exit with an error (code 1) when the watchdog held more than this share of the "
                      "ticks (default 0.1: a run that mostly held is no success)")  # fmt: skip
     run.add_argument("--json", action="store_true", help="print the stats as one JSON object")
+    run.add_argument("--cross-embodiment", action="store_true",
+                     help="--checkpoint: run it on a robot other than the one it was trained for, on purpose "
+                     "(without it such a run is refused)")  # fmt: skip
     run.add_argument("--priority-token-file", type=Path, default=None,
                      help="--server: the server's priority token, for the robot's priority slot")  # fmt: skip
     add_token_args(run)
@@ -184,6 +187,7 @@ def _run(args: argparse.Namespace) -> int:
         return 1
     robot = _make_robot(args, spec)
     try:
+        _check_embodiment(args, robot.description)
         stats = _drive(robot, infer, _fitted_spec(args, spec, robot.description), args)
     except PolicyError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -203,6 +207,18 @@ def _run(args: argparse.Namespace) -> int:
             robot.close()
     code = _report(stats, _robot_outcome(args, robot), args)
     return 130 if args.robot in ("cobotmagic", "cobotmagic-emulated") and robot.estopped else code
+
+
+def _check_embodiment(args: argparse.Namespace, description: Any) -> None:
+    """--checkpoint: refuse it on a robot it was not trained for, unless --cross-embodiment."""
+    if args.checkpoint is None:
+        return
+    from tvfdit.models.checkpoint_meta import read_checkpoint_meta
+    from tvfdit.runtime.embodiment import check_robot
+
+    meta = read_checkpoint_meta(args.checkpoint)
+    for difference in check_robot(meta, description, allow_cross_embodiment=args.cross_embodiment):
+        print(f"cross-embodiment run (--cross-embodiment): {difference}")
 
 
 def _policy(args: argparse.Namespace) -> tuple[Any, Any, Any]:

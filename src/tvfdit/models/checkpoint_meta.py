@@ -4,7 +4,8 @@ checkpoint), as :meth:`~tvfdit.models.policy.TVFDiTPolicy.save_pretrained` write
 ``config.json`` holds ``format``, ``version``, ``encoder_weights``, ``policy`` (the
 :class:`~tvfdit.config.PolicyConfig` as a dict), ``text_tower`` (False: a deployment checkpoint whose
 prompts' text features are in ``prompts.safetensors``), and, when known, ``recorded_with`` (how the
-training data was recorded: ``tvfdit sim record``'s settings) and ``trained_prompts``.
+training data was recorded: ``tvfdit sim record``'s settings), ``robot`` (the robot it was trained
+for, :mod:`tvfdit.runtime.embodiment`) and ``trained_prompts``.
 """
 
 from __future__ import annotations
@@ -72,6 +73,13 @@ class CheckpointMeta:
     def recorded_with(self) -> dict[str, Any]:
         """How the training data was recorded (``tvfdit sim record``'s settings; ``{}``: not known)."""
         return dict(self.data.get("recorded_with") or {})
+
+    @property
+    def robot(self) -> dict[str, Any] | None:
+        """The robot the policy was trained for (:func:`tvfdit.runtime.embodiment.robot_record`: name,
+        joint names and limits, control rate, cameras); None: the checkpoint does not say."""
+        robot = self.data.get("robot")
+        return dict(robot) if isinstance(robot, Mapping) and robot.get("name") else None
 
     @property
     def trained_prompts(self) -> list[str]:

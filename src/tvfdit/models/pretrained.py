@@ -41,6 +41,7 @@ def save_policy(
             "policy": policy.config.to_dict(),
             "text_tower": deploy_prompts is None and reads_text,
             **({"recorded_with": policy.recorded_with} if policy.recorded_with else {}),
+            **({"robot": policy.robot} if policy.robot else {}),
             **({"trained_prompts": policy.trained_prompts} if policy.trained_prompts else {}),
         }
         (tmp / "config.json").write_text(json.dumps(meta, indent=2))
@@ -97,6 +98,7 @@ def load_policy(cls: type[TVFDiTPolicy], path: str | os.PathLike, device=None) -
     if not text_tower:
         policy.prompts.table = load_prompt_table(path / "prompts.safetensors")
     policy.recorded_with, policy.trained_prompts = meta.recorded_with, meta.trained_prompts
+    policy.robot = meta.robot or {}
     norm_file = path / "normalization.json"
     if norm_file.is_file():
         norm = json.loads(norm_file.read_text())

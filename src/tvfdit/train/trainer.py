@@ -23,6 +23,7 @@ from tvfdit.data.stats import policy_stats, pooled_stats
 from tvfdit.data.windows import SampleConfig
 from tvfdit.hardware import resolve_dtype
 from tvfdit.models import TVFDiTPolicy
+from tvfdit.runtime.embodiment import training_robot
 from tvfdit.train import checkpoint as ckpt
 from tvfdit.train import trainer_state
 from tvfdit.train.batches import ResumableBatchSampler, build_split, to_device, val_subset
@@ -191,6 +192,10 @@ class Trainer:
             # a simulated dataset's recording settings travel with the checkpoint (its evaluation
             # renders the same cameras); of several datasets, those they share
             policy.recorded_with = shared_record_config(self.specs)
+            # the robot the datasets were recorded on: `tvfdit run` refuses the policy on another one
+            policy.robot = (
+                training_robot([s.dataset.info for s in self.specs], [c for c, _ in self.cameras]) or {}
+            )
             return policy
         policy = TVFDiTPolicy.from_pretrained(start / "policy")
         ckpt.load_trainable_state(policy, ckpt.load_tensors(start / "trainable.safetensors"))
