@@ -25,7 +25,7 @@ import urllib.request
 from typing import Any
 
 import numpy as np
-from websockets.exceptions import ConnectionClosed, InvalidStatus
+from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus, InvalidURI
 from websockets.sync.client import connect
 
 from tvfdit.runtime.spec import PolicySpec
@@ -94,6 +94,13 @@ class PolicyClient:
             body = exc.response.body.decode(errors="replace").strip() if exc.response.body else ""
             raise ServerError(
                 f"{uri} refused the connection: HTTP {exc.response.status_code} {body}"
+            ) from exc
+        except InvalidURI as exc:
+            raise ServerError(f"{uri!r} is not a websocket URI; give one like ws://127.0.0.1:8000") from exc
+        except (OSError, InvalidHandshake) as exc:  # refused, unknown host, timed out, not a websocket
+            raise ServerError(
+                f"no policy server answers at {uri} ({type(exc).__name__}: {exc}); start one there with "
+                "`tvfdit serve --checkpoint DIR --port PORT`, or give the URI of a running one"
             ) from exc
         self._lock = threading.Lock()
         self._next_id = 0

@@ -136,8 +136,10 @@ def test_not_a_v3_dataset(tmp_path, make_v3):
     (root / "meta/info.json").write_text(json.dumps(info))
     with pytest.raises(DatasetFormatError, match=r"v2\.1"):
         LeRobotV3Dataset(root)
-    with pytest.raises(DatasetFormatError, match="neither an existing directory nor a hub repo id"):
+    with pytest.raises(DatasetFormatError, match="no such dataset folder"):
         LeRobotV3Dataset(tmp_path / "no" / "such" / "dir")
+    with pytest.raises(DatasetFormatError, match="neither an existing directory nor a hub repo id"):
+        LeRobotV3Dataset("no-such-name")
 
 
 def test_hub_download_failure_is_explained(monkeypatch):
@@ -149,6 +151,33 @@ def test_hub_download_failure_is_explained(monkeypatch):
     monkeypatch.setattr(huggingface_hub, "snapshot_download", offline)
     with pytest.raises(DatasetFormatError, match="could not download dataset 'nobody/no-such-dataset'"):
         LeRobotV3Dataset("nobody/no-such-dataset")
+
+
+def test_a_mistyped_local_path_is_no_such_folder_with_a_did_you_mean(tmp_path, monkeypatch):
+    import huggingface_hub
+
+    def no_hub(*args, **kwargs):
+        raise AssertionError("a local path was tried as a hub repo id")
+
+    monkeypatch.setattr(huggingface_hub, "snapshot_download", no_hub)
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "data" / "my_task").mkdir(parents=True)
+    (tmp_path / "data" / "other").mkdir()
+    with pytest.raises(DatasetFormatError) as err:
+        LeRobotV3Dataset("data/my_tsk")  # 'owner/name'-shaped, but data/ is a folder here
+    assert str(err.value).startswith("no such dataset folder 'data/my_tsk'. Did you mean 'data/my_task'?")
+    with pytest.raises(DatasetFormatError, match=r"no such dataset folder './zzz'\. the current folder holds data\. "):
+        LeRobotV3Dataset("./zzz")  # nothing near: the folder's contents are listed
+
+
+def test_a_mistyped_dataset_path_on_the_cli_is_one_line(tmp_path, monkeypatch, capsys):
+    from tvfdit import cli
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "data" / "my_task").mkdir(parents=True)
+    assert cli.main(["cache", "--dataset", "data/my_tsk", "--preset", "tiny"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "no such dataset folder 'data/my_tsk'" in err and "data/my_task" in err
 
 
 FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "lerobot_v3_aloha_small"

@@ -63,6 +63,8 @@ def resolve_root(
     path = Path(source).expanduser()
     if path.exists():
         return path
+    if _looks_local(str(source), path):
+        raise DatasetFormatError(_no_such_folder(source, path))
     if not _REPO_ID.match(str(source)):
         raise DatasetFormatError(
             f"{source!r} is neither an existing directory nor a hub repo id 'owner/name'"
@@ -78,6 +80,30 @@ def resolve_root(
             f"could not download dataset {source!r} from the Hugging Face hub ({type(e).__name__}: {e}). "
             "Check the repo id and your network/token, or download it yourself and pass the local directory."
         ) from e
+
+
+def _looks_local(text: str, path: Path) -> bool:
+    """Whether a missing ``source`` was meant as a local folder, not a hub repo id: it starts with ``.``,
+    ``/``, ``~`` or ``data/``, or its parent folder exists."""
+    return text.startswith((".", "/", "~", "data/")) or (
+        str(path.parent) not in ("", ".") and path.parent.is_dir()
+    )
+
+
+def _no_such_folder(source: str | Path, path: Path) -> str:
+    """``no such dataset folder``, with the nearest sibling folder as a did-you-mean (else the siblings)."""
+    from tvfdit.config import did_you_mean
+
+    parent = path.parent
+    siblings = sorted(str(parent / p.name) for p in parent.iterdir() if p.is_dir()) if parent.is_dir() else []
+    hint = did_you_mean(str(path), siblings)
+    if siblings and not hint:
+        where = "the current folder" if str(parent) == "." else str(parent)
+        hint = f" {where} holds {', '.join(Path(s).name for s in siblings[:8])}."
+    return (
+        f"no such dataset folder {str(source)!r}.{hint} Give an existing LeRobotDataset v3 folder, or a hub "
+        "repo id 'owner/name'"
+    )
 
 
 def _column_to_numpy(col: pa.ChunkedArray, feature: dict[str, Any], n: int) -> np.ndarray:
