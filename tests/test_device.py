@@ -12,7 +12,15 @@ from tvfdit.experiment.runner import ExperimentRunner
 from tvfdit.experiment.spec import parse_spec
 from tvfdit.hardware import resolve_device
 
-MODEL_COMMANDS = (["serve"], ["run"], ["eval"], ["explain"], ["cache"], ["bench", "inference"], ["bench", "train"])
+MODEL_COMMANDS = (
+    ["serve"],
+    ["run"],
+    ["eval"],
+    ["explain"],
+    ["cache"],
+    ["bench", "inference"],
+    ["bench", "train"],
+)
 
 
 @pytest.fixture(params=[True, False], ids=["cuda", "no-cuda"])

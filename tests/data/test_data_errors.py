@@ -166,7 +166,9 @@ def test_a_mistyped_local_path_is_no_such_folder_with_a_did_you_mean(tmp_path, m
     with pytest.raises(DatasetFormatError) as err:
         LeRobotV3Dataset("data/my_tsk")  # 'owner/name'-shaped, but data/ is a folder here
     assert str(err.value).startswith("no such dataset folder 'data/my_tsk'. Did you mean 'data/my_task'?")
-    with pytest.raises(DatasetFormatError, match=r"no such dataset folder './zzz'\. the current folder holds data\. "):
+    with pytest.raises(
+        DatasetFormatError, match=r"no such dataset folder './zzz'\. the current folder holds data\. "
+    ):
         LeRobotV3Dataset("./zzz")  # nothing near: the folder's contents are listed
 
 
@@ -177,7 +179,9 @@ def test_a_mistyped_dataset_path_on_the_cli_is_one_line(tmp_path, monkeypatch, c
     (tmp_path / "data" / "my_task").mkdir(parents=True)
     assert cli.main(["cache", "--dataset", "data/my_tsk", "--preset", "tiny"]) == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "no such dataset folder 'data/my_tsk'" in err and "data/my_task" in err
+    assert (
+        len(err.splitlines()) == 1 and "no such dataset folder 'data/my_tsk'" in err and "data/my_task" in err
+    )
 
 
 FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "lerobot_v3_aloha_small"

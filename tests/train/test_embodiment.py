@@ -77,7 +77,9 @@ def test_an_old_checkpoint_without_the_robot_warns_and_is_not_refused(aloha_chec
         assert check_robot(read_checkpoint_meta(old), piper_description()) == []
 
 
-def test_tvfdit_run_refuses_the_checkpoint_on_another_robot_in_one_line(aloha_checkpoint, monkeypatch, capsys):
+def test_tvfdit_run_refuses_the_checkpoint_on_another_robot_in_one_line(
+    aloha_checkpoint, monkeypatch, capsys
+):
     """`tvfdit run` checks the robot it brought up (here the stand-in, described as a CobotMagic)."""
     import tvfdit.cli.run as run_cli
     from tvfdit.runtime.robot import KinematicSimRobot
@@ -90,13 +92,26 @@ def test_tvfdit_run_refuses_the_checkpoint_on_another_robot_in_one_line(aloha_ch
         return robot
 
     monkeypatch.setattr(run_cli, "_make_robot", cobotmagic_stand_in)
-    args = ["run", "--checkpoint", str(aloha_checkpoint), "--seconds", "0.2", "--device", "cpu", "--threads", "1"]
+    args = [
+        "run",
+        "--checkpoint",
+        str(aloha_checkpoint),
+        "--seconds",
+        "0.2",
+        "--device",
+        "cpu",
+        "--threads",
+        "1",
+    ]
     assert cli.main(args) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "'aloha'" in err and "--cross-embodiment" in err
     assert made == ["closed"]  # the robot is closed
     assert cli.main([*args, "--cross-embodiment"]) == 0
-    assert "cross-embodiment run (--cross-embodiment): robot 'aloha', not 'cobotmagic'" in capsys.readouterr().out
+    assert (
+        "cross-embodiment run (--cross-embodiment): robot 'aloha', not 'cobotmagic'"
+        in capsys.readouterr().out
+    )
 
 
 def test_a_dataset_names_its_robot_by_robot_type():
