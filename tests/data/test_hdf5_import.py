@@ -13,7 +13,9 @@ from tvfdit.cli import main
 from tvfdit.data.errors import LengthMismatchError, NonFiniteValueError
 from tvfdit.data.hdf5 import convert_hdf5, find_hdf5_files
 from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
+from tvfdit.data.units import UnitsError
 from tvfdit.data.video import VideoEncoding
+from tvfdit.runtime.robot import aloha_description
 
 CAMS = ("cam_high", "cam_left_wrist", "cam_right_wrist")
 
@@ -21,8 +23,10 @@ CAMS = ("cam_high", "cam_left_wrist", "cam_right_wrist")
 def write_episode(path: Path, seed: int, length: int, size=(24, 32), jpeg: bool = False) -> dict:
     rng = np.random.default_rng(seed)
     data = {c: rng.integers(0, 256, (length, *size, 3), dtype=np.uint8) for c in CAMS}
-    data["qpos"] = rng.normal(size=(length, 14)).astype(np.float32)
-    data["action"] = rng.normal(size=(length, 14)).astype(np.float32)
+    d = aloha_description()  # joints in rad, grippers 0..1: what convert's unit check expects
+    low, high = np.asarray(d.joint_low), np.asarray(d.joint_high)
+    data["qpos"] = rng.uniform(low, high, size=(length, 14)).astype(np.float32)
+    data["action"] = rng.uniform(low, high, size=(length, 14)).astype(np.float32)
     with h5py.File(path, "w") as f:
         f.attrs["sim"] = True
         for c in CAMS:
@@ -127,3 +131,51 @@ def test_bad_files_name_the_file(tmp_path):
         f.create_dataset("/action", data=np.where(np.arange(6)[:, None] == 4, np.nan, np.zeros((6, 14))))
     with pytest.raises(NonFiniteValueError, match=r"nan.hdf5.*episode 0.*'action'.*frame 4"):
         convert_hdf5(tmp_path / "nan.hdf5", tmp_path / "ds2", task="t", progress=False)
+
+
+def _with_gripper(path: Path, scale: float) -> None:
+    """Rewrite an episode's grippers (columns 6 and 13) as ``scale`` times their 0..1 value."""
+    with h5py.File(path, "r+") as f:
+        for key in ("/observations/qpos", "/action"):
+            v = f[key][()]
+            v[:, [6, 13]] = np.linspace(0.0, 1.0, len(v))[:, None] * scale
+            f[key][...] = v
+
+
+def test_convert_refuses_grippers_in_micrometres_and_names_the_fix(tmp_path, capsys):
+    write_episode(tmp_path / "a.hdf5", 0, 6)
+    _with_gripper(tmp_path / "a.hdf5", 70000.0)
+    args = ["convert", "--hdf5", str(tmp_path / "a.hdf5"), "--out", str(tmp_path / "ds"), "--task", "t"]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert "gripper values 0..70000" in err and "look like micrometres" in err
+    assert "pass --gripper-range 0,70000" in err
+    assert not (tmp_path / "ds").exists()  # refused before anything is written
+    assert main([*args, "--gripper-range", "0,70000"]) == 0
+    ds = LeRobotV3Dataset(tmp_path / "ds")
+    for key in ("observation.state", "action"):  # mapped to 0..1, the joints as they were
+        values = ds.episode_column(key, 0)
+        np.testing.assert_allclose(values[:, [6, 13]], np.linspace(0.0, 1.0, 6)[:, None] * [1, 1], atol=1e-6)
+    assert main(["convert", "--hdf5", str(tmp_path / "a.hdf5"), "--out", str(tmp_path / "ds2"), "--task", "t",
+                 "--gripper-range", "0,70"]) == 2  # fmt: skip
+    assert "check --gripper-range" in capsys.readouterr().err
+
+
+def test_convert_refuses_joints_in_degrees(tmp_path):
+    write_episode(tmp_path / "a.hdf5", 0, 6)
+    with h5py.File(tmp_path / "a.hdf5", "r+") as f:
+        action = f["/action"][()]
+        joints = [i for i in range(14) if i not in (6, 13)]
+        action[:, joints] = np.degrees(action[:, joints])  # the grippers stay 0..1
+        f["/action"][...] = action
+    with pytest.raises(UnitsError, match=r"a\.hdf5: action values of left_waist .* look like degrees"):
+        convert_hdf5(tmp_path / "a.hdf5", tmp_path / "ds", task="t", progress=False,
+                     description=aloha_description())  # fmt: skip
+
+
+def test_convert_with_a_missing_path_is_one_line(tmp_path, capsys):
+    args = ["convert", "--hdf5", str(tmp_path / "nope"), "--out", str(tmp_path / "ds"), "--task", "t"]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "nope: no such file or folder" in err and "Traceback" not in err

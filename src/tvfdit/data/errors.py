@@ -21,6 +21,10 @@ class MissingFeatureError(DatasetError, KeyError):
         return str(self.args[0])
 
 
+class MissingInputError(DatasetError, FileNotFoundError):
+    """An input file or folder that was named does not exist."""
+
+
 class LengthMismatchError(DatasetError):
     """Two sources disagree on the length of an episode (metadata, parquet rows, video)."""
 

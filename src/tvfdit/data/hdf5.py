@@ -25,8 +25,9 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from tvfdit.data import v3_format as fmt
-from tvfdit.data.errors import DatasetError, DatasetFormatError, LengthMismatchError
+from tvfdit.data.errors import DatasetError, DatasetFormatError, LengthMismatchError, MissingInputError
 from tvfdit.data.lerobot_v3_write import LeRobotV3Writer, check_output, vector_feature, video_feature
+from tvfdit.data.units import check_units, gripper_columns, map_gripper
 from tvfdit.data.video import VideoEncoding
 
 _OPTIONAL = {"/observations/qvel": "observation.velocity", "/observations/effort": "observation.effort"}
@@ -40,12 +41,14 @@ def find_hdf5_files(paths: Sequence[str | Path] | str | Path) -> list[Path]:
         if p.is_dir():
             found = [f for f in p.iterdir() if f.suffix in (".hdf5", ".h5")]
             if not found:
-                raise FileNotFoundError(f"no .hdf5/.h5 files in {p}")
+                raise MissingInputError(f"no .hdf5/.h5 files in {p}; give the folder of the episode files")
             files += sorted(found, key=_natural_key)
         elif p.is_file():
             files.append(p)
         else:
-            raise FileNotFoundError(f"{p} is neither a file nor a directory")
+            raise MissingInputError(
+                f"--hdf5 {p}: no such file or folder; give ALOHA/ACT .hdf5 episode files or folders of them"
+            )
     return files
 
 
@@ -118,12 +121,19 @@ def convert_hdf5(
     encoding: VideoEncoding | None = None,
     overwrite: bool = False,
     progress: bool = True,
+    description: Any = None,
+    gripper_range: tuple[float, float] | None = None,
 ) -> Path:
     """Convert ALOHA/ACT HDF5 episode files (or directories of them) into a v3 dataset at ``out``.
 
     Every episode gets the task ``task``. All files must have the same cameras, image sizes and keys.
     ``overwrite`` replaces a dataset at ``out``; an ``out`` that holds or lies inside the inputs, or
     that is not a dataset, is refused (:class:`~tvfdit.data.errors.UnsafeOutputError`). Returns ``out``.
+
+    ``description``: the recording robot's :class:`~tvfdit.runtime.robot.RobotDescription`; every file's
+    joints and grippers are checked against its limits before anything is written
+    (:func:`~tvfdit.data.units.check_units`). ``gripper_range``: the raw ``(closed, open)`` gripper
+    values, mapped to 0..1 in ``observation.state`` and ``action``.
     """
     files = find_hdf5_files(paths)
     if not task:
@@ -132,6 +142,7 @@ def convert_hdf5(
     check_output(out, overwrite=overwrite, inputs=inputs)  # before any file is opened
     with h5py.File(files[0], "r") as f:
         features, cams = _features(f)
+    vectors = _unit_mapper(files, features, description, gripper_range)
     writer = LeRobotV3Writer(
         out, fps, features, robot_type=robot_type, encoding=encoding, overwrite=overwrite, inputs=inputs
     )
@@ -146,8 +157,8 @@ def convert_hdf5(
                         "convert files of different layouts into separate datasets"
                     )
                 data: dict[str, Any] = {f"observation.images.{c}": _images(f, c) for c in cams}
-                data["observation.state"] = f["/observations/qpos"][()]
-                data["action"] = f["/action"][()]
+                data["observation.state"] = vectors(f["/observations/qpos"][()])
+                data["action"] = vectors(f["/action"][()])
                 data.update({name: f[k][()] for k, name in _OPTIONAL.items() if k in f})
                 lengths = {k: len(v) for k, v in data.items()}
                 if len(set(lengths.values())) != 1:
@@ -160,6 +171,30 @@ def convert_hdf5(
                     raise type(e)(f"{path}: {e}") from e
             bar.set_postfix(frames=writer.num_frames)
     return Path(out)
+
+
+def _unit_mapper(files: list[Path], features: dict[str, Any], description: Any, gripper_range: Any) -> Any:
+    """The map of ``qpos`` / ``action`` arrays into policy units (``gripper_range``: the grippers to
+    0..1), once every file's values pass :func:`~tvfdit.data.units.check_units` against ``description``."""
+    names = list(description.joint_names) if description is not None else features["action"].get("names")
+    columns = gripper_columns(names or [])
+    if gripper_range is not None and not columns:
+        raise DatasetFormatError(
+            f"--gripper-range: {files[0]} names no gripper columns; give the --robot-type of the robot"
+        )
+
+    def vectors(values: np.ndarray) -> np.ndarray:
+        return map_gripper(values, columns, gripper_range) if gripper_range is not None else values
+
+    if description is not None:
+        for path in files:
+            with h5py.File(path, "r") as f:
+                raw = {"observation.state": f["/observations/qpos"][()], "action": f["/action"][()]}
+            if any(np.asarray(v).ndim != 2 or np.asarray(v).shape[1] != len(names) for v in raw.values()):
+                continue  # another layout: the writer names it
+            mapped = {k: vectors(v) for k, v in raw.items()}
+            check_units(mapped, description, str(path), gripper_mapped=gripper_range is not None)
+    return vectors
 
 
 def _describe(features: dict[str, dict[str, Any]]) -> str:
