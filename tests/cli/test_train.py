@@ -153,16 +153,16 @@ def test_train_with_camera_then_guard_the_run_directory(two_cameras, tmp_path, c
 
 
 def test_resume_refuses_another_preset(two_cameras, tmp_path, capsys):
-    """--preset has a default: leaving it out on resume resolves to `paper`, which is not the run's."""
+    """Left out on resume, --preset is the run's (its options.toml); given as another, it is refused."""
     run = tmp_path / "run"
     cams = ["--camera", "top=cam_high", "--camera", "left_wrist=cam_left_wrist"]
     assert main(_train(two_cameras, run, *cams)) == 0
     capsys.readouterr()
     argv = _train(two_cameras, run, *cams, "--resume")
     at = argv.index("--preset")
-    argv[at : at + 2] = []  # no --preset: the default, paper
+    argv[at + 1] = "paper"
     assert main(argv) == 2
-    assert 'preset (policy_config.name): run "tiny", now "paper"' in _error_line(capsys)
+    assert '--preset: run "tiny", now "paper"' in _error_line(capsys)
 
 
 def test_too_few_samples_for_a_batch_is_one_line(two_cameras, tmp_path, capsys):
@@ -191,10 +191,12 @@ def test_a_state_dim_unlike_the_datasets_is_one_line_naming_the_option(
 
 def test_train_cli_set_reaches_the_policy_config(tmp_path):
     from tvfdit.cli import build_parser
+    from tvfdit.cli.run_options import resolve
     from tvfdit.cli.train import _configs
 
     argv = ["train", "--dataset", "d", "--out", str(tmp_path), "--preset", "tiny",
             "--set", "readout.tokens=4", "--set", "chunk_size=100"]  # fmt: skip
     args = build_parser().parse_args(argv)
+    resolve(args, args.parser, ("dataset", "out"))  # the defaults, as tvfdit train fills them
     _, policy_cfg, _ = _configs(args)
     assert policy_cfg.readout.tokens == 4 and policy_cfg.chunk_size == 100

@@ -9,7 +9,9 @@ from typing import Any
 
 from tvfdit.cli.cameras import add_camera_option
 from tvfdit.cli.options import add_policy_overrides, add_prompt_variant, preset_help
+from tvfdit.cli.run_options import resolve, save_options, track_defaults
 
+_REQUIRED = ("dataset", "out")  # on the command line or in --config
 # CLI flag -> TrainConfig field (all default to None: "take the recipe's value")
 _OVERRIDES: dict[str, tuple[str, type]] = {
     "--steps": ("steps", int),
@@ -58,9 +60,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="feature cache root (default: next to the dataset, if there); with several --dataset, "
                         "one --cache per --dataset in the same order")  # fmt: skip
     p.add_argument("--no-cache", action="store_true", help="encode images online even if a cache exists")
+    p.add_argument("--config", default=None, metavar="RUN_TOML",
+                   help="read the run's options from this TOML file (keys: the long options with underscores, "
+                        "e.g. batch_size = 8, dataset = [\"data/a\"]); options given here override it")  # fmt: skip
     p.add_argument("--resume", action="store_true",
-                   help="continue the run in --out from its newest intact checkpoint; give the run's options "
-                        "again (only --steps may change)")  # fmt: skip
+                   help="continue the run in --out from its newest intact checkpoint, with the options it saved "
+                        "(--out/options.toml; only --steps may change)")  # fmt: skip
     p.add_argument("--overwrite", action="store_true",
                    help="delete the run in --out (checkpoints, metrics, tensorboard, policy) and start afresh")  # fmt: skip
     add_camera_option(p)
@@ -71,7 +76,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="torch.compile the training step (about 1.5x faster steps; the first ones compile)")  # fmt: skip
     for flag, (field, tp) in _OVERRIDES.items():
         p.add_argument(flag, type=tp, default=None, dest=field, help=f"TrainConfig.{field}")
-    p.set_defaults(func=run)
+    track_defaults(p, _REQUIRED)
+    p.set_defaults(func=run, parser=p)
 
 
 def _configs(args: argparse.Namespace):
@@ -164,6 +170,7 @@ def run(args: argparse.Namespace) -> int:
 
     from tvfdit.train.trainer import Trainer
 
+    resolve(args, args.parser, _REQUIRED)
     cfg, policy_config, prompt = _configs(args)
     specs, cameras = _dataset_specs(args, policy_config, prompt)
     accelerator = Accelerator(cpu=True) if args.cpu else None
@@ -171,6 +178,8 @@ def run(args: argparse.Namespace) -> int:
         cfg, policy_config, specs, args.out, resume=args.resume, overwrite=args.overwrite, cameras=cameras,
         accelerator=accelerator, progress=not args.no_progress,
     )  # fmt: skip
+    if trainer.acc.is_main_process:
+        save_options(args.out, args, args.parser)  # what --resume reads back
     history = trainer.fit()
     if trainer.acc.is_main_process:
         _print_summary(history)

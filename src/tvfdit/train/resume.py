@@ -19,7 +19,7 @@ from tvfdit.config import ConfigError
 from tvfdit.data.feature_cache import sample_sha256
 
 # what a training run writes into its directory
-RUN_OUTPUTS = ("checkpoints", "metrics.jsonl", "tensorboard", "policy")
+RUN_OUTPUTS = ("checkpoints", "metrics.jsonl", "tensorboard", "policy", "options.toml")
 _CHECKPOINT_ENTRIES = ("step-", ".tmp-step-", ".step-")  # .step-N.old-X: one being replaced
 _FRESH = (
     "Resume with the run's options (only --steps may change), or start afresh: --overwrite (deletes the "
