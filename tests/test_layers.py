@@ -43,7 +43,9 @@ FLOORS: list[tuple[str, tuple[str, ...]]] = [
     # encoders pretrained on the simulator's renders (sim + encoders below; demo and CLI above)
     ("pretrain", ("tvfdit.pretrain",)),
     ("eval", ("tvfdit.eval",)),
-    # the experiment harness runs the demo's stages over a grid
+    # the resumable stages (sim weights, record, cache, train, evaluate) that the demo runs once and
+    # the experiment harness over a grid
+    ("pipeline", ("tvfdit.pipeline",)),
     ("demo", ("tvfdit.demo",)),
     ("experiment", ("tvfdit.experiment",)),
     ("cli", ("tvfdit.cli", "tvfdit.__main__")),

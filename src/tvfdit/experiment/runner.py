@@ -160,7 +160,7 @@ class ExperimentRunner:
 
     def dataset(self, task: str, size: int) -> Path:
         """The task's demonstrations at ``size`` px, recorded on first use."""
-        from tvfdit.demo import record_stage
+        from tvfdit.pipeline import record_stage
 
         data = self.data_dir(task, size)
         record_stage(
@@ -174,7 +174,7 @@ class ExperimentRunner:
         demonstrations, or on every task's of a multi-task line (one dataset each, each with its own
         prompts and feature cache)."""
         from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
-        from tvfdit.demo import cache_stage, train_prompt, train_stage
+        from tvfdit.pipeline import cache_stage, train_prompt, train_stage
         from tvfdit.train.datasets import DatasetSpec
 
         policy_cfg = self.policy_config(train.method)
@@ -210,7 +210,7 @@ class ExperimentRunner:
         return str(resolve_device(self.spec.device))
 
     def _evaluate(self, cell: Cell) -> dict[str, Any]:
-        from tvfdit.demo import eval_stage
+        from tvfdit.pipeline import eval_stage
         from tvfdit.sim import prompt_variants
 
         assert cell.train is not None
