@@ -12,8 +12,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="run the paper's experiments (or your own) from a spec file: tables.md, results.json, a chart",
         description="Records or reuses each task's demonstrations, builds or reuses the feature caches, trains "
         "and evaluates every cell of the spec's grid, and writes tables in the paper's shape. Resumable: "
-        "rerun the same command and only unfinished cells run. Specs: experiments/paper.toml, "
-        "experiments/cpu-smoke.toml.",
+        "rerun the same command and only unfinished cells run. A method with weights = \"sim\" first builds "
+        "the encoders pretrained on the simulator (tvfdit pretrain), once per ViT. Specs: "
+        "experiments/paper.toml, experiments/cpu-smoke.toml, experiments/cpu-lab.toml.",
     )
     p.add_argument("spec", type=Path, help="experiment spec (TOML)")
     p.add_argument(

@@ -53,6 +53,10 @@ def write_outputs(
         "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
         "device": spec.device,
     }
+    sim_note = (
+        " (sim: pretrained here on the simulator's renders by tvfdit pretrain; each cell's pretrained and "
+        "random towers are in its row below)"
+    )
     tables = build_tables(spec, records)
     results = {
         "spec": spec_dict(spec),
@@ -69,7 +73,7 @@ def write_outputs(
         f"- machine: {machine['cpu']}"
         + (f", GPU {machine['cuda']}" if machine["cuda"] else "")
         + f"; device {spec.device}",
-        f"- encoder weights: {', '.join(weights)}; {spec.demonstrations} demonstrations per task, "
+        f"- encoder weights: {', '.join(weights)}{sim_note if 'sim' in weights else ''}; {spec.demonstrations} demonstrations per task, "
         f"{spec.steps} training steps, {spec.eval_episodes} evaluation episodes per cell, seeds {list(spec.seeds)}",
         f"- wall time of this run: {wall / 60:.1f} min" if wall else "- tables of the cells finished so far",
         "",

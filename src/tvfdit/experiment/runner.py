@@ -1,6 +1,7 @@
 """Run an experiment spec's grid, cell by cell, resumably.
 
-Layout under ``--out``::
+Layout under ``--out`` (the sim-pretrained encoders of a ``weights = "sim"`` method go where
+``tvfdit pretrain`` keeps them, keyed by its config's hash, and are built once before the cells)::
 
     data/<task>-<size>px/            recorded demonstrations (and their feature caches), shared by cells
     train/<method>--<tasks>--<prompt>--seed<k>/   a trained policy (checkpoints, policy/)
@@ -24,6 +25,7 @@ from typing import Any
 
 from tvfdit.experiment.spec import ExperimentSpec, Method
 from tvfdit.fsio import write_json
+from tvfdit.pipeline import SIM_WEIGHTS
 
 
 @dataclass(frozen=True)
@@ -74,14 +76,15 @@ def plan_cells(spec: ExperimentSpec) -> list[Cell]:
             cells += [Cell(m, task, spec.main_prompt) for task in spec.tasks]
             continue
         studied = study is not None and study.method == m.name
-        train_prompts = list(
-            dict.fromkeys(((spec.main_prompt, *study.train_prompts)) if studied else (spec.main_prompt,))
-        )
-        for task in spec.tasks:
-            for tp in train_prompts:
+        tasks = dict.fromkeys((*spec.tasks, *(study.tasks if studied else ())))
+        for task in tasks:
+            # the methods table's policy (experiment.tasks), then the study's training prompts (its tasks)
+            in_study = studied and task in study.tasks
+            main = (spec.main_prompt,) if task in spec.tasks else ()
+            for tp in dict.fromkeys((*main, *(study.train_prompts if in_study else ()))):
                 for seed in spec.seeds:
                     train = TrainCell(m, (task,), tp, seed)
-                    evals = dict.fromkeys((tp, *(study.eval_prompts if studied else ())))
+                    evals = dict.fromkeys((tp, *(study.eval_prompts if in_study else ())))
                     cells += [Cell(m, task, ep, train) for ep in evals]
     for mt in spec.multitask:
         for seed in spec.seeds:
@@ -90,13 +93,23 @@ def plan_cells(spec: ExperimentSpec) -> list[Cell]:
     return cells
 
 
-def cell_record(cell: Cell, report: dict[str, Any], wall: float) -> dict[str, Any]:
-    """What results.json keeps of a finished cell."""
+def cell_record(
+    cell: Cell, report: dict[str, Any], wall: float, towers: dict[str, list[str]] | None = None
+) -> dict[str, Any]:
+    """What results.json keeps of a finished cell; ``towers``: the policy's encoder towers that load
+    pretrained weights and those that are random (:func:`~tvfdit.pipeline.tower_weights`; None for
+    the playback baseline)."""
+    from tvfdit.config import default_weights
+
+    m = cell.method
     return {
         "cell": cell.slug,
         "method": cell.method.name,
         "kind": "playback" if cell.train is None else "policy",
         "preset": cell.method.preset,
+        "encoder_weights": None if m.playback else m.weights or default_weights(m.preset),
+        "pretrained_towers": towers["pretrained"] if towers is not None else [],
+        "random_towers": towers["random"] if towers is not None else [],
         "multitask": cell.multitask,
         "trained_on": list(cell.train.tasks) if cell.train is not None else [],
         "task": cell.task,
@@ -123,6 +136,7 @@ class ExperimentRunner:
                  progress: bool = True) -> None:  # fmt: skip
         self.spec, self.out, self.log, self.progress = spec, Path(out), log, progress
         self.cells = plan_cells(spec)
+        self._sim_folders: dict[str, Path] = {}  # the sim-pretrained weights, by pretrain config hash
 
     # ------------------------------------------------------------------ paths
     def data_dir(self, task: str, size: int) -> Path:
@@ -140,11 +154,16 @@ class ExperimentRunner:
         todo = [c for c in self.cells if not self.done(c)]
         self.log(f"experiment {self.spec.name}: {len(self.cells)} cells, {len(self.cells) - len(todo)} done, "
                  f"{len(todo)} to run")  # fmt: skip
+        # the sim-pretrained encoders first, once per pretrain config, shared by every cell that needs them
+        for method in dict.fromkeys(c.method for c in todo if c.train is not None):
+            if method.weights == SIM_WEIGHTS:
+                self.sim_weights(method)
         for i, cell in enumerate(todo, 1):
             self.log(f"[{i}/{len(todo)}] {cell.slug}")
             t0 = time.perf_counter()
             report = self._playback(cell) if cell.train is None else self._evaluate(cell)
-            write_json(self.result_path(cell), cell_record(cell, report, time.perf_counter() - t0))
+            towers = None if cell.train is None else self._towers(cell.method)
+            write_json(self.result_path(cell), cell_record(cell, report, time.perf_counter() - t0, towers))
         return self.records()
 
     def records(self) -> list[dict[str, Any]]:
@@ -152,11 +171,37 @@ class ExperimentRunner:
         return [json.loads(self.result_path(c).read_text()) for c in self.cells if self.done(c)]
 
     # ------------------------------------------------------------------ stages
-    def policy_config(self, method: Method) -> Any:
-        from tvfdit.config import default_weights, get_preset
+    def sim_weights(self, method: Method) -> Path:
+        """The folder of ``method``'s sim-pretrained encoders, built (or resumed) on first use: once per
+        pretrain config, so the presets that share a ViT share one stage and one folder."""
+        from tvfdit.pipeline import pretrain_stage, sim_pretrain_config
+
+        key = sim_pretrain_config(method.preset).hash()
+        if key not in self._sim_folders:
+            self.log(f"== sim-pretrained encoders for {method.preset} (pretrain config {key})")
+            t0 = time.perf_counter()
+            command = f"tvfdit experiment {self.spec.source} (method {method.name!r})"
+            self._sim_folders[key] = pretrain_stage(method.preset, self.progress, self.log, command=command)
+            self.log(
+                f"== sim-pretrained encoders: {self._sim_folders[key]}, {time.perf_counter() - t0:.0f} s"
+            )
+        return self._sim_folders[key]
+
+    def policy_config(self, method: Method, build: bool = True) -> Any:
+        """The policy config ``method`` trains, as the demo builds it (:func:`~tvfdit.pipeline.stage_policy_config`);
+        with ``weights = "sim"`` from the folder :meth:`sim_weights` builds, or, ``build=False``, checked at
+        random weights without building it (for what does not depend on the weights: the image size)."""
+        from tvfdit.config import default_weights
+        from tvfdit.pipeline import stage_policy_config
 
         weights = method.weights or default_weights(method.preset)
-        return get_preset(method.preset, weights=weights).with_overrides(method.overrides)
+        folder = self.sim_weights(method) if weights == SIM_WEIGHTS and build else None
+        return stage_policy_config(method.preset, weights, method.overrides, folder)
+
+    def _towers(self, method: Method) -> dict[str, list[str]]:
+        from tvfdit.pipeline import tower_weights
+
+        return tower_weights(self.policy_config(method))
 
     def dataset(self, task: str, size: int) -> Path:
         """The task's demonstrations at ``size`` px, recorded on first use."""
@@ -228,7 +273,7 @@ class ExperimentRunner:
         from tvfdit.eval.playback import playback_episodes
 
         sizes = sorted(
-            {self.policy_config(m).image_size[0] for m in self.spec.methods if not m.playback}
+            {self.policy_config(m, build=False).image_size[0] for m in self.spec.methods if not m.playback}
         ) or [112]
         data = self.dataset(cell.task, sizes[0])
         config = EvalConfig(

@@ -1,6 +1,7 @@
 """An experiment spec: the grid of tasks x methods x prompts x seeds that ``tvfdit experiment`` runs.
 
-A spec is a TOML file (``experiments/paper.toml``, ``experiments/cpu-smoke.toml``)::
+A spec is a TOML file (``experiments/paper.toml``, ``experiments/cpu-smoke.toml``,
+``experiments/cpu-lab.toml``)::
 
     [experiment]
     name = "cpu-smoke"
@@ -15,6 +16,7 @@ A spec is a TOML file (``experiments/paper.toml``, ``experiments/cpu-smoke.toml`
     [[method]]                           # a row of the methods table
     name = "TVF-DiT"
     preset = "tiny-demo"
+    weights = "sim"                      # random | pretrained | sim (pretrained here: tvfdit pretrain)
 
     [[method]]
     name = "Playback"
@@ -22,6 +24,7 @@ A spec is a TOML file (``experiments/paper.toml``, ``experiments/cpu-smoke.toml`
 
     [prompt_study]                       # the training-prompt table and the cross-prompt matrix
     method = "TVF-DiT"
+    tasks = ["transfer_cube"]            # default: experiment.tasks; may name others
     train_prompts = ["irrelevant", "concise", "detailed"]
     eval_prompts = ["irrelevant", "concise", "detailed"]
 
@@ -44,6 +47,7 @@ from typing import Any
 import tomllib
 
 from tvfdit.config import ConfigError, did_you_mean
+from tvfdit.pipeline import SIM_WEIGHTS
 
 PROMPT_VARIANTS = ("irrelevant", "concise", "detailed")
 DEVICES = ("cpu", "cuda", "auto")
@@ -56,7 +60,8 @@ class Method:
 
     name: str
     preset: str | None = None
-    weights: str | None = None  # None: the preset's default (random for the tiny presets)
+    # None: the preset's default (random for the tiny presets); "sim": pretrained here (tvfdit pretrain)
+    weights: str | None = None
     overrides: tuple[str, ...] = ()  # policy overrides KEY=VALUE, as tvfdit train --set
     playback: bool = False
     playback_episode: int = 0  # which recorded demonstration the playback replays
@@ -71,6 +76,7 @@ class PromptStudy:
     method: str
     train_prompts: tuple[str, ...]
     eval_prompts: tuple[str, ...]
+    tasks: tuple[str, ...] = ()  # where it trains and evaluates (parse_spec: experiment.tasks by default)
 
 
 @dataclass(frozen=True)
@@ -151,7 +157,7 @@ _METHOD_KEYS = {
     "playback": bool,
     "playback_episode": int,
 }
-_STUDY_KEYS = {"method": str, "train_prompts": list, "eval_prompts": list}
+_STUDY_KEYS = {"method": str, "tasks": list, "train_prompts": list, "eval_prompts": list}
 _MULTITASK_KEYS = {"name": str, "method": str, "tasks": list, "prompt": str}
 _TOP_KEYS = ("experiment", "method", "prompt_study", "multitask")
 
@@ -209,8 +215,8 @@ def load_spec(path: str | Path) -> ExperimentSpec:
     """Read and check the experiment spec at ``path``."""
     path = Path(path)
     if not path.is_file():
-        raise ConfigError(f"experiment spec {path} not found; the shipped specs are experiments/paper.toml and "
-                          "experiments/cpu-smoke.toml")  # fmt: skip
+        raise ConfigError(f"experiment spec {path} not found; the shipped specs are experiments/paper.toml, "
+                          "experiments/cpu-smoke.toml and experiments/cpu-lab.toml")  # fmt: skip
     try:
         raw = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as err:
@@ -221,7 +227,6 @@ def load_spec(path: str | Path) -> ExperimentSpec:
 def parse_spec(raw: dict[str, Any], source: str = "<spec>") -> ExperimentSpec:
     """Check a spec already read from TOML (``source`` names it in messages)."""
     from tvfdit.config import PRESETS
-    from tvfdit.sim.names import TASKS
 
     for key in raw:
         if key not in _TOP_KEYS:
@@ -232,18 +237,7 @@ def parse_spec(raw: dict[str, Any], source: str = "<spec>") -> ExperimentSpec:
             f'{source}: no [experiment] table; start the file with [experiment] and name = "..."'
         )
     ex = _Reader(source, "experiment", raw["experiment"], _EXPERIMENT_KEYS)
-    tasks = tuple(ex.get("tasks"))
-    for t in tasks:
-        if t not in TASKS:
-            ex.fail(
-                f"experiment.tasks names an unknown task {t!r}",
-                f"tasks are {list(TASKS)}.{did_you_mean(str(t), TASKS)}",
-            )
-    if not tasks or len(set(tasks)) != len(tasks):
-        ex.fail(
-            f"experiment.tasks = {list(tasks)} must name each task once, at least one",
-            "list the sim tasks to run",
-        )
+    tasks = _tasks(ex, "experiment.tasks", ex.get("tasks"))
     device = ex.get("device", "auto")
     if device not in DEVICES:
         ex.fail(f"experiment.device = {device!r}", f"use one of {list(DEVICES)}")
@@ -293,8 +287,10 @@ def parse_spec(raw: dict[str, Any], source: str = "<spec>") -> ExperimentSpec:
                 f"presets are {list(PRESETS)}.{did_you_mean(preset, PRESETS)}",
             )
         weights = r.get("weights", None)
-        if weights not in (None, "random", "pretrained"):
-            r.fail(f"method[{i}].weights = {weights!r}", 'use "random" or "pretrained"')
+        if weights not in (None, "random", "pretrained", SIM_WEIGHTS):
+            r.fail(f"method[{i}].weights = {weights!r}", 'use "random", "pretrained" or "sim"')
+        if weights == SIM_WEIGHTS and preset is not None:
+            _check_sim_weights(r, f"method[{i}].weights", preset)
         overrides = tuple(r.get("set", []))
         if preset is not None:
             _check_overrides(r, f"method[{i}].set", preset, weights, overrides)
@@ -318,6 +314,7 @@ def parse_spec(raw: dict[str, Any], source: str = "<spec>") -> ExperimentSpec:
             _trained_method(r, "prompt_study.method", r.get("method"), methods),
             tuple(_variant(r, "prompt_study.train_prompts", v) for v in r.get("train_prompts")),
             tuple(_variant(r, "prompt_study.eval_prompts", v) for v in r.get("eval_prompts", [main_prompt])),
+            _tasks(r, "prompt_study.tasks", r.get("tasks", list(tasks))),
         )
     multitask = []
     for i, mt in enumerate(raw.get("multitask", [])):
@@ -366,6 +363,34 @@ def parse_spec(raw: dict[str, Any], source: str = "<spec>") -> ExperimentSpec:
     )
 
 
+def _tasks(r: _Reader, key: str, values: list[Any]) -> tuple[str, ...]:
+    """``values`` as sim task names: each known, each once, at least one."""
+    from tvfdit.sim.names import TASKS
+
+    for t in values:
+        if t not in TASKS:
+            r.fail(
+                f"{key} names an unknown task {t!r}", f"tasks are {list(TASKS)}.{did_you_mean(str(t), TASKS)}"
+            )
+    if not values or len(set(values)) != len(values):
+        r.fail(f"{key} = {list(values)} must name each task once, at least one", "list the sim tasks to run")
+    return tuple(values)
+
+
+def _check_sim_weights(r: _Reader, key: str, preset: str) -> None:
+    """``weights = "sim"`` needs a shrunk preset whose towers ``tvfdit pretrain`` builds."""
+    from tvfdit.config import SMALL_PRESETS
+    from tvfdit.pipeline import sim_pretrain_config
+
+    if preset not in SMALL_PRESETS:
+        r.fail(f'{key} = "sim" with preset {preset!r}, which has real pretrained weights',
+               f'use weights = "pretrained" for it, or a shrunk preset ({", ".join(SMALL_PRESETS)})')  # fmt: skip
+    try:
+        sim_pretrain_config(preset)
+    except ConfigError as err:
+        r.fail(f'{key} = "sim": {err}', 'use weights = "random" for this preset')
+
+
 def _is_int(value: Any) -> bool:
     return isinstance(value, int) and not isinstance(value, bool)
 
@@ -402,6 +427,8 @@ def _check_overrides(r: _Reader, key: str, preset: str, weights: str | None, ite
             r.fail(
                 f"{key} has {item!r}, which is not a KEY=VALUE string", 'write e.g. set = ["chunk_size=50"]'
             )
+    if weights == SIM_WEIGHTS:  # checked at random weights: the folder is built when the grid runs
+        weights = "random"
     try:
         get_preset(preset, weights=weights or default_weights(preset)).with_overrides(items)
     except ConfigError as err:

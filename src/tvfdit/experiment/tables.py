@@ -2,9 +2,10 @@
 
 - **methods x tasks** (the paper's Table I): every method trained and evaluated with the main prompt
   (the playback row replays a demonstration), with an average column;
-- **training prompt x tasks** (Table II): the prompt-study method, evaluated with its training prompt;
+- **training prompt x tasks** (Table II): the prompt-study method on the study's tasks, evaluated with
+  its training prompt;
 - **training prompt x evaluation prompt**: the same policies under every evaluation prompt, pooled
-  over the tasks;
+  over the study's tasks;
 - **multi-task**: each multi-task policy per task, beside the method's single-task policies.
 
 A table entry pools its cells' episodes over the seeds (and the tasks, in the average column and the
@@ -70,15 +71,15 @@ def build_tables(spec: ExperimentSpec, records: list[Record]) -> dict[str, Any]:
     }
     study = spec.prompt_study
     if study is not None:
-        mine = [r for r in single if r["method"] == study.method]
+        mine = [r for r in single if r["method"] == study.method and r["task"] in study.tasks]
         out["prompts"] = {
             "method": study.method,
             "rows": list(study.train_prompts),
-            "columns": [*tasks, "average"],
+            "columns": [*study.tasks, "average"],
             "table": _grid(
                 mine,
                 list(study.train_prompts),
-                tasks,
+                list(study.tasks),
                 lambda r, tp, task: r["train_prompt"] == tp and r["eval_prompt"] == tp and r["task"] == task,
                 True,
             ),
@@ -148,18 +149,33 @@ def render_tables(
         lines += [f"## Training prompt x tasks ({t['method']}, evaluated with its training prompt)", ""]
         lines += [*_markdown_table("training prompt", t), ""]
         t = tables["cross_prompt"]
-        lines += [f"## Training prompt x evaluation prompt ({t['method']}, pooled over the tasks)", ""]
+        lines += [
+            f"## Training prompt x evaluation prompt ({t['method']}, pooled over the study's tasks)",
+            "",
+        ]
         lines += [*_markdown_table("trained \\ evaluated", t), ""]
     for t in tables.get("multitask", []):
         lines += [f"## Multi-task: {t['name']} (prompt: {t['prompt']})", ""]
         lines += [*_markdown_table("policy", t), ""]
-    lines += ["## Cells", "", "| cell | success | top reward stages | failure causes |", "|---|---|---|---|"]
+    lines += ["## Cells", "", "| cell | encoders | success | top reward stages | failure causes |",
+              "|---|---|---|---|---|"]  # fmt: skip
     for r in records:
         names = r.get("stage_names", {})
         stages = ", ".join(f"{k} {names.get(k, '')}: {v}" for k, v in r["reward_stages"].items() if v)
         causes = "; ".join(f"{c}: {n}" for c, n in r.get("failure_causes", {}).items())
-        lines.append(f"| {r['cell']} | {r['successes']}/{r['episodes']} | {stages} | {causes} |")
+        lines.append(
+            f"| {r['cell']} | {_encoders(r)} | {r['successes']}/{r['episodes']} | {stages} | {causes} |"
+        )
     return "\n".join(lines) + "\n"
+
+
+def _encoders(r: Record) -> str:
+    """A cell's encoder weights: which towers are pretrained and which random (- for playback)."""
+    if not r.get("encoder_weights"):
+        return "-"
+    towers = [*(f"{t} pretrained" for t in r.get("pretrained_towers", [])),
+              *(f"{t} random" for t in r.get("random_towers", []))]  # fmt: skip
+    return f"{r['encoder_weights']}: {', '.join(towers)}" if towers else r["encoder_weights"]
 
 
 def plot_tables(tables: dict[str, Any], path: Path) -> Path:
