@@ -27,7 +27,7 @@ def _raw(**experiment):
     }
 
 
-@pytest.mark.parametrize("name", ["paper", "cpu-smoke"])
+@pytest.mark.parametrize("name", ["paper", "cpu-smoke", "cpu-lab"])
 def test_the_shipped_specs_parse(name):
     spec = load_spec(ROOT / "experiments" / f"{name}.toml")
     assert spec.name == name and spec.methods and plan_cells(spec)
@@ -205,3 +205,95 @@ def test_every_cell_of_a_valid_grid_has_a_folder_of_its_own():
     assert spec.fovy == (("angle", 60.0), ("top", 45.0))
     slugs = [c.slug for c in plan_cells(spec)]
     assert len(slugs) == len(set(slugs))
+
+
+LAB = ("tube_cleaning", "tube_arrangement", "powder_transfer")
+
+
+def test_the_cpu_lab_spec_runs_the_papers_protocol_on_the_lab_tasks():
+    spec = load_spec(ROOT / "experiments" / "cpu-lab.toml")
+    assert spec.tasks == LAB and spec.device == "cpu" and spec.main_prompt == "detailed"
+    presets = {m.name: (m.preset, m.weights) for m in spec.methods if not m.playback}
+    assert presets == {
+        "TVF-DiT": ("tiny", "sim"),
+        "DINOv3 + SmolLM2": ("dinov3-smollm2-tiny", "sim"),
+        "SmolVLM2": ("smolvlm2-tiny", "random"),  # tvfdit pretrain cannot build SmolVLM2's tower yet
+    }
+    assert [m.name for m in spec.methods if m.playback] == ["Playback"]
+    cells = plan_cells(spec)
+    single = [c for c in cells if c.multitask is None]
+    # methods x tasks: every method on every lab task, trained and evaluated with the detailed prompt
+    main = {(c.method.name, c.task) for c in single if c.task in LAB}
+    assert main == {(m.name, t) for m in spec.methods for t in LAB}
+    assert all(
+        c.eval_prompt == "detailed" and c.train_prompt in (None, "detailed") for c in single if c.task in LAB
+    )
+    # the prompt study: TVF-DiT on tube_arrangement_hole, training x evaluation prompt over (a), (b), (c)
+    hole = [c for c in single if c.task == "tube_arrangement_hole"]
+    variants = ("irrelevant", "concise", "detailed")
+    assert {c.method.name for c in hole} == {"TVF-DiT"}
+    assert sorted((c.train_prompt, c.eval_prompt) for c in hole) == sorted(
+        (a, b) for a in variants for b in variants
+    )
+    assert len({c.train.slug for c in hole}) == 3
+    # one multi-task policy over the three lab tasks, evaluated on each
+    multi = [c for c in cells if c.multitask]
+    assert {c.train.slug for c in multi} == {multi[0].train.slug} and multi[0].train.tasks == LAB
+    assert sorted(c.task for c in multi) == sorted(LAB) and multi[0].method.name == "TVF-DiT"
+    assert len(cells) == 24 and len({c.train.slug for c in cells if c.train}) == 13
+    # the budget arithmetic sits at the top of the spec, marked as an estimate
+    head = (ROOT / "experiments" / "cpu-lab.toml").read_text().split("[experiment]")[0]
+    assert "ESTIMATE" in head and "= 6949 s" in head
+
+
+@pytest.mark.parametrize(
+    ("preset", "message"),
+    [
+        (
+            "paper",
+            r"my\.toml: method\[0\]\.weights = \"sim\" with preset 'paper', which has real pretrained weights",
+        ),
+        ("smolvlm2", r"method\[0\]\.weights = \"sim\" with preset 'smolvlm2', which has real"),
+        ("dinov3-smollm2", r"method\[0\]\.weights = \"sim\" with preset 'dinov3-smollm2', which has real"),
+        ("smolvlm2-tiny", r"method\[0\]\.weights = \"sim\": .*SmolVLM2's.*use weights = \"random\""),
+    ],
+)
+def test_sim_weights_are_refused_where_tvfdit_pretrain_builds_none(preset, message):
+    raw = _raw()
+    raw["method"][0].update(preset=preset, weights="sim")
+    with pytest.raises(ConfigError, match=message) as err:
+        parse_spec(raw, "my.toml")
+    assert "\n" not in str(err.value)
+
+
+def test_sim_weights_parse_for_the_small_dinov3_presets():
+    raw = _raw()
+    raw["method"][0].update(weights="sim", set=["chunk_size=16"])
+    raw["method"].insert(1, {"name": "DINOv3 + SmolLM2", "preset": "dinov3-smollm2-tiny", "weights": "sim"})
+    spec = parse_spec(raw)
+    assert [m.weights for m in spec.methods] == ["sim", "sim", None]
+
+
+def test_the_prompt_study_may_run_on_tasks_of_its_own():
+    raw = _raw()
+    raw["prompt_study"]["tasks"] = ["tube_arrangement_hole"]
+    spec = parse_spec(raw)
+    cells = plan_cells(spec)
+    hole = [c for c in cells if c.task == "tube_arrangement_hole"]
+    assert {c.train_prompt for c in hole} == {"irrelevant", "detailed"} and {c.method.name for c in hole} == {
+        "TVF-DiT"
+    }
+    # the methods table keeps its own tasks, trained on the main prompt only and evaluated on it
+    cube = [c for c in cells if c.task == "transfer_cube" and c.multitask is None and c.train is not None]
+    assert [(c.train_prompt, c.eval_prompt) for c in cube] == [("detailed", "detailed")]
+    records = [_rec("TVF-DiT", "tube_arrangement_hole", 3, 10, tp="irrelevant", ep="irrelevant"),
+               _rec("TVF-DiT", "transfer_cube", 9, 10)]  # fmt: skip
+    t = build_tables(spec, records)
+    assert t["prompts"]["columns"] == ["tube_arrangement_hole", "average"]
+    assert t["prompts"]["table"]["irrelevant"]["tube_arrangement_hole"]["successes"] == 3
+    assert t["cross_prompt"]["table"]["detailed"]["detailed"] is None  # transfer_cube is not in the study
+    raw["prompt_study"]["tasks"] = ["tube_arrangment_hole"]
+    with pytest.raises(
+        ConfigError, match=r"prompt_study\.tasks names an unknown task.*tube_arrangement_hole"
+    ):
+        parse_spec(raw, "my.toml")
