@@ -173,7 +173,11 @@ def test_train_and_demo_take_a_weights_folder(tmp_path, capsys):
     (tmp_path / "dinov3").mkdir()
     argv = ["train", "--dataset", "d", "--out", str(tmp_path / "run"), "--preset", "tiny",
             "--weights", str(tmp_path), "--set", 'encoder.random_towers=["siglip2"]']  # fmt: skip
-    _, policy_cfg, _ = _configs(build_parser().parse_args(argv))
+    from tvfdit.cli.run_options import resolve
+
+    args = build_parser().parse_args(argv)
+    resolve(args, args.parser, ("dataset", "out"))  # the defaults, as tvfdit train fills them
+    _, policy_cfg, _ = _configs(args)
     assert policy_cfg.encoder.weights == "pretrained"
     assert policy_cfg.encoder.dinov3.hub_id == str((tmp_path / "dinov3").resolve())
     demo = DemoConfig(

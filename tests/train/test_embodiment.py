@@ -13,7 +13,7 @@ from tvfdit.config import get_preset
 from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
 from tvfdit.models.checkpoint_meta import read_checkpoint_meta
 from tvfdit.robots.cobotmagic.piper import piper_description
-from tvfdit.runtime.embodiment import EmbodimentError, UnknownEmbodimentWarning, check_robot, dataset_robot
+from tvfdit.robots.embodiment import EmbodimentError, UnknownEmbodimentWarning, check_robot, dataset_robot
 from tvfdit.runtime.robot import aloha_description
 from tvfdit.train.trainer import Trainer
 

@@ -35,7 +35,7 @@ def _convert(args: argparse.Namespace) -> int:
     from tvfdit.data.lerobot_v3 import LeRobotV3Dataset
     from tvfdit.data.units import parse_gripper_range
     from tvfdit.data.video import VideoEncoding
-    from tvfdit.runtime.embodiment import known_robots
+    from tvfdit.robots.embodiment import known_robots
 
     factory = known_robots().get(args.robot_type)
     if factory is None:

@@ -214,7 +214,7 @@ def _check_embodiment(args: argparse.Namespace, description: Any) -> None:
     if args.checkpoint is None:
         return
     from tvfdit.models.checkpoint_meta import read_checkpoint_meta
-    from tvfdit.runtime.embodiment import check_robot
+    from tvfdit.robots.embodiment import check_robot
 
     meta = read_checkpoint_meta(args.checkpoint)
     for difference in check_robot(meta, description, allow_cross_embodiment=args.cross_embodiment):

@@ -5,7 +5,7 @@ checkpoint), as :meth:`~tvfdit.models.policy.TVFDiTPolicy.save_pretrained` write
 :class:`~tvfdit.config.PolicyConfig` as a dict), ``text_tower`` (False: a deployment checkpoint whose
 prompts' text features are in ``prompts.safetensors``), and, when known, ``recorded_with`` (how the
 training data was recorded: ``tvfdit sim record``'s settings), ``robot`` (the robot it was trained
-for, :mod:`tvfdit.runtime.embodiment`) and ``trained_prompts``.
+for, :mod:`tvfdit.robots.embodiment`) and ``trained_prompts``.
 """
 
 from __future__ import annotations
@@ -76,7 +76,7 @@ class CheckpointMeta:
 
     @property
     def robot(self) -> dict[str, Any] | None:
-        """The robot the policy was trained for (:func:`tvfdit.runtime.embodiment.robot_record`: name,
+        """The robot the policy was trained for (:func:`tvfdit.robots.embodiment.robot_record`: name,
         joint names and limits, control rate, cameras); None: the checkpoint does not say."""
         robot = self.data.get("robot")
         return dict(robot) if isinstance(robot, Mapping) and robot.get("name") else None

@@ -55,7 +55,7 @@ class TVFDiTPolicy(nn.Module):
         # how the training data was recorded (a simulated dataset's ``tvfdit.record_config``: task, image
         # size, cameras and their fields of view), kept so an evaluation can rebuild the same cameras
         self.recorded_with: dict[str, Any] = {}
-        # the robot of the training data (tvfdit.runtime.embodiment.robot_record; set by the trainer)
+        # the robot of the training data (tvfdit.robots.embodiment.robot_record; set by the trainer)
         self.robot: dict[str, Any] = {}
         # the prompts the policy was trained on (set by the trainer; ``tvfdit eval``'s default prompt)
         self.trained_prompts: list[str] = []

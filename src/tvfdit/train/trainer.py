@@ -23,7 +23,7 @@ from tvfdit.data.stats import policy_stats, pooled_stats
 from tvfdit.data.windows import SampleConfig
 from tvfdit.hardware import resolve_dtype
 from tvfdit.models import TVFDiTPolicy
-from tvfdit.runtime.embodiment import training_robot
+from tvfdit.robots.embodiment import training_robot
 from tvfdit.train import checkpoint as ckpt
 from tvfdit.train import trainer_state
 from tvfdit.train.batches import ResumableBatchSampler, build_split, to_device, val_subset
