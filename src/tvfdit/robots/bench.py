@@ -8,12 +8,15 @@ recorded in auto mode into a temporary dataset (staged and encoded, then deleted
 tick period error (|interval between tick starts - 20 ms|) p50 / p99 / max, the slots missed, per
 camera the measured rate, the frames dropped during the episode (capture gaps of n periods count
 n - 1) and the share of ticks that saw no new frame (30 fps cameras at 50 Hz: 0.4 by design), and
-the seconds to stage the episode and to encode the dataset after it. ``tvfdit bench robot`` prints it.
+the seconds to stage the episode and to encode the dataset after it, and the age of the newest
+feedback of the arm that is furthest behind, after each tick (p50 / p99 / max: the margin left to
+the driver's watchdog). ``tvfdit bench robot`` prints it.
 """
 
 from __future__ import annotations
 
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -56,10 +59,12 @@ def bench_recording(
             )
             before: dict[str, Any] = {}
             after: dict[str, Any] = {}
+            ages: list[float] = []
 
             def on_tick(k: int, phase: Phase) -> None:  # the cameras' counters over the episode's ticks
                 if phase is Phase.RECORDING:
                     (after if before else before).update({s.policy_name: s for s in cams.status()})
+                    ages.append(time.time() - min(arm.read().stamp for arm in robot.arms.values()))
 
             summary = Recorder(robot, config, cameras=cams, on_tick=on_tick).run()
     finally:
@@ -87,6 +92,11 @@ def bench_recording(
             "p50": float(np.percentile(errors, 50)),
             "p99": float(np.percentile(errors, 99)),
             "max": float(errors.max()),
+        },
+        "feedback_age_ms": {  # the oldest arm's newest feedback, after each tick
+            "p50": 1e3 * float(np.percentile(ages, 50)),
+            "p99": 1e3 * float(np.percentile(ages, 99)),
+            "max": 1e3 * float(max(ages)),
         },
         "cameras": cameras,
         "camera_fps_nominal": camera_fps,

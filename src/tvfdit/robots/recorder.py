@@ -27,6 +27,7 @@ joints, robot.) Delete the staging folder once the dataset is final.
 
 from __future__ import annotations
 
+import gc
 import itertools
 import json
 import shutil
@@ -275,6 +276,7 @@ class Recorder:
     ) -> None:
         c, period = self.config, 1.0 / self.fps
         run = _RunState(next_index, summary, writers, errors)
+        gc.freeze()  # what is alive now stays out of the collector's passes (see below)
         recent: deque[float] = deque(maxlen=int(2 * self.fps))  # the last 2 s of period errors
         starts: deque[float] = deque(maxlen=int(self.fps))  # the last second's tick starts
         t0 = time.perf_counter()

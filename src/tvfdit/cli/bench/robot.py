@@ -53,6 +53,8 @@ def run(args: argparse.Namespace) -> int:
     )
     print(f"  ticks {r['ticks']}  missed slots {r['missed']}")
     print(f"  tick period error  p50 {e['p50']:.3f}   p99 {e['p99']:.3f}   max {e['max']:.3f} ms")
+    a = r["feedback_age_ms"]
+    print(f"  feedback age (oldest arm)  p50 {a['p50']:.1f}   p99 {a['p99']:.1f}   max {a['max']:.1f} ms")
     for name, c in r["cameras"].items():
         print(
             f"  camera {name:<12} {c['fps']:5.1f} fps  {c['frames']} frames, dropped {c['dropped']}, "

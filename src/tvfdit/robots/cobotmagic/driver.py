@@ -140,6 +140,9 @@ class PiperArm:
         return self
 
     def close(self) -> None:
+        """Close the port. The SDK's threads are daemons it does not join: its reader waits in a
+        ``recv()`` without timeout, its ``CanMonitor`` and rate counter have no public stop. They run
+        Python and C only, so they end with the process without harm (docs/notes/cobotmagic-driver.md)."""
         if self.sdk is not None:
             self.sdk.DisconnectPort()
             self.sdk = None
@@ -167,15 +170,22 @@ class PiperArm:
         """:meth:`read`, raising :class:`FeedbackTimeout` when it is older than the timeout."""
         state = self.read()
         age = (time.time() if now is None else now) - state.stamp
-        if state.stamp == 0.0 or not age <= self.feedback_timeout_s:
+        limit = self.feedback_limit_s()
+        if state.stamp == 0.0 or not age <= limit:
             what = "no feedback yet" if state.stamp == 0.0 else f"the newest feedback is {age:.3f} s old"
             hint = (" (a leader sends its joints only once set up as the teaching arm: the SDK's "
                     "demo piper_set_master.py)" if self.role == "leader" else "")  # fmt: skip
+            allowed = f", allowed here {limit:.3f} s" if limit > self.feedback_timeout_s else ""
             raise FeedbackTimeout(
                 f"{self.role} arm on {self.port!r}: {what} (> safety.feedback_timeout_s = "
-                f"{self.feedback_timeout_s} s); check its power and CAN cable (candump {self.port}){hint}"
+                f"{self.feedback_timeout_s} s{allowed}); check its power and CAN cable (candump {self.port}){hint}"
             )
         return state
+
+    def feedback_limit_s(self) -> float:
+        """The oldest feedback :meth:`read_fresh` accepts (s): ``feedback_timeout_s`` (an emulated
+        arm adds the time its emulated firmware was starved)."""
+        return self.feedback_timeout_s
 
     def wait_feedback(self, timeout_s: float) -> ArmState:
         deadline = time.monotonic() + timeout_s

@@ -42,6 +42,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -58,9 +59,9 @@ def unique_channel(port: str) -> str:
     return f"{port}@emulated{next(_channel_ids)}"
 
 
-@dataclass(frozen=True)
-class CommandFrame:
-    """A command frame the emulator received: bus time, id and the decoded values."""
+class CommandFrame(NamedTuple):
+    """A command frame the emulator received: bus time, id and the decoded values. A tuple of numbers,
+    which Python's garbage collector stops tracking: a long log of them adds nothing to its passes."""
 
     t: float
     can_id: int
@@ -119,7 +120,8 @@ class PiperEmulator:
         self._drain: list[object] = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"piper-emulator-{channel}", daemon=True)
-        self._t0 = time.perf_counter()
+        self._t0 = self._wake = time.perf_counter()  # _wake: when the thread means to run next
+        self._late: deque[float] = deque(maxlen=max(int(rate_hz / 2), 1))  # its last cycles' lateness
         self._thread.start()
 
     # ---- life -----------------------------------------------------------------------------
@@ -142,11 +144,20 @@ class PiperEmulator:
 
     # ---- the firmware loop ----------------------------------------------------------------
 
+    def stall_s(self) -> float:
+        """How far this firmware's thread fell behind its own schedule in the last half second, or is
+        behind now (s): the time its frames were late because the host starved the thread, which a
+        Piper's own controller never is. Injected delays (``jitter_s``) do not count."""
+        behind = time.perf_counter() - self._wake - 1.0 / self.rate_hz  # asleep longer than a cycle
+        return max(behind, max(list(self._late), default=0.0), 0.0)
+
     def _run(self) -> None:
         period = 1.0 / self.rate_hz
         k, last = 0, time.perf_counter()
         while not self._stop.is_set():
             now = time.perf_counter()
+            self._late.append(now - self._wake)  # woken this long after it meant to
+            self._wake = now
             self._receive()
             self._empty_drained()
             self._step(min(now - last, 0.1))
@@ -160,6 +171,7 @@ class PiperEmulator:
             if self.jitter_s > 0:
                 delay += float(self._rng.uniform(0.0, self.jitter_s))
             if delay > 0:
+                self._wake = time.perf_counter() + delay
                 self._stop.wait(delay)
             elif delay < -period:  # fell behind: skip, do not burst
                 k = int((time.perf_counter() - self._t0) / period)
@@ -357,8 +369,8 @@ def emulated_cobotmagic(
                                     rate_hz=rate_hz, drop_prob=drop_prob, jitter_s=jitter_s, seed=seed + i)  # fmt: skip
             emulators[name] = emu
             role = "leader" if name in LEADERS else "follower"
-            arm = PiperArm(channel, cal, role, bustype="virtual", speed_percent=cfg.speed_percent,
-                           feedback_timeout_s=cfg.feedback_timeout_s, enable_timeout_s=cfg.enable_timeout_s)  # fmt: skip
+            arm = EmulatedPiperArm(emu, channel, cal, role, speed_percent=cfg.speed_percent,
+                                   feedback_timeout_s=cfg.feedback_timeout_s, enable_timeout_s=cfg.enable_timeout_s)  # fmt: skip
             arms[name] = arm.connect()
             emu.drain(arm.sdk.GetCanBus().send_bus)
     except BaseException:
@@ -370,6 +382,20 @@ def emulated_cobotmagic(
     robot = EmulatedCobotMagic(cfg, arms, cameras, control_hz)
     robot.emulators = emulators
     return robot.homed() if home else robot
+
+
+class EmulatedPiperArm(PiperArm):
+    """A :class:`PiperArm` on the virtual bus of ``emulator``. Its watchdog is the robot's,
+    ``feedback_timeout_s``, plus the time the emulated firmware's thread was starved by the host
+    (:meth:`PiperEmulator.stall_s`): a Piper's controller is never starved by the PC, so on the robot
+    only the SDK's side of that delay could occur. The SDK's own delays count in full, as on the robot."""
+
+    def __init__(self, emulator: PiperEmulator, *args: Any, **kw: Any) -> None:
+        super().__init__(*args, bustype="virtual", **kw)
+        self.emulator = emulator
+
+    def feedback_limit_s(self) -> float:
+        return self.feedback_timeout_s + self.emulator.stall_s()
 
 
 class EmulatedCobotMagic(CobotMagic):
