@@ -147,7 +147,10 @@ class PiperEmulator:
     def stall_s(self) -> float:
         """How far this firmware's thread fell behind its own schedule in the last half second, or is
         behind now (s): the time its frames were late because the host starved the thread, which a
-        Piper's own controller never is. Injected delays (``jitter_s``) do not count."""
+        Piper's own controller never is. Injected delays (``jitter_s``) do not count, nor does a
+        firmware that was stopped or failed (0.0: it sends nothing, as a Piper that is off)."""
+        if self._stop.is_set() or not self._thread.is_alive():
+            return 0.0
         behind = time.perf_counter() - self._wake - 1.0 / self.rate_hz  # asleep longer than a cycle
         return max(behind, max(list(self._late), default=0.0), 0.0)
 
