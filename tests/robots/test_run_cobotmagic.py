@@ -80,3 +80,67 @@ def test_run_on_the_robot_needs_its_config(capsys, tmp_path):
     Episode(np.zeros((5, 14), np.float32)).save(tmp_path / "ep.npz")
     with pytest.raises(SystemExit, match=r"needs --config robot\.toml"):
         main(["run", "--robot", "cobotmagic", "--playback", str(tmp_path / "ep.npz")])
+
+
+# Run in a subprocess: the emulated followers' feedback stops once the loop runs, and the model's
+# calls from then on are long torch work (a model that falls behind), still in flight when the run ends.
+_FEEDBACK_STOPS = """
+import sys, threading
+import torch
+from tvfdit.cli import main
+from tvfdit.robots.cobotmagic.emulator import EmulatedCobotMagic
+from tvfdit.runtime import robot as runtime_robot
+
+stopped = threading.Event()
+reset, playback = EmulatedCobotMagic.reset, runtime_robot.playback_infer
+
+def reset_then_stop_feedback(self, seed=None):
+    reset(self, seed)  # homed: in a moment the firmware's feedback stops
+    def stop():
+        stopped.wait(0.3)
+        for name in ("left_follower", "right_follower"):
+            self.emulators[name].feedback_paused.set()
+        stopped.set()
+    threading.Thread(target=stop, daemon=True).start()
+
+def slow_playback(episode, chunk_size):
+    infer = playback(episode, chunk_size)
+    a = torch.ones(512, 512)
+    def slow(model_input):
+        if stopped.is_set():
+            for _ in range(4000):  # seconds of matrix products, the GIL released inside each
+                a @ a
+        return infer(model_input)
+    return slow
+
+EmulatedCobotMagic.reset = reset_then_stop_feedback
+runtime_robot.playback_infer = slow_playback
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_a_run_whose_feedback_stops_ends_with_its_exit_code_not_an_abort(tmp_path):
+    """The watchdog holds the arms (FeedbackTimeout), the run ends at --seconds with exit 1, and the
+    model's call still in flight is waited for before the process exits (no SIGABRT, 134)."""
+    import subprocess
+    import sys
+
+    from tvfdit.runtime.robot import Episode
+
+    Episode(np.zeros((200, 14), np.float32)).save(tmp_path / "ep.npz")
+    script = tmp_path / "feedback_stops.py"
+    script.write_text(_FEEDBACK_STOPS)
+    argv = ["run", "--robot", "cobotmagic-emulated", "--config", str(_toml(tmp_path)), "--playback",
+            str(tmp_path / "ep.npz"), "--seconds", "1.5"]  # fmt: skip
+    p = subprocess.run([sys.executable, str(script), *argv], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 1, (p.returncode, p.stderr[-2000:])
+    assert "terminate called" not in p.stderr
+    assert "FeedbackTimeout: follower arm on 'can_" in p.stdout + p.stderr
+    assert "error: the watchdog held the robot" in p.stderr
+
+
+def _toml(tmp_path):
+    """The example robot.toml with a 0.5 s watchdog (homing on a 2-core machine shared with others)."""
+    toml = tmp_path / "robot.toml"
+    toml.write_text(EXAMPLE.read_text().replace("feedback_timeout_s = 0.1", "feedback_timeout_s = 0.5"))
+    return toml

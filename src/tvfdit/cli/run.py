@@ -6,6 +6,7 @@ Heavy imports (torch, the model, MuJoCo) happen inside the command functions.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import sys
 from pathlib import Path
@@ -178,6 +179,7 @@ def _run(args: argparse.Namespace) -> int:
     infer, spec, client = _policy(args)
     if args.checkpoint is not None and not _warm_up(infer, args):
         return 1
+    gc.freeze()  # the model and the libraries stay out of the collector's passes while homing
     robot = _make_robot(args, spec)
     try:
         stats = _drive(robot, infer, _fitted_spec(args, spec, robot.description), args)
@@ -286,15 +288,21 @@ def _drive(robot: Any, infer: Any, spec: Any, args: argparse.Namespace) -> Any:
     config = ControlConfig(rate_hz=args.rate, realtime_priority=args.realtime_priority)
     loop = ControlLoop(robot, runner, config=config)
     max_ticks = len(robot.episode) if isinstance(robot, ReplayRobot) else None
-    if args.robot not in ("cobotmagic", "cobotmagic-emulated"):
-        return loop.run(max_ticks=max_ticks, duration_s=args.seconds)
-    from tvfdit.robots.cobotmagic.estop import EStopTrigger
+    gc.freeze()  # the loaded model and libraries stay out of the collector's passes: no long pause
+    try:
+        if args.robot not in ("cobotmagic", "cobotmagic-emulated"):
+            return loop.run(max_ticks=max_ticks, duration_s=args.seconds)
+        from tvfdit.robots.cobotmagic.estop import EStopTrigger
 
-    with EStopTrigger(robot.estop, on_estop=loop.stop) as trigger:  # Ctrl-C or a key: stop and hold
-        stats = loop.run(max_ticks=max_ticks, duration_s=args.seconds)
-    if trigger.reason is not None:
-        print(_ESTOPPED)
-    return stats
+        with EStopTrigger(robot.estop, on_estop=loop.stop) as trigger:  # Ctrl-C or a key: stop and hold
+            stats = loop.run(max_ticks=max_ticks, duration_s=args.seconds)
+        if trigger.reason is not None:
+            print(_ESTOPPED)
+        return stats
+    finally:  # the model's call in flight ends before the process does (an exit inside it aborts)
+        if runner.busy:
+            print("waiting for the model's call in flight to end", file=sys.stderr, flush=True)
+        runner.join()
 
 
 def _robot_outcome(args: argparse.Namespace, robot: Any) -> dict[str, Any]:

@@ -21,9 +21,12 @@ policy (:class:`tvfdit.runtime.policy_io.PolicyInference`) or a remote one
 
 from __future__ import annotations
 
+import atexit
+import sys
 import threading
 import time
 import warnings
+import weakref
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -35,6 +38,17 @@ from tvfdit.runtime.ensemble import BadChunkError, ChunkBuffer, EnsembleConfig
 from tvfdit.runtime.spec import FrameHistory, PolicySpec
 
 InferFn = Callable[[dict[str, Any]], np.ndarray]
+_runners: weakref.WeakSet[AsyncPolicyRunner] = weakref.WeakSet()
+
+
+@atexit.register
+def _join_at_exit() -> None:
+    """Join every runner still busy (:meth:`AsyncPolicyRunner.join`) before the interpreter goes on
+    to stop its daemon threads wherever they are."""
+    for runner in list(_runners):
+        if runner.busy:
+            print("waiting for the model's call in flight to end", file=sys.stderr, flush=True)
+            runner.join()
 
 
 class PolicyError(RuntimeError):
@@ -118,6 +132,8 @@ class AsyncPolicyRunner:
         self._epoch = 0
         self._stop = False
         self._thread: threading.Thread | None = None
+        self._busy: threading.Thread | None = None  # a thread stop() gave up waiting for
+        _runners.add(self)
         self._error: BaseException | None = None
         self._last_action: np.ndarray | None = None
         self._last_chunk_time = clock()
@@ -151,11 +167,35 @@ class AsyncPolicyRunner:
             return True
         thread.join(self.config.stop_timeout_s)
         if thread.is_alive():
+            self._busy = thread
             warnings.warn(
-                "inference thread still busy after stop(); it is a daemon and ends with the process",
+                "inference thread still busy after stop(); join() waits for its model call to end "
+                "(and the process does so before it exits)",
                 stacklevel=2,
             )
             return False
+        return True
+
+    @property
+    def busy(self) -> bool:
+        """Whether the inference thread is still running (started and not stopped, or a model call
+        that :meth:`stop` gave up waiting for)."""
+        return any(t is not None and t.is_alive() for t in (self._thread, self._busy))
+
+    def join(self, timeout: float | None = None) -> bool:
+        """Stop the inference thread and wait for its model call in flight, however long it takes
+        (None) or ``timeout`` s; True when the thread has ended. A process must not exit while a
+        call runs: a daemon thread stopped by the interpreter's exit inside a torch op aborts the
+        process (SIGABRT). At exit every runner still busy is joined (a line on stderr says so)."""
+        with self._cond:
+            self._stop = True
+            self._cond.notify_all()
+        for thread in (self._thread, self._busy):
+            if thread is not None:
+                thread.join(timeout)
+        if self.busy:
+            return False
+        self._thread = self._busy = None
         return True
 
     def __enter__(self) -> AsyncPolicyRunner:
