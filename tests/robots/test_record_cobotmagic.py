@@ -228,3 +228,45 @@ def test_sigint_while_recording_is_the_estop_and_keeps_the_finished_episodes(tmp
     assert "emergency stop (SIGINT): the arms hold their position" in err
     n = LeRobotV3Dataset(ds_dir).num_episodes
     assert 2 <= n < 20 and f"now holds {n} episodes" in out
+
+
+def test_a_watchdog_trip_mid_episode_keeps_the_finished_episodes_and_the_one_in_progress(
+    tmp_path, capsys, monkeypatch
+):
+    """A follower's feedback stops 0.4 s into the second episode: the command ends with exit 1 and the
+    fault on one line; the dataset holds the first episode whole and the second as far as it was
+    recorded, marked interrupted by the FeedbackTimeout in meta/info.json."""
+    import threading
+    import time
+
+    toml = _emulated_toml(tmp_path)
+    made = []
+    real = CobotMagic.emulated.__func__
+
+    def emulated(cls, config=None, cameras=None, **kw):
+        made.append(real(cls, config, cameras, **kw))
+        return made[-1]
+
+    monkeypatch.setattr(CobotMagic, "emulated", classmethod(emulated))
+    ds_dir = tmp_path / "ds"
+
+    def pause_in_second_episode() -> None:
+        while not (tmp_path / "ds.staging" / "episode_000000.npz").exists():
+            time.sleep(0.02)
+        time.sleep(0.4)
+        made[0].emulators["left_follower"].feedback_paused.set()
+
+    threading.Thread(target=pause_in_second_episode, daemon=True).start()
+    argv = ["record", "--robot", "cobotmagic-emulated", "--config", str(toml), "--task", "pick up the tube",
+            "--episodes", "3", "--dataset", str(ds_dir), "--no-keys", "--episode-seconds", "2",
+            "--image-size", "32", "--no-display"]  # fmt: skip
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert "error: FeedbackTimeout: follower arm on 'can_left" in err
+    assert "with episode 1 as far as it was recorded" in err
+    ds = LeRobotV3Dataset(ds_dir)
+    assert ds.num_episodes == 2
+    episodes = json.loads((ds_dir / "meta" / "info.json").read_text())["tvfdit"]["episodes"]
+    assert episodes[0]["interrupted"] is None and episodes[0]["ticks"] + episodes[0]["missed"] == 100
+    assert episodes[1]["interrupted"].startswith("FeedbackTimeout: follower arm on 'can_left")
+    assert 0 < ds.episode(1).length == episodes[1]["ticks"] < 100

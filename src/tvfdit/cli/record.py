@@ -125,6 +125,9 @@ def _cobotmagic_source(args: argparse.Namespace) -> tuple[Any, str, float | None
 def _kept(recorder: Any, config: Any) -> str:
     s = recorder.summary
     n = s.total_episodes if s is not None else 0
+    if s is not None and s.interrupted is not None:  # a fault: the episode in progress is kept too
+        return (f"{config.dataset} holds the {n} episodes kept, with episode {s.interrupted} as far as it "
+                "was recorded (marked \"interrupted\" in meta/info.json; a rerun appends)")  # fmt: skip
     return f"{config.dataset} holds the {n} episodes kept (not the one in progress, if any; a rerun appends)"
 
 

@@ -112,6 +112,7 @@ class EpisodeTiming:
     period_error_p50_ms: float
     period_error_p99_ms: float
     repeated_frames: dict[str, int]  # ticks whose camera frame was the previous tick's (not new)
+    interrupted: str | None = None  # the fault that ended the session during this episode
 
 
 @dataclass
@@ -129,6 +130,7 @@ class RecordSummary:
     episodes: list[EpisodeTiming] = field(default_factory=list)
     cameras: list[Any] = field(default_factory=list)
     stage_s: float = 0.0  # staging the kept episodes (background threads, summed)
+    interrupted: int | None = None  # the episode a fault cut short, kept (in ``kept`` too)
     write_s: float = 0.0  # building the dataset from the staged episodes at the end
 
 
@@ -146,6 +148,7 @@ class _Episode:
         self.t: list[float] = []
         self.period_error: list[float] = []
         self.missed = 0
+        self.interrupted: str | None = None  # why the session ended in this episode (a fault)
 
     def __len__(self) -> int:
         return len(self.action)
@@ -172,7 +175,7 @@ class _Episode:
         p50, p99 = percentiles_ms(self.period_error[1:])
         # a camera hands out the same array again when it has no new frame (latest-frame semantics)
         repeated = {c: sum(a is b for a, b in itertools.pairwise(v)) for c, v in self.images.items()}
-        return EpisodeTiming(self.index, len(self), self.missed, p50, p99, repeated)
+        return EpisodeTiming(self.index, len(self), self.missed, p50, p99, repeated, self.interrupted)
 
     def arrays(self, task: str) -> dict[str, np.ndarray | list[np.ndarray]]:
         """What :func:`stage_episode` writes; the images stay lists of frames (stacked as written)."""
@@ -242,12 +245,16 @@ class Recorder:
         next_index = staged[-1] + 1 if staged else 0
         writers: list[threading.Thread] = []
         errors: list[BaseException] = []
+        run = _RunState(next_index, summary, writers, errors)
         reader = None
         try:
             if self.keys is None and not c.auto:
                 reader = KeyReader().__enter__()
                 self.keys = reader.poll
-            self._loop(session, summary, next_index, writers, errors)
+            self._loop(session, run)
+        except Exception as exc:  # a fault (an arm, a camera): what was recorded is kept
+            self._keep_interrupted(session, run, exc)
+            raise
         finally:
             summary.discarded = session.discarded
             if reader is not None:
@@ -266,16 +273,8 @@ class Recorder:
             raise RuntimeError(f"staging an episode failed: {errors[0]}") from errors[0]
         return summary
 
-    def _loop(
-        self,
-        session: Session,
-        summary: RecordSummary,
-        next_index: int,
-        writers: list[threading.Thread],
-        errors: list[BaseException],
-    ) -> None:
-        c, period = self.config, 1.0 / self.fps
-        run = _RunState(next_index, summary, writers, errors)
+    def _loop(self, session: Session, run: _RunState) -> None:
+        c, period, summary = self.config, 1.0 / self.fps, run.summary
         gc.freeze()  # what is alive now stays out of the collector's passes (see below)
         recent: deque[float] = deque(maxlen=int(2 * self.fps))  # the last 2 s of period errors
         starts: deque[float] = deque(maxlen=int(self.fps))  # the last second's tick starts
@@ -311,6 +310,16 @@ class Recorder:
                 t0 = time.perf_counter() - k * period
         if self.cameras is not None:
             summary.cameras = self.cameras.status()
+
+    def _keep_interrupted(self, session: Session, run: _RunState, exc: Exception) -> None:
+        """A fault ended the session: stage the episode in progress (or stopped, not yet reviewed) as it
+        is, marked ``interrupted`` with the fault, before the dataset is built."""
+        episode = run.episode
+        if episode is None or len(episode) == 0 or session.phase not in (Phase.RECORDING, Phase.REVIEW):
+            return
+        episode.interrupted = f"{type(exc).__name__}: {exc}"
+        run.summary.interrupted = episode.index
+        self._stage(run)
 
     def _missed_in_episode(self, ep: _Episode, slots: int) -> int:
         """Of ``slots`` missed slots, those inside the episode (its cap ends it at a slot count)."""
@@ -364,12 +373,25 @@ class Recorder:
 
     def _keep(self, run: _RunState) -> None:
         """Stage the running episode in a background thread (the loop keeps ticking)."""
+        episode = run.episode
+        assert episode is not None
+        if len(episode) == 0:
+            run.episode = None
+            self._message("episode has no ticks: nothing kept")
+            return
+        timing = self._stage(run)
+        self._message(
+            f"episode {episode.index} kept: {len(episode)} ticks ({len(episode) / self.fps:.1f} s), "
+            f"missed {episode.missed}, period error p50 {timing.period_error_p50_ms:.2f} "
+            f"p99 {timing.period_error_p99_ms:.2f} ms"
+        )
+
+    def _stage(self, run: _RunState) -> EpisodeTiming:
+        """Count the running episode as kept and stage it in a background thread (joined before the
+        dataset is built); its timing."""
         episode, summary = run.episode, run.summary
         assert episode is not None
         run.episode = None
-        if len(episode) == 0:
-            self._message("episode has no ticks: nothing kept")
-            return
         run.next_index += 1
         arrays = episode.arrays(self.config.task)
         timing = episode.timing()
@@ -387,11 +409,7 @@ class Recorder:
         t = threading.Thread(target=stage, name=f"stage-episode-{episode.index}")
         t.start()
         run.writers.append(t)
-        self._message(
-            f"episode {episode.index} kept: {len(episode)} ticks ({len(episode) / self.fps:.1f} s), "
-            f"missed {episode.missed}, period error p50 {timing.period_error_p50_ms:.2f} "
-            f"p99 {timing.period_error_p99_ms:.2f} ms"
-        )
+        return timing
 
     def _message(self, text: str) -> None:
         if self.display is not None:
