@@ -111,25 +111,27 @@ def test_keys_start_stop_discard_keep(tmp_path):
     assert phases[12] == Phase.IDLE and phases[13] == Phase.RECORDING
 
 
-def test_a_fault_mid_episode_keeps_the_finished_ones_and_a_rerun_appends(tmp_path):
+def test_a_fault_mid_episode_keeps_the_finished_ones_and_the_one_in_progress_and_a_rerun_appends(tmp_path):
     config = _config(tmp_path, 3, 0.2)
     rec = Recorder(FakeTeleop(fail_at=(2, 4)), config)  # the second episode fails at its tick 4
     with pytest.raises(InjectedFault):
         rec.run()
-    assert rec.summary.total_episodes == 1
+    assert rec.summary.total_episodes == 2 and rec.summary.kept == [0, 1] and rec.summary.interrupted == 1
     first = LeRobotV3Dataset(config.dataset)
-    assert first.num_episodes == 1 and first.episode(0).length == 10
+    assert first.num_episodes == 2 and first.episode(0).length == 10 and 0 < first.episode(1).length < 10
+    timing = json.loads((config.dataset / "meta" / "info.json").read_text())["tvfdit"]["episodes"]
+    assert timing[0]["interrupted"] is None and timing[1]["interrupted"].startswith("InjectedFault")
     before = first.episode_column("action", 0).copy()
-    assert staged_episodes(config.staging) == [0]
+    assert staged_episodes(config.staging) == [0, 1]
 
     rerun = FakeTeleop()
     summary = Recorder(rerun, _config(tmp_path, 2, 0.1)).run()
-    assert summary.kept == [1, 2] and summary.total_episodes == 3
+    assert summary.kept == [2, 3] and summary.total_episodes == 4 and summary.interrupted is None
     ds = LeRobotV3Dataset(config.dataset)
-    assert [ds.episode(e).length for e in range(3)] == [10, 5, 5]
+    assert [ds.episode(e).length for e in (0, 2, 3)] == [10, 5, 5]
     np.testing.assert_array_equal(ds.episode_column("action", 0), before)
-    np.testing.assert_array_equal(ds.episode_column("action", 2), np.stack([a for _, a in rerun.logs[2]]))
-    assert rerun.seed == 2  # the appended episodes continue the dataset's seeds
+    np.testing.assert_array_equal(ds.episode_column("action", 3), np.stack([a for _, a in rerun.logs[2]]))
+    assert rerun.seed == 3  # the appended episodes continue the dataset's seeds
 
 
 def test_a_killed_recording_keeps_the_staged_episode(tmp_path):
