@@ -89,6 +89,42 @@ def test_watchdog_fires_when_feedback_stops(robot):
     assert robot.observe()["qpos"].shape == (14,)  # it recovers with the feedback
 
 
+def test_the_emulated_watchdog_allows_a_starved_firmware_thread_but_not_stopped_feedback():
+    """The example's 0.1 s watchdog. A firmware thread that cannot run for 0.3 s (its host starved it;
+    here it is held inside a cycle) is no fault of the emulated arm: its feedback passes; a firmware
+    that runs but sends nothing is the arm's fault, as on the robot."""
+    config = load_config(EXAMPLE)
+    robot = emulated_cobotmagic(config, home=False, rate_hz=RATE)
+    try:
+        emu, arm = robot.emulators["left_follower"], robot.arms["left_follower"]
+        held, inside = threading.Event(), threading.Event()
+        send = emu._send_feedback
+
+        def starved() -> None:
+            inside.set()
+            held.wait()  # the thread is held here, as the scheduler would hold it
+            send()
+
+        emu._send_feedback = starved
+        inside.wait(5)
+        time.sleep(3 * config.feedback_timeout_s)
+        assert emu.stall_s() > 2 * config.feedback_timeout_s
+        assert arm.read_fresh().stamp > 0  # older than 0.1 s, within the starved time
+        emu._send_feedback = send
+        held.set()
+        time.sleep(0.05)
+        assert emu.stall_s() > 0  # the last quarter second still counts: the frames were late
+        end = time.monotonic() + 10
+        while emu.stall_s() >= config.feedback_timeout_s and time.monotonic() < end:
+            time.sleep(0.02)  # a quarter second of cycles on time
+        emu.feedback_paused.set()
+        time.sleep(3 * config.feedback_timeout_s)
+        with pytest.raises(FeedbackTimeout, match=r"follower arm on 'can_left@emulated\d+'"):
+            arm.read_fresh()
+    finally:
+        robot.close()
+
+
 def test_emergency_stop_holds_at_once_and_refuses_commands_until_reset(robot):
     target = HOME.copy()
     target[0] = 1.5

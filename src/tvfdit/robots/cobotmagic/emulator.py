@@ -121,7 +121,7 @@ class PiperEmulator:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"piper-emulator-{channel}", daemon=True)
         self._t0 = self._wake = time.perf_counter()  # _wake: when the thread means to run next
-        self._late: deque[float] = deque(maxlen=max(int(rate_hz / 2), 1))  # its last cycles' lateness
+        self._late: deque[float] = deque(maxlen=max(int(rate_hz / 4), 1))  # its last cycles' lateness
         self._thread.start()
 
     # ---- life -----------------------------------------------------------------------------
@@ -145,13 +145,13 @@ class PiperEmulator:
     # ---- the firmware loop ----------------------------------------------------------------
 
     def stall_s(self) -> float:
-        """How far this firmware's thread fell behind its own schedule in the last half second, or is
-        behind now (s): the time its frames were late because the host starved the thread, which a
-        Piper's own controller never is. Injected delays (``jitter_s``) do not count, nor does a
+        """How far this firmware's thread fell behind its own schedule in the last quarter second, or
+        is behind now (s): the time its frames were late because the host starved the thread, which
+        a Piper's own controller never is (its newest frame is never more than a cycle old). Injected delays (``jitter_s``) do not count, nor does a
         firmware that was stopped or failed (0.0: it sends nothing, as a Piper that is off)."""
         if self._stop.is_set() or not self._thread.is_alive():
             return 0.0
-        behind = time.perf_counter() - self._wake - 1.0 / self.rate_hz  # asleep longer than a cycle
+        behind = time.perf_counter() - self._wake  # > 0: it should be running and is not
         return max(behind, max(list(self._late), default=0.0), 0.0)
 
     def _run(self) -> None:
