@@ -18,7 +18,12 @@ Whole or nothing (:mod:`tvfdit.robots.staging`): a kept episode goes at once (in
 thread, the loop keeps ticking) to the staging folder ``<dataset>.staging/`` as one ``.npz``, written
 atomically (temporary file + rename).
 When the run ends, for whatever reason short of the process being killed, the dataset is (re)built
-from every staged episode; a killed run's episodes are built in by the next run. The LeRobotDataset
+from every staged episode; a killed run's episodes are built in by the next run. When a fault ends
+it (an exception from the source: an arm's watchdog, a camera), the episode in progress is staged
+too, as far as it was recorded, its timing marked ``interrupted`` with the fault; a quit (``q``,
+``e``, the e-stop) discards it, as the keys say. The loop starts with ``gc.freeze()``: what is
+alive then (pyarrow and the rest, ~200k objects) stays out of the collector's passes, one of which
+took 50-250 ms on a loaded 2-core machine, more than the arms' 0.1 s watchdog. The LeRobotDataset
 writer cannot append to an encoded dataset, so the staging folder stays as the dataset's source: a
 rerun with the same ``--dataset`` records more episodes and rebuilds the dataset with the old ones
 first. (Settings that must agree between runs, in ``manifest.json``: fps, image size, cameras,

@@ -14,6 +14,11 @@ observation. Only ``max_consecutive_failures`` failures in a row (or an exceptio
 ``Exception``, such as KeyboardInterrupt) end the thread; the control side then gets a
 :class:`PolicyError`.
 
+:meth:`AsyncPolicyRunner.stop` waits ``stop_timeout_s`` for a model call in flight;
+:meth:`AsyncPolicyRunner.join` waits for it to end, and the interpreter's exit does so for every
+runner still busy: the thread is a daemon, and a daemon stopped by the exit inside a torch call
+aborts the process ("terminate called without an active exception", SIGABRT).
+
 ``infer`` is any callable taking the model input of :mod:`tvfdit.runtime.spec`: a local torch
 policy (:class:`tvfdit.runtime.policy_io.PolicyInference`) or a remote one
 (:meth:`tvfdit.client.PolicyClient.infer_chunk`), so both sides share these semantics.

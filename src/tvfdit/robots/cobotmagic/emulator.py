@@ -31,6 +31,21 @@ high-speed driver frames (0x251-0x256), the leaders' offset feedback (0x2B1...),
 The SDK opens two virtual buses on Linux (a receiving and a sending one); on a virtual channel the
 sending one also gets every frame, which on SocketCAN the kernel would not deliver to it. Nobody
 reads it, so :meth:`PiperEmulator.drain` empties it every cycle (through python-can's ``recv``).
+
+**The watchdog.** The firmware runs as threads of the control process, so a busy host can starve
+them, which a Piper's own controller never is. An emulated arm (:class:`EmulatedPiperArm`) keeps
+the robot's ``feedback_timeout_s`` and adds only the time its firmware thread was measured to be
+behind its own schedule (:meth:`PiperEmulator.stall_s`); the SDK's delays count in full, as on the
+robot, and feedback that stops (``feedback_paused``, dropped frames) trips it as on the robot.
+
+**Why threads, not processes.** python-can offers no bus between processes that stays on the
+loopback here: ``udp_multicast`` binds every interface and sends through the default multicast
+route (off the host, TTL 1); ``socketcan`` needs a ``vcan`` interface, which only root can create;
+``slcan`` over ``socket://127.0.0.1`` needs pyserial and reads a byte per call; ``socketcand``
+needs a host argument that the SDK's ``CreateCanBus`` does not pass. The SDK's public seam takes a
+channel and a bus type only. So the firmware stays in-process, and its cost is kept low: the log of
+received commands is named tuples, and :mod:`tvfdit.robots.recorder` and ``tvfdit run`` freeze the heap
+before their loops (a full collector pass is longer than the watchdog on a loaded machine).
 """
 
 from __future__ import annotations
@@ -60,8 +75,8 @@ def unique_channel(port: str) -> str:
 
 
 class CommandFrame(NamedTuple):
-    """A command frame the emulator received: bus time, id and the decoded values. A tuple of numbers,
-    which Python's garbage collector stops tracking: a long log of them adds nothing to its passes."""
+    """A command frame the emulator received: bus time, id and the decoded values (one object per
+    frame, no ``__dict__``: half the objects a dataclass adds to the collector's passes)."""
 
     t: float
     can_id: int
