@@ -117,8 +117,9 @@ def test_bench_robot_json(capsys):
         assert (
             10 <= c["frames"] <= 40 and c["dropped"] >= 0 and 0.1 < c["repeated_share"] < 0.8
         )  # 30 fps: 0.4
-    e = r["period_error_ms"]
+    e, age = r["period_error_ms"], r["feedback_age_ms"]
     assert 0 <= e["p50"] <= e["p99"] <= e["max"]
+    assert 0 < age["p50"] <= age["p99"] <= age["max"] < 1e3 * r["feedback_timeout_s"] + 1e3
 
 
 def _emulated_toml(tmp_path):

@@ -16,8 +16,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--image-size", type=int, default=224, help="square images stored, px")
     p.add_argument("--camera-fps", type=float, default=30.0, help="the generated cameras' rate")
     p.add_argument("--feedback-timeout-s", type=float, default=None,
-                   help="the driver's feedback watchdog (default: robot.example.toml's, 0.1 s; a busy "
-                        "machine can starve the emulated arms' threads for longer)")  # fmt: skip
+                   help="the driver's feedback watchdog (default: robot.example.toml's, 0.1 s; the "
+                        "emulated firmware's own measured stalls are allowed on top, the SDK's are not)")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
 
@@ -33,9 +33,9 @@ def run(args: argparse.Namespace) -> int:
 
         load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
         print(
-            f"tvfdit bench robot: the driver's watchdog fired ({e}); the emulated arms run as threads of this "
-            f"process, and the machine is busy (load {load:.1f} on {os.cpu_count()} cores): run it on a "
-            "quieter machine or with a longer --feedback-timeout-s",
+            f"tvfdit bench robot: the driver's watchdog fired ({e}); the SDK's reader threads share this "
+            f"process with the emulated arms and cameras, and the machine is busy (load {load:.1f} on "
+            f"{os.cpu_count()} cores): run it on a quieter machine or with a longer --feedback-timeout-s",
             file=sys.stderr,
         )
         return 1
