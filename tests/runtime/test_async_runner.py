@@ -145,7 +145,9 @@ def test_stop_reports_a_model_call_still_running():
     wait_for(lambda: runner._pending is None)
     with pytest.warns(UserWarning, match="still busy"):
         assert runner.stop() is False
+    assert runner.busy and runner.join(timeout=0.05) is False  # the call is still held at the gate
     gate.set()
+    assert runner.join() is True and not runner.busy  # join() waits for the call to end
 
 
 def test_stop_and_config_validation():
