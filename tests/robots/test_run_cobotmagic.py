@@ -44,6 +44,7 @@ def test_run_drives_the_emulated_arms_from_a_served_policy(capsys, monkeypatch):
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     # a 2-core machine shared with other jobs can make the loop skip slots: not all 50 ticks run
     assert out["ticks"] >= 20 and out["sources"].get("chunk", 0) > 10 and out["observe_errors"] == 0
+    assert set(built[0].emulators) == {"left_follower", "right_follower"}  # as on the robot: no leaders
     emu = built[0].emulators["left_follower"]
     joint1 = [c.values[0] for c in emu.commands if c.can_id == 0x155]
     assert len(joint1) >= 20  # one joint frame per tick

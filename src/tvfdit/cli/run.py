@@ -130,7 +130,7 @@ def _cobotmagic(args: argparse.Namespace, spec: Any) -> Any:
                 "robot: CobotMagic on emulated Piper arms (piper_sdk on a virtual CAN bus, synthetic cameras)"
             )
             cameras = SyntheticCameras(spec.cameras, spec.image_size)
-            return _home(emulated_cobotmagic(config, cameras, home=False, control_hz=hz))
+            return _home(emulated_cobotmagic(config, cameras, home=False, leaders=False, control_hz=hz))
         for arm in ("left_follower", "right_follower"):  # the CAN ports before the cameras start
             check_can_port(config.can[arm])
         from tvfdit.robots.cameras import CameraSet

@@ -346,6 +346,7 @@ def emulated_cobotmagic(
     leader_trajectories: dict[str, Callable[[float], np.ndarray]] | None = None,
     start: tuple[float, ...] | None = None,
     home: bool = True,
+    leaders: bool = True,
     control_hz: float = 50.0,
     rate_hz: float = 200.0,
     drop_prob: float = 0.0,
@@ -358,7 +359,8 @@ def emulated_cobotmagic(
     ``leader_trajectories``: ``{"left_leader": f, "right_leader": g}``, each ``t (s) -> (7,)`` in
     policy units (default: slow sines). ``start`` (14,): the followers' start pose (default: the
     Piper's zero pose). ``home``: enable and home the followers (``reset()``), as
-    ``CobotMagic.connect`` does. ``control_hz``: the rate ``act()`` is called at (the safety layer's
+    ``CobotMagic.connect`` does. ``leaders``: also emulate the two leaders (False: the followers only,
+    as ``tvfdit run`` connects the robot, and half the threads). ``control_hz``: the rate ``act()`` is called at (the safety layer's
     ``max_delta`` is per call). ``rate_hz``: the emulated firmware's cycle. The emulators are at ``robot.emulators[arm]``; ``robot.close()``
     stops them.
     """
@@ -371,6 +373,8 @@ def emulated_cobotmagic(
     arms: dict[str, PiperArm] = {}
     try:
         for i, name in enumerate(ARMS):
+            if name in LEADERS and not leaders:
+                continue
             channel = unique_channel(cfg.can[name])
             cal = cfg.gripper[name]
             if name in LEADERS:
