@@ -1,8 +1,9 @@
 """``tvfdit run``: drive a robot with a policy through the 50 Hz runtime loop.
 
-Exit codes: 0 the run went its length (``--seconds``, a replay's end); 1 a fault ended it or spoiled it (the model failed, a
-CobotMagic fault such as a ``FeedbackTimeout`` while homing, or the watchdog held the robot for more
-than ``--max-watchdog-share`` of the ticks, e.g. when an arm's feedback stopped); 2 a user error
+Exit codes: 0 the run went its length (``--seconds``, a replay's end); 1 a fault ended or spoiled
+it (the model failed, a CobotMagic fault such as a ``FeedbackTimeout`` while homing, or the watchdog
+held the robot for more than ``--max-watchdog-share`` of the ticks, e.g. when an arm's feedback
+stopped); 2 a user error
 (a bad option, file or config), one line with the fix; 130 the emulated or real CobotMagic's
 emergency stop (Ctrl-C, a key). Whatever ends the run, the model's call in flight is waited for
 before the process exits (an exit inside a torch call aborts the process: SIGABRT, 134), the robot

@@ -44,8 +44,9 @@ route (off the host, TTL 1); ``socketcan`` needs a ``vcan`` interface, which onl
 ``slcan`` over ``socket://127.0.0.1`` needs pyserial and reads a byte per call; ``socketcand``
 needs a host argument that the SDK's ``CreateCanBus`` does not pass. The SDK's public seam takes a
 channel and a bus type only. So the firmware stays in-process, and its cost is kept low: the log of
-received commands is named tuples, and :mod:`tvfdit.robots.recorder` and ``tvfdit run`` freeze the heap
-before their loops (a full collector pass is longer than the watchdog on a loaded machine).
+received commands is named tuples, ``tvfdit run`` emulates the followers only, and
+:mod:`tvfdit.robots.recorder` and ``tvfdit run`` freeze the heap before their loops (a full
+collector pass is longer than the watchdog on a loaded machine).
 """
 
 from __future__ import annotations
@@ -162,8 +163,9 @@ class PiperEmulator:
     def stall_s(self) -> float:
         """How far this firmware's thread fell behind its own schedule in the last quarter second, or
         is behind now (s): the time its frames were late because the host starved the thread, which
-        a Piper's own controller never is (its newest frame is never more than a cycle old). Injected delays (``jitter_s``) do not count, nor does a
-        firmware that was stopped or failed (0.0: it sends nothing, as a Piper that is off)."""
+        a Piper's own controller never is (its newest frame is never more than a cycle old).
+        Injected delays (``jitter_s``) do not count, nor does a firmware that was stopped or failed
+        (0.0: it sends nothing, as a Piper that is off)."""
         if self._stop.is_set() or not self._thread.is_alive():
             return 0.0
         behind = time.perf_counter() - self._wake  # > 0: it should be running and is not
@@ -360,8 +362,8 @@ def emulated_cobotmagic(
     policy units (default: slow sines). ``start`` (14,): the followers' start pose (default: the
     Piper's zero pose). ``home``: enable and home the followers (``reset()``), as
     ``CobotMagic.connect`` does. ``leaders``: also emulate the two leaders (False: the followers only,
-    as ``tvfdit run`` connects the robot, and half the threads). ``control_hz``: the rate ``act()`` is called at (the safety layer's
-    ``max_delta`` is per call). ``rate_hz``: the emulated firmware's cycle. The emulators are at ``robot.emulators[arm]``; ``robot.close()``
+    as ``tvfdit run`` connects the robot, and half the threads). ``control_hz``: the rate ``act()``
+    is called at (the safety layer's ``max_delta`` is per call). ``rate_hz``: the emulated firmware's cycle. The emulators are at ``robot.emulators[arm]``; ``robot.close()``
     stops them.
     """
 
