@@ -163,6 +163,11 @@ def test_damped_emergency_stop_uses_the_firmware_stop():
         r.reset()  # EmergencyStop(0x02), then enable again, then home from where the arm is
         assert not emu.estopped and all(emu.enabled)
         assert r.arms["left_follower"].sdk.GetArmStatus().arm_status.arm_status == 0x00
+        end = (
+            time.monotonic() + 5
+        )  # a loaded machine: the firmware's thread may not have read the last frame yet
+        while abs(emu.target[1] - HOME[1] * MILLIDEG_PER_RAD) >= 1 and time.monotonic() < end:
+            time.sleep(0.01)
         homing = [c.values[1] for c in list(emu.commands)[n:] if c.can_id == 0x155]  # joint 2
         sank = (HOME[1] - 0.15) * MILLIDEG_PER_RAD
         step = 0.5 / 50 * MILLIDEG_PER_RAD  # home.max_speed 0.5 rad/s per 50 Hz tick
