@@ -188,7 +188,6 @@ def _run(args: argparse.Namespace) -> int:
     infer, spec, client = _policy(args)
     if args.checkpoint is not None and not _warm_up(infer, args):
         return 1
-    gc.collect()  # garbage first: a frozen object is never freed
     gc.freeze()  # the model and the libraries stay out of the collector's passes while homing
     robot = _make_robot(args, spec)
     try:
@@ -298,8 +297,7 @@ def _drive(robot: Any, infer: Any, spec: Any, args: argparse.Namespace) -> Any:
     config = ControlConfig(rate_hz=args.rate, realtime_priority=args.realtime_priority)
     loop = ControlLoop(robot, runner, config=config)
     max_ticks = len(robot.episode) if isinstance(robot, ReplayRobot) else None
-    gc.collect()  # the arms hold meanwhile; nothing is timed yet
-    gc.freeze()  # the robot's objects too stay out of the collector's passes: no long pause
+    gc.freeze()  # the loaded model and libraries stay out of the collector's passes: no long pause
     try:
         if args.robot not in ("cobotmagic", "cobotmagic-emulated"):
             return loop.run(max_ticks=max_ticks, duration_s=args.seconds)

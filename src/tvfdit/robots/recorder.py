@@ -280,7 +280,6 @@ class Recorder:
 
     def _loop(self, session: Session, run: _RunState) -> None:
         c, period, summary = self.config, 1.0 / self.fps, run.summary
-        gc.collect()  # garbage first (a frozen object is never freed), before the first tick
         gc.freeze()  # what is alive now stays out of the collector's passes (module docstring)
         recent: deque[float] = deque(maxlen=int(2 * self.fps))  # the last 2 s of period errors
         starts: deque[float] = deque(maxlen=int(self.fps))  # the last second's tick starts
