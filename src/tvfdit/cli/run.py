@@ -1,11 +1,21 @@
 """``tvfdit run``: drive a robot with a policy through the 50 Hz runtime loop.
 
+Exit codes: 0 the run went its length (``--seconds``, a replay's end); 1 a fault ended or spoiled
+it (the model failed, a CobotMagic fault such as a ``FeedbackTimeout`` while homing, or the watchdog
+held the robot for more than ``--max-watchdog-share`` of the ticks, e.g. when an arm's feedback
+stopped); 2 a user error
+(a bad option, file or config), one line with the fix; 130 the emulated or real CobotMagic's
+emergency stop (Ctrl-C, a key). Whatever ends the run, the model's call in flight is waited for
+before the process exits (an exit inside a torch call aborts the process: SIGABRT, 134), the robot
+is closed and its cameras with it.
+
 Heavy imports (torch, the model, MuJoCo) happen inside the command functions.
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import sys
 from pathlib import Path
@@ -128,7 +138,7 @@ def _cobotmagic(args: argparse.Namespace, spec: Any) -> Any:
                 "robot: CobotMagic on emulated Piper arms (piper_sdk on a virtual CAN bus, synthetic cameras)"
             )
             cameras = SyntheticCameras(spec.cameras, spec.image_size)
-            return _home(emulated_cobotmagic(config, cameras, home=False, control_hz=hz))
+            return _home(emulated_cobotmagic(config, cameras, home=False, leaders=False, control_hz=hz))
         for arm in ("left_follower", "right_follower"):  # the CAN ports before the cameras start
             check_can_port(config.can[arm])
         from tvfdit.robots.cameras import CameraSet
@@ -185,6 +195,7 @@ def _run(args: argparse.Namespace) -> int:
     infer, spec, client = _policy(args)
     if args.checkpoint is not None and not _warm_up(infer, args):
         return 1
+    gc.freeze()  # the model and the libraries stay out of the collector's passes while homing
     robot = _make_robot(args, spec)
     try:
         _check_embodiment(args, robot.description)
@@ -306,15 +317,21 @@ def _drive(robot: Any, infer: Any, spec: Any, args: argparse.Namespace) -> Any:
     config = ControlConfig(rate_hz=args.rate, realtime_priority=args.realtime_priority)
     loop = ControlLoop(robot, runner, config=config)
     max_ticks = len(robot.episode) if isinstance(robot, ReplayRobot) else None
-    if args.robot not in ("cobotmagic", "cobotmagic-emulated"):
-        return loop.run(max_ticks=max_ticks, duration_s=args.seconds)
-    from tvfdit.robots.cobotmagic.estop import EStopTrigger
+    gc.freeze()  # the loaded model and libraries stay out of the collector's passes: no long pause
+    try:
+        if args.robot not in ("cobotmagic", "cobotmagic-emulated"):
+            return loop.run(max_ticks=max_ticks, duration_s=args.seconds)
+        from tvfdit.robots.cobotmagic.estop import EStopTrigger
 
-    with EStopTrigger(robot.estop, on_estop=loop.stop) as trigger:  # Ctrl-C or a key: stop and hold
-        stats = loop.run(max_ticks=max_ticks, duration_s=args.seconds)
-    if trigger.reason is not None:
-        print(_ESTOPPED)
-    return stats
+        with EStopTrigger(robot.estop, on_estop=loop.stop) as trigger:  # Ctrl-C or a key: stop and hold
+            stats = loop.run(max_ticks=max_ticks, duration_s=args.seconds)
+        if trigger.reason is not None:
+            print(_ESTOPPED)
+        return stats
+    finally:  # the model's call in flight ends before the process does (an exit inside it aborts)
+        if runner.busy:
+            print("waiting for the model's call in flight to end", file=sys.stderr, flush=True)
+        runner.join()
 
 
 def _robot_outcome(args: argparse.Namespace, robot: Any) -> dict[str, Any]:

@@ -31,6 +31,22 @@ high-speed driver frames (0x251-0x256), the leaders' offset feedback (0x2B1...),
 The SDK opens two virtual buses on Linux (a receiving and a sending one); on a virtual channel the
 sending one also gets every frame, which on SocketCAN the kernel would not deliver to it. Nobody
 reads it, so :meth:`PiperEmulator.drain` empties it every cycle (through python-can's ``recv``).
+
+**The watchdog.** The firmware runs as threads of the control process, so a busy host can starve
+them, which a Piper's own controller never is. An emulated arm (:class:`EmulatedPiperArm`) keeps
+the robot's ``feedback_timeout_s`` and adds only the time its firmware thread was measured to be
+behind its own schedule (:meth:`PiperEmulator.stall_s`); the SDK's delays count in full, as on the
+robot, and feedback that stops (``feedback_paused``, dropped frames) trips it as on the robot.
+
+**Why threads, not processes.** python-can offers no bus between processes that stays on the
+loopback here: ``udp_multicast`` binds every interface and sends through the default multicast
+route (off the host, TTL 1); ``socketcan`` needs a ``vcan`` interface, which only root can create;
+``slcan`` over ``socket://127.0.0.1`` needs pyserial and reads a byte per call; ``socketcand``
+needs a host argument that the SDK's ``CreateCanBus`` does not pass. The SDK's public seam takes a
+channel and a bus type only. So the firmware stays in-process, and its cost is kept low: the log of
+received commands is named tuples, ``tvfdit run`` emulates the followers only, and
+:mod:`tvfdit.robots.recorder` and ``tvfdit run`` freeze the heap before their loops (a full
+collector pass is longer than the watchdog on a loaded machine).
 """
 
 from __future__ import annotations
@@ -42,6 +58,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -58,9 +75,9 @@ def unique_channel(port: str) -> str:
     return f"{port}@emulated{next(_channel_ids)}"
 
 
-@dataclass(frozen=True)
-class CommandFrame:
-    """A command frame the emulator received: bus time, id and the decoded values."""
+class CommandFrame(NamedTuple):
+    """A command frame the emulator received: bus time, id and the decoded values (one object per
+    frame, no ``__dict__``: half the objects a dataclass adds to the collector's passes)."""
 
     t: float
     can_id: int
@@ -119,7 +136,8 @@ class PiperEmulator:
         self._drain: list[object] = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"piper-emulator-{channel}", daemon=True)
-        self._t0 = time.perf_counter()
+        self._t0 = self._wake = time.perf_counter()  # _wake: when the thread means to run next
+        self._late: deque[float] = deque(maxlen=max(int(rate_hz / 4), 1))  # its last cycles' lateness
         self._thread.start()
 
     # ---- life -----------------------------------------------------------------------------
@@ -142,11 +160,24 @@ class PiperEmulator:
 
     # ---- the firmware loop ----------------------------------------------------------------
 
+    def stall_s(self) -> float:
+        """How far this firmware's thread fell behind its own schedule in the last quarter second, or
+        is behind now (s): the time its frames were late because the host starved the thread, which
+        a Piper's own controller never is (its newest frame is never more than a cycle old).
+        Injected delays (``jitter_s``) do not count, nor does a firmware that was stopped or failed
+        (0.0: it sends nothing, as a Piper that is off)."""
+        if self._stop.is_set() or not self._thread.is_alive():
+            return 0.0
+        behind = time.perf_counter() - self._wake  # > 0: it should be running and is not
+        return max(behind, max(list(self._late), default=0.0), 0.0)
+
     def _run(self) -> None:
         period = 1.0 / self.rate_hz
         k, last = 0, time.perf_counter()
         while not self._stop.is_set():
             now = time.perf_counter()
+            self._late.append(now - self._wake)  # woken this long after it meant to
+            self._wake = now
             self._receive()
             self._empty_drained()
             self._step(min(now - last, 0.1))
@@ -160,6 +191,7 @@ class PiperEmulator:
             if self.jitter_s > 0:
                 delay += float(self._rng.uniform(0.0, self.jitter_s))
             if delay > 0:
+                self._wake = time.perf_counter() + delay
                 self._stop.wait(delay)
             elif delay < -period:  # fell behind: skip, do not burst
                 k = int((time.perf_counter() - self._t0) / period)
@@ -316,6 +348,7 @@ def emulated_cobotmagic(
     leader_trajectories: dict[str, Callable[[float], np.ndarray]] | None = None,
     start: tuple[float, ...] | None = None,
     home: bool = True,
+    leaders: bool = True,
     control_hz: float = 50.0,
     rate_hz: float = 200.0,
     drop_prob: float = 0.0,
@@ -328,8 +361,9 @@ def emulated_cobotmagic(
     ``leader_trajectories``: ``{"left_leader": f, "right_leader": g}``, each ``t (s) -> (7,)`` in
     policy units (default: slow sines). ``start`` (14,): the followers' start pose (default: the
     Piper's zero pose). ``home``: enable and home the followers (``reset()``), as
-    ``CobotMagic.connect`` does. ``control_hz``: the rate ``act()`` is called at (the safety layer's
-    ``max_delta`` is per call). ``rate_hz``: the emulated firmware's cycle. The emulators are at ``robot.emulators[arm]``; ``robot.close()``
+    ``CobotMagic.connect`` does. ``leaders``: also emulate the two leaders (False: the followers only,
+    as ``tvfdit run`` connects the robot, and half the threads). ``control_hz``: the rate ``act()``
+    is called at (the safety layer's ``max_delta`` is per call). ``rate_hz``: the emulated firmware's cycle. The emulators are at ``robot.emulators[arm]``; ``robot.close()``
     stops them.
     """
 
@@ -341,6 +375,8 @@ def emulated_cobotmagic(
     arms: dict[str, PiperArm] = {}
     try:
         for i, name in enumerate(ARMS):
+            if name in LEADERS and not leaders:
+                continue
             channel = unique_channel(cfg.can[name])
             cal = cfg.gripper[name]
             if name in LEADERS:
@@ -357,8 +393,8 @@ def emulated_cobotmagic(
                                     rate_hz=rate_hz, drop_prob=drop_prob, jitter_s=jitter_s, seed=seed + i)  # fmt: skip
             emulators[name] = emu
             role = "leader" if name in LEADERS else "follower"
-            arm = PiperArm(channel, cal, role, bustype="virtual", speed_percent=cfg.speed_percent,
-                           feedback_timeout_s=cfg.feedback_timeout_s, enable_timeout_s=cfg.enable_timeout_s)  # fmt: skip
+            arm = EmulatedPiperArm(emu, channel, cal, role, speed_percent=cfg.speed_percent,
+                                   feedback_timeout_s=cfg.feedback_timeout_s, enable_timeout_s=cfg.enable_timeout_s)  # fmt: skip
             arms[name] = arm.connect()
             emu.drain(arm.sdk.GetCanBus().send_bus)
     except BaseException:
@@ -370,6 +406,20 @@ def emulated_cobotmagic(
     robot = EmulatedCobotMagic(cfg, arms, cameras, control_hz)
     robot.emulators = emulators
     return robot.homed() if home else robot
+
+
+class EmulatedPiperArm(PiperArm):
+    """A :class:`PiperArm` on the virtual bus of ``emulator``. Its watchdog is the robot's,
+    ``feedback_timeout_s``, plus the time the emulated firmware's thread was starved by the host
+    (:meth:`PiperEmulator.stall_s`): a Piper's controller is never starved by the PC, so on the robot
+    only the SDK's side of that delay could occur. The SDK's own delays count in full, as on the robot."""
+
+    def __init__(self, emulator: PiperEmulator, *args: Any, **kw: Any) -> None:
+        super().__init__(*args, bustype="virtual", **kw)
+        self.emulator = emulator
+
+    def feedback_limit_s(self) -> float:
+        return self.feedback_timeout_s + self.emulator.stall_s()
 
 
 class EmulatedCobotMagic(CobotMagic):
