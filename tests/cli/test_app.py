@@ -18,6 +18,7 @@ COMMANDS = [
     "demo",
     "experiment",
     "sim",
+    "pretrain",
     "record",
     "bench",
 ]

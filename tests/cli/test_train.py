@@ -139,9 +139,9 @@ def test_train_with_camera_then_guard_the_run_directory(two_cameras, tmp_path, c
     assert "--resume" in _error_line(capsys) and (run / "checkpoints" / "step-000000002").is_dir()
     # a resume refuses what differs from the run, naming the old and new value
     for extra, want in (
-        (["--set", "chunk_size=16"], "policy_config.chunk_size: run 32, now 16"),
-        (["--prompt", "stack the cubes"], 'prompt: run null, now "stack the cubes"'),
-        (["--camera", "right_wrist=cam_high"], "policy_config.cameras"),
+        (["--set", "chunk_size=16"], '--policy-overrides: run ["adapter.layers=1", "expert.layers=2"], now'),
+        (["--prompt", "stack the cubes"], '--prompt: run null, now "stack the cubes"'),
+        (["--camera", "right_wrist=cam_high"], "--camera"),
     ):
         assert main(_train(two_cameras, run, *cams, "--resume", *extra)) == 2
         assert want in _error_line(capsys)
