@@ -131,7 +131,7 @@ def run(args: argparse.Namespace) -> int:
 # options that steer a policy's rollouts: a playback, which reads no observation, refuses them
 _POLICY_ONLY = {"prompt": None, "prompt_variant": None, "max_steps": None, "query_every": 1, "latency_ticks": 0,
                 "ensemble": "temporal", "m": 0.01, "disturb_step": None, "disturb_offset": None,
-                "disturb_rotate": 0.0, "disturb_object": None, "cameras": [], "device": None,
+                "disturb_rotate": 0.0, "disturb_object": None, "cameras": [], "device": "auto",
                 "dtype": "auto"}  # fmt: skip
 
 
