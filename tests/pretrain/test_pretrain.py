@@ -108,7 +108,7 @@ def test_dense_targets_put_each_sub_cell_where_its_pixels_are():
 
 def _tiny_run(tmp_path, steps=3):
     cfg = PretrainConfig(
-        frames=12, heldout_scenes=1, poses=2, tasks=("transfer_cube", "insertion"),
+        frames=12, heldout_scenes=1, poses=2, tasks=("transfer_cube", "insertion"), towers=("dinov3",),
         vision=VisionPretrainConfig(steps=steps, batch_size=4),
     )  # fmt: skip
     return cfg, run_pretrain(cfg, tmp_path / "weights", tmp_path / "frames", command="test", progress=False)

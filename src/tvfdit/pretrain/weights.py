@@ -3,11 +3,14 @@
 A weights folder holds one subfolder per tower, in the format its loader reads for real weights:
 ``dinov3/`` as timm writes a model for the Hugging Face hub (``config.json`` + ``model.safetensors``,
 :func:`timm.models.save_for_hf`), which :class:`~tvfdit.encoders.dinov3.DinoV3Encoder` loads through
-``timm.create_model(..., pretrained=True, pretrained_cfg_overlay={"file": ...})``. Beside them,
-``manifest.json``: the command, the configs, the commit, the seed ranges, the wall times, the probe
-figures. ``--weights FOLDER`` (:meth:`tvfdit.config.PolicyConfig.with_weights_dir`) loads it.
+``timm.create_model(..., pretrained=True, pretrained_cfg_overlay={"file": ...})``; ``siglip2/`` a
+transformers ``SiglipModel`` folder and ``smollm2/`` a ``LlamaForCausalLM`` folder
+(``save_pretrained``), each with its tokenizer files (and SigLIP2's ``preprocessor_config.json``),
+which :mod:`tvfdit.encoders.siglip2` and :mod:`tvfdit.encoders.smollm2` load with ``from_pretrained``.
+Beside them, ``manifest.json``: the command, the configs, the commit, the seed ranges, the wall
+times, the probe figures; the towers added after the ViT each have their record under ``stages``. ``--weights FOLDER`` (:meth:`tvfdit.config.PolicyConfig.with_weights_dir`) loads it.
 
-Default place: ``~/.cache/tvfdit/pretrained/<hash of the pretraining config>/``.
+Default place: ``~/.cache/tvfdit/pretrained/<hash of the ViT's pretraining config>/``.
 """
 
 from __future__ import annotations
@@ -78,6 +81,28 @@ def write_weights(out: Path, towers: dict[str, Any], manifest: dict[str, Any]) -
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     return out
+
+
+def write_tower(folder: Path, name: str, write: Any, record: dict[str, Any]) -> Path:
+    """Add (or replace) tower ``name`` in the finished weights folder ``folder``: written whole beside
+    it by ``write(subfolder)``, moved in, then the manifest updated (``stages[name] = record``,
+    ``towers``: the folder's towers). An interruption leaves the folder as it was or with the tower."""
+    folder = Path(folder)
+    manifest = read_manifest(folder)
+    if manifest is None:
+        raise FileNotFoundError(f"{folder}: no finished weights folder to add the {name} tower to")
+    tmp = Path(tempfile.mkdtemp(prefix=f".{name}.tmp-", dir=folder))
+    tmp.chmod(0o755)
+    try:
+        write(tmp)
+        replace_dir(tmp, folder / name)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    manifest.setdefault("stages", {})[name] = record
+    manifest["towers"] = sorted({*manifest.get("towers", []), name})
+    write_json(folder / MANIFEST, manifest)
+    return folder / name
 
 
 def read_manifest(folder: Path) -> dict[str, Any] | None:
