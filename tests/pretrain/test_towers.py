@@ -176,18 +176,21 @@ def test_one_run_fills_one_folder_with_every_tower_and_demo_needs_no_random_towe
     cfg = PretrainConfig(
         frames=12, heldout_scenes=1, poses=2, tasks=("transfer_cube", "tube_cleaning"), towers=STAGE_TOWERS,
         vision=VisionPretrainConfig(steps=2, batch_size=4), siglip=SiglipPretrainConfig(steps=2, batch_size=4),
-        language=LanguagePretrainConfig(steps=2, batch_size=4),
+        language=LanguagePretrainConfig(steps=2, batch_size=4), smolvlm=VisionPretrainConfig(steps=2, batch_size=4),
     )  # fmt: skip
     folder = run_pretrain(cfg, tmp_path / "w", tmp_path / "frames", command="test", progress=False)
     manifest = json.loads((folder / "manifest.json").read_text())
-    assert manifest["towers"] == ["dinov3", "siglip2", "smollm2"]
+    assert manifest["towers"] == ["dinov3", "siglip2", "smollm2", "smolvlm2"]
     sig, lm = manifest["stages"]["siglip2"], manifest["stages"]["smollm2"]
     assert sig["config_hash"] == cfg.stage_hash("siglip2") and sig["command"] == "test"
     assert {"random", "pretrained"} <= set(sig["probe"]) and "objects" in sig["probe"]["pretrained"]
     assert lm["probe"]["random"]["heldout_nats"] > lm["probe"]["pretrained"]["heldout_nats"] - 10
     assert {"train", "probe", "total"} <= set(sig["wall_seconds"]) and lm["wall_seconds"]["total"] > 0
 
-    for preset in ("tiny", "tiny-demo", "dinov3-smollm2-tiny"):
+    vlm = manifest["stages"]["smolvlm2"]
+    assert vlm["pretrained_parts"] == ["model.vision_model"] and "random" in vlm["note"]
+    assert set(vlm["probe"]) == {"random", "pretrained"}
+    for preset in ("tiny", "tiny-demo", "dinov3-smollm2-tiny", "smolvlm2-tiny"):
         policy = demo_policy_config(DemoConfig(preset=preset, weights="sim"), folder)
         assert policy.encoder.random_towers == () and policy.encoder.weights == "pretrained"
     VisionLanguageEncoders(demo_policy_config(DemoConfig(preset="tiny", weights="sim"), folder).encoder)
@@ -214,7 +217,40 @@ def test_a_preset_builds_its_own_towers_by_default():
 
     assert PretrainConfig(preset="tiny").stages == ("siglip2",)
     assert PretrainConfig(preset="dinov3-smollm2-tiny").stages == ("smollm2",)
+    assert PretrainConfig(preset="smolvlm2-tiny").stages == ("smolvlm2",)
+    assert PretrainConfig(preset="smolvlm2-tiny").hash() == PretrainConfig(preset="tiny").hash()  # one folder
     assert PretrainConfig(preset="tiny").tower("smollm2") == get_preset("dinov3-smollm2-tiny").encoder.smollm2
     assert PretrainConfig(image_size=64).tower("siglip2").image_size == 64
     with pytest.raises(ConfigError, match="towers"):
         PretrainConfig(towers=("dinov3", "clip"))
+
+
+def test_smolvlm2_whole_model_with_the_pretrained_vision_tower_loads_through_the_policys_encoders(tmp_path):
+    from tvfdit.encoders import HFTokenizer, VisionLanguageEncoders
+    from tvfdit.encoders.smolvlm2 import IMAGE_TOKEN
+    from tvfdit.pretrain.smolvlm import build_smolvlm, pretrain_smolvlm_vision, save_smolvlm, vision_of
+    from tvfdit.pretrain.vision import VisionPretrainConfig
+
+    vlm = get_preset("smolvlm2-tiny").encoder.smolvlm2
+    frames = {**_frames(4), "depth": np.full((4, 112, 112), 800, np.uint16)}
+    model, tok, _ = pretrain_smolvlm_vision(vlm, VisionPretrainConfig(steps=2, batch_size=2), frames,
+                                                  corpus(), progress=False)  # fmt: skip
+    start, _ = build_smolvlm(vlm, 0, corpus())
+    trained, initial = model.state_dict(), start.state_dict()
+    changed = {k for k in trained if not torch.equal(trained[k], initial[k])}
+    assert changed and all(
+        k.startswith("model.vision_model.") for k in changed
+    )  # only the vision tower trained
+    save_smolvlm(model, tok, tmp_path / "smolvlm2")
+    assert int(model.config.image_token_id) == tok.convert_tokens_to_ids(IMAGE_TOKEN) < vlm.vocab_size
+
+    enc = VisionLanguageEncoders(get_preset("smolvlm2-tiny").with_weights_dir(tmp_path).encoder)
+    assert isinstance(enc.smolvlm2.tokenizer, HFTokenizer)
+    loaded = enc.smolvlm2.model.state_dict()
+    assert set(loaded) == set(trained) and all(torch.equal(loaded[k], trained[k]) for k in trained)
+    images = torch.randint(0, 255, (1, 3, 3, 112, 112), dtype=torch.uint8)
+    pixels = enc.smolvlm2.transform(images.flatten(0, 1))
+    with torch.no_grad():
+        want = vision_of(model)(pixel_values=pixels).last_hidden_state
+    assert torch.equal(vision_of(enc.smolvlm2.model)(pixel_values=pixels).last_hidden_state, want)
+    assert enc.encode_joint(images, ["brush the tube."]).shape[:2] == (1, 3 * (9 + 3) + vlm.text_length)

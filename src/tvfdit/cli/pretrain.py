@@ -21,9 +21,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "write the weights in timm's format with a manifest. Then the preset's other towers, into the same "
         "folder: SigLIP2's pair with SigLIP's sigmoid loss on frames with the task prompts and regions "
         "with phrases naming them (a transformers SiglipModel folder), SmolLM2's text tower on text alone "
-        "(a LlamaForCausalLM folder). Every stage resumes.",
+        "(a LlamaForCausalLM folder), SmolVLM2's vision tower with the ViT's objective (the whole "
+        "SmolVLMForConditionalGeneration folder, the rest random). Every stage resumes.",
     )
-    p.add_argument("--preset", default="tiny", help="tiny | tiny-demo | dinov3-smollm2-tiny (default tiny)")
+    p.add_argument("--preset", default="tiny", help="tiny | tiny-demo | dinov3-smollm2-tiny | smolvlm2-tiny (default tiny)")
     p.add_argument("--out", default=None,
                    help="weights folder (default ~/.cache/tvfdit/pretrained/<config hash>/)")  # fmt: skip
     p.add_argument("--frames-dir", default=None,
@@ -33,9 +34,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--poses", type=int, default=8, help="arm poses per scene (default 8)")
     p.add_argument("--steps", type=int, default=600, help="the ViT's training steps (default 600)")
     p.add_argument("--towers", default=None,
-                   help="comma-separated towers to build, of dinov3,siglip2,smollm2 or 'all' (default: the "
-                   "preset's; the ViT dinov3 always)")  # fmt: skip
+                   help="comma-separated towers to build, of dinov3,siglip2,smollm2,smolvlm2 or 'all' (default: "
+                   "the preset's; the ViT dinov3 always)")  # fmt: skip
     p.add_argument("--siglip-steps", type=int, default=300, help="SigLIP2 pair's training steps (default 300)")
+    p.add_argument("--vlm-steps", type=int, default=None,
+                   help="SmolVLM2 vision tower's training steps (default: --steps, the ViT's budget)")  # fmt: skip
     p.add_argument("--lm-steps", type=int, default=150, help="SmolLM2 text tower's training steps (default 150)")
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--lr", type=float, default=1e-3)
@@ -48,6 +51,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import dataclasses
     from pathlib import Path
 
     from tvfdit.pretrain.language import LanguagePretrainConfig
@@ -64,6 +68,7 @@ def run(args: argparse.Namespace) -> int:
         image_size=args.image_size, vision=vision, towers=towers,
         siglip=SiglipPretrainConfig(steps=args.siglip_steps, seed=args.seed),
         language=LanguagePretrainConfig(steps=args.lm_steps, seed=args.seed),
+        smolvlm=dataclasses.replace(vision, steps=args.vlm_steps or args.steps),
     )  # fmt: skip
     folder = run_pretrain(
         cfg, args.out, args.frames_dir, command=command_line(args), progress=not args.no_progress
@@ -78,7 +83,7 @@ def command_line(args: argparse.Namespace) -> str:
     """The command as given, every option spelled out (for the manifest)."""
     words = ["tvfdit", "pretrain"]
     for key in ("preset", "out", "frames_dir", "frames", "heldout_scenes", "poses", "steps", "towers",
-                "siglip_steps", "lm_steps", "batch_size", "lr", "image_size", "seed"):  # fmt: skip
+                "siglip_steps", "vlm_steps", "lm_steps", "batch_size", "lr", "image_size", "seed"):  # fmt: skip
         value = getattr(args, key)
         if value is not None:
             words += [f"--{key.replace('_', '-')}", str(value)]

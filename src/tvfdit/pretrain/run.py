@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tvfdit.config import SMALL_PRESETS, ConfigError, PolicyConfig, get_preset
+from tvfdit.config import SMALL_PRESETS, ConfigError, DinoV3Config, PolicyConfig, get_preset
 from tvfdit.pretrain.frames import CAMERAS, PRETRAIN_SEED_BASE, FrameSetConfig, seed_ranges
 from tvfdit.pretrain.language import LanguagePretrainConfig
 from tvfdit.pretrain.siglip import SiglipPretrainConfig
@@ -36,8 +36,12 @@ from tvfdit.pretrain.weights import (
 )
 from tvfdit.sim.names import TASKS
 
-STAGE_TOWERS = ("dinov3", "siglip2", "smollm2")
-_TOWER_PRESET = {"siglip2": "tiny", "smollm2": "dinov3-smollm2-tiny"}  # who has the tower a preset lacks
+STAGE_TOWERS = ("dinov3", "siglip2", "smollm2", "smolvlm2")
+_TOWER_PRESET = {
+    "siglip2": "tiny",
+    "smollm2": "dinov3-smollm2-tiny",
+    "smolvlm2": "smolvlm2-tiny",
+}  # who has the tower a preset lacks
 
 
 @dataclass(frozen=True)
@@ -46,8 +50,10 @@ class PretrainConfig:
 
     ``image_size``: the ViT's (and the frames'); None: the preset's. ``heldout_scenes``: scenes per
     task of the probe's held-out set. ``poses``: poses per scene (each drawn by every camera).
-    ``towers``: the towers to build (of :data:`STAGE_TOWERS`; the ViT ``dinov3`` always); None: the
-    preset's. A tower the preset lacks takes the architecture of the small preset that has it.
+    ``towers``: the towers to build (of :data:`STAGE_TOWERS`; the ViT ``dinov3`` always, the folder's
+    base); None: the preset's. A tower the preset lacks takes the architecture of the small preset
+    that has it. ``vision``: the ViT's dense objective; ``smolvlm``: the same objective for SmolVLM2's
+    vision tower (the same settings by default: the same budget).
     """
 
     preset: str = "tiny"
@@ -59,6 +65,7 @@ class PretrainConfig:
     vision: VisionPretrainConfig = field(default_factory=VisionPretrainConfig)
     siglip: SiglipPretrainConfig = field(default_factory=SiglipPretrainConfig)
     language: LanguagePretrainConfig = field(default_factory=LanguagePretrainConfig)
+    smolvlm: VisionPretrainConfig = field(default_factory=VisionPretrainConfig)
     towers: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
@@ -74,26 +81,28 @@ class PretrainConfig:
                 f"tvfdit pretrain --preset {self.preset}: only the shrunk presets {list(SMALL_PRESETS)} are "
                 "pretrained here (the others have real pretrained weights)"
             )
-        if get_preset(self.preset).encoder.dinov3 is None:
-            raise ConfigError(
-                f"tvfdit pretrain --preset {self.preset}: its vision tower is SmolVLM2's; pretraining it is "
-                "not built yet (choose tiny, tiny-demo or dinov3-smollm2-tiny)"
-            )
         if self.frames < 1 or self.heldout_scenes < 1 or self.poses < 1:
             raise ConfigError("PretrainConfig: frames, heldout_scenes and poses must be >= 1")
 
     def policy(self) -> PolicyConfig:
-        """The preset at this image size (the ViT's, the cameras' and SigLIP2's grid alike)."""
+        """The preset at this image size (the ViT's, the cameras' and SigLIP2's grid alike; SmolVLM2's
+        tile stays: it upsamples the cameras' images)."""
         cfg = get_preset(self.preset)
         if self.image_size is None:
             return cfg
         enc = cfg.encoder
-        dino = dataclasses.replace(enc.dinov3, image_size=self.image_size)
+        dino = dataclasses.replace(enc.dinov3, image_size=self.image_size) if enc.dinov3 else None
         sig = dataclasses.replace(enc.siglip2, image_size=self.image_size) if enc.siglip2 else None
         return cfg.replace(
             image_size=(self.image_size, self.image_size),
             encoder=dataclasses.replace(enc, dinov3=dino, siglip2=sig),
         )
+
+    def dino(self) -> DinoV3Config:
+        """The ViT of the folder: the preset's (``tiny``'s for ``smolvlm2-tiny``, which has none) at
+        this image size; the frames are rendered at its size."""
+        d = get_preset(self.preset).encoder.dinov3 or get_preset("tiny").encoder.dinov3
+        return d if self.image_size is None else dataclasses.replace(d, image_size=self.image_size)
 
     @property
     def stages(self) -> tuple[str, ...]:
@@ -103,10 +112,11 @@ class PretrainConfig:
 
     def tower(self, name: str):
         """The architecture config of tower ``name`` (``siglip2`` at the pretraining image size)."""
-        enc = self.policy().encoder
-        cfg = getattr(enc, name) or getattr(get_preset(_TOWER_PRESET[name]).encoder, name)
+        cfg = getattr(get_preset(self.preset).encoder, name) or getattr(
+            get_preset(_TOWER_PRESET[name]).encoder, name
+        )
         if name == "siglip2":
-            cfg = dataclasses.replace(cfg, image_size=enc.dinov3.image_size)
+            cfg = dataclasses.replace(cfg, image_size=self.dino().image_size)
         return cfg
 
     def stage_config(self, name: str) -> dict[str, Any]:
@@ -116,6 +126,9 @@ class PretrainConfig:
         if name == "siglip2":
             return {"siglip2": dataclasses.asdict(self.tower(name)), "training": self.siglip.to_dict(),
                     "frames": frames}  # fmt: skip
+        if name == "smolvlm2":
+            return {"smolvlm2": dataclasses.asdict(self.tower(name)), "training": self.smolvlm.to_dict(),
+                    "frames": frames, "tasks": list(self.tasks)}  # fmt: skip
         return {"smollm2": dataclasses.asdict(self.tower(name)), "training": self.language.to_dict(),
                 "tasks": list(self.tasks)}  # fmt: skip
 
@@ -123,7 +136,7 @@ class PretrainConfig:
         return config_hash(self.stage_config(name))
 
     def frame_sets(self) -> tuple[FrameSetConfig, FrameSetConfig]:
-        size = self.policy().encoder.dinov3.image_size
+        size = self.dino().image_size
         per_scene = len(self.tasks) * self.poses * len(CAMERAS)
         scenes = max(1, math.ceil(self.frames / per_scene))
         train = FrameSetConfig(image_size=size, scenes=scenes, poses=self.poses, tasks=self.tasks)
@@ -134,7 +147,7 @@ class PretrainConfig:
         train, held = self.frame_sets()
         return {
             "preset": self.preset,
-            "dinov3": dataclasses.asdict(self.policy().encoder.dinov3),
+            "dinov3": dataclasses.asdict(self.dino()),
             "frames": {"train": train.to_dict(), "heldout": held.to_dict()},
             "vision": self.vision.to_dict(),
         }
@@ -174,7 +187,7 @@ def run_pretrain(cfg: PretrainConfig, out: str | Path | None = None, frames_dir:
     train_set, held_set = cfg.frame_sets()
     frames: dict[str, dict] = {}
     render_s = 0.0
-    if not base_done or "siglip2" in todo:
+    if not base_done or {"siglip2", "smolvlm2"} & set(todo):
         roots = {fs.split: render_frames(fs, frames_root(fs, frames_dir), progress=progress)
                  for fs in (train_set, held_set)}  # fmt: skip
         render_s = round(time.perf_counter() - t0, 1)
@@ -189,7 +202,7 @@ def run_pretrain(cfg: PretrainConfig, out: str | Path | None = None, frames_dir:
         _vision_stage(cfg, folder, frames, command, render_s, progress, log)
     for tower in todo:
         t1 = time.perf_counter()
-        stage = _siglip_stage if tower == "siglip2" else _language_stage
+        stage = {"siglip2": _siglip_stage, "smollm2": _language_stage, "smolvlm2": _smolvlm_stage}[tower]
         write, record = stage(cfg, frames, progress, log)
         record["wall_seconds"]["total"] = round(time.perf_counter() - t1, 1)
         record = {"command": command, "config_hash": cfg.stage_hash(tower), "config": cfg.stage_config(tower),
@@ -218,7 +231,7 @@ def _vision_stage(cfg: PretrainConfig, folder: Path, frames: dict, command: str,
     train, held = frames["train"], frames["heldout"]
     train_set, _ = cfg.frame_sets()
     walls: dict[str, float] = {"render": render_s}
-    dino = cfg.policy().encoder.dinov3
+    dino = cfg.dino()
     t1 = time.perf_counter()
     model, history = pretrain_vision(dino, cfg.vision, train, progress=progress, log=log)
     walls["train"] = round(time.perf_counter() - t1, 1)
@@ -321,3 +334,48 @@ def _language_stage(cfg: PretrainConfig, frames: dict, progress: bool, log) -> t
         "note": "a stand-in trained here on our prompts and phrases (text alone); not the real SmolLM2",
     }
     return (lambda d: save_language_model(model, tok, d)), record
+
+
+def _smolvlm_stage(cfg: PretrainConfig, frames: dict, progress: bool, log) -> tuple[Any, dict]:
+    """Train SmolVLM2's vision tower with the dense objective, probe it as the ViT (random against
+    trained, on the held-out frames' labels at its tile size); returns the whole model's writer and
+    its manifest record."""
+    import torch
+
+    from tvfdit.pretrain.probe import probe, summary
+    from tvfdit.pretrain.smolvlm import (
+        build_smolvlm,
+        pretrain_smolvlm_vision,
+        save_smolvlm,
+        smolvlm_patch_tokens,
+    )
+    from tvfdit.pretrain.text import corpus
+    from tvfdit.pretrain.vision import resize_labels
+
+    vlm = cfg.tower("smolvlm2")
+    texts = corpus(cfg.tasks)
+    t1 = time.perf_counter()
+    model, tok, history = pretrain_smolvlm_vision(vlm, cfg.smolvlm, frames["train"], texts, progress, log)
+    train_s = round(time.perf_counter() - t1, 1)
+    t2 = time.perf_counter()
+    train_set, _ = cfg.frame_sets()
+    tile = {k: {**f, "kinds": resize_labels(torch.from_numpy(f["kinds"]), vlm.image_size).numpy()}
+            for k, f in frames.items()}  # fmt: skip
+    figures = {}
+    for name, m in (("random", build_smolvlm(vlm, cfg.smolvlm.seed, texts)[0].eval()), ("pretrained", model)):
+        tr = smolvlm_patch_tokens(m, vlm.image_size, frames["train"]["rgb"])
+        he = smolvlm_patch_tokens(m, vlm.image_size, frames["heldout"]["rgb"])
+        res = probe(tile["train"], tile["heldout"], tr, he, train_set.tasks, train_set.cameras)
+        figures[name] = {"mean": summary(res), "per_target": res}
+        log(f"probe R^2 smolvlm2 vision ({name}): {summary(res)}")
+    record = {
+        "wall_seconds": {"train": train_s, "probe": round(time.perf_counter() - t2, 1)},
+        "machine": _machine(),
+        "loss_history": history,
+        "probe": figures,
+        "pretrained_parts": ["model.vision_model"],
+        "note": "SmolVLM2's loading path takes a whole model: its vision tower is pretrained here on the "
+        "simulator's renders (the ViT's dense objective); the connector and the text decoder are at random "
+        "weights (seed of the training config). A stand-in, not the real SmolVLM2",
+    }
+    return (lambda d: save_smolvlm(model, tok, d)), record

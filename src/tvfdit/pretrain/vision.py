@@ -167,18 +167,32 @@ def pretrain_vision(dino: DinoV3Config, cfg: VisionPretrainConfig, frames: dict[
                     progress: bool = True, log=print) -> tuple[nn.Module, list[dict]]:  # fmt: skip
     """Train the ViT of ``dino`` on ``frames`` (:func:`tvfdit.pretrain.frames.load_frames`); returns
     it in eval mode and the loss history (one record per 50 steps)."""
-    from tqdm.auto import tqdm
-
     s = dino.image_size
     if frames["rgb"].shape[1:3] != (s, s):
         raise ConfigError(
             f"the frames are {frames['rgb'].shape[1]} px and the ViT takes {s} px: render the frame set at "
             f"--image-size {s}"
         )
-    gen = torch.Generator().manual_seed(cfg.seed)
     model, transform = build_trainable_vit(dino, cfg.seed)
-    head = DenseHead(int(model.embed_dim), cfg.grid)
     prefix = int(model.num_prefix_tokens)
+
+    def tokens_of(x: torch.Tensor) -> torch.Tensor:  # uint8 (B, 3, S, S) -> (B, P, D)
+        return model.forward_features(transform(x))[:, prefix:]
+
+    history = train_dense(model, tokens_of, int(model.embed_dim), s, cfg, frames, "vision", progress, log)
+    return model, history
+
+
+def train_dense(model: nn.Module, tokens_of, dim: int, label_size: int, cfg: VisionPretrainConfig,
+                frames: dict[str, np.ndarray], name: str, progress: bool = True, log=print) -> list[dict]:  # fmt: skip
+    """The dense objective's loop for any ViT: ``tokens_of(uint8 (B, 3, S, S)) -> (B, P, D)`` patch
+    tokens of 16 px patches of a ``label_size`` px input (the frames' labels are resized to it by
+    nearest neighbour). Trains ``model`` (and a fresh :class:`DenseHead`) in place, leaves it in eval
+    mode and frozen; returns the loss history (one record per 50 steps)."""
+    from tqdm.auto import tqdm
+
+    gen = torch.Generator().manual_seed(cfg.seed)
+    head = DenseHead(dim, cfg.grid)
     weights = kind_weights(frames["kinds"])
     rgb = torch.from_numpy(frames["rgb"]).permute(0, 3, 1, 2)  # (F, 3, S, S) uint8
     kinds, depth = torch.from_numpy(frames["kinds"]), torch.from_numpy(frames["depth"].astype(np.int32))
@@ -192,12 +206,13 @@ def pretrain_vision(dino: DinoV3Config, cfg: VisionPretrainConfig, frames: dict[
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: _lr_factor(k, cfg))
     model.train()
     history, start = [], time.perf_counter()
-    bar = tqdm(range(cfg.steps), desc="pretrain vision", unit="step", disable=not progress)
+    bar = tqdm(range(cfg.steps), desc=f"pretrain {name}", unit="step", disable=not progress)
     for step in bar:
         idx = torch.randint(0, len(rgb), (cfg.batch_size,), generator=gen)
         x, k, d = augment(rgb[idx], kinds[idx], depth[idx], cfg, gen)
-        tokens = model.forward_features(transform(x))[:, prefix:]  # (B, P, D)
-        loss, parts = dense_loss(head, tokens, dense_targets(k, d, cfg.grid), weights, cfg.depth_weight)
+        if k.shape[-1] != label_size:  # labels at the tower's input size (SmolVLM2 upsamples frames)
+            k, d = resize_labels(k, label_size), resize_labels(d, label_size)
+        loss, parts = dense_loss(head, tokens_of(x), dense_targets(k, d, cfg.grid), weights, cfg.depth_weight)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
@@ -213,9 +228,15 @@ def pretrain_vision(dino: DinoV3Config, cfg: VisionPretrainConfig, frames: dict[
             history.append(rec)
             bar.set_postfix(loss=f"{loss.item():.3f}")
     bar.close()
-    log(f"pretrain vision: loss {history[0]['loss']:.3f} -> {history[-1]['loss']:.3f} in {cfg.steps} steps")
+    log(f"pretrain {name}: loss {history[0]['loss']:.3f} -> {history[-1]['loss']:.3f} in {cfg.steps} steps")
     model.eval().requires_grad_(False)
-    return model, history
+    return history
+
+
+def resize_labels(labels: torch.Tensor, size: int) -> torch.Tensor:
+    """(B, S, S) integer labels (kinds, depth) -> (B, size, size) by nearest neighbour."""
+    out = F.interpolate(labels[:, None].float(), size=(size, size), mode="nearest")[:, 0]
+    return out.round().to(labels.dtype)
 
 
 def _lr_factor(step: int, cfg: VisionPretrainConfig) -> float:
