@@ -75,6 +75,11 @@ def test_the_tokenizer_is_transformers_own_files_within_the_towers_vocabulary(tm
     save_tokenizer(tok, tmp_path)
     loaded = HFTokenizer.from_dir(tmp_path, 16, SIGLIP2_TEXT)
     assert isinstance(AutoTokenizer.from_pretrained(str(tmp_path)), type(tok)) and len(tok) <= 1024
+    # a class name transformers 4 knows as well as 5
+    assert (
+        json.loads((tmp_path / "tokenizer_config.json").read_text())["tokenizer_class"]
+        == "PreTrainedTokenizerFast"
+    )
     ids = loaded(["The Brush"])["input_ids"][0].tolist()
     assert ids == [*tok("the brush")["input_ids"], *[0] * (16 - len(tok("the brush")["input_ids"]))]
     assert ids[len(tok("the brush")["input_ids"]) - 1] == 1  # EOS appended, pads 0 on the right

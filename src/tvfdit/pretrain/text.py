@@ -10,6 +10,7 @@ that names one episode's choice is never paired with a frame.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -125,6 +126,13 @@ def train_tokenizer(texts: list[str], vocab_size: int, style: str):
 
 
 def save_tokenizer(tokenizer, folder: Path) -> None:
-    """``tokenizer.json`` + ``tokenizer_config.json``, as ``AutoTokenizer.from_pretrained`` reads them."""
+    """``tokenizer.json`` + ``tokenizer_config.json``, as ``AutoTokenizer.from_pretrained`` reads them.
+    The class is named ``PreTrainedTokenizerFast``, which transformers 4 and 5 both load (5 would
+    write its own name for it, ``TokenizersBackend``, which 4 does not know)."""
     folder.mkdir(parents=True, exist_ok=True)
     tokenizer.save_pretrained(str(folder))
+    path = folder / "tokenizer_config.json"
+    config = json.loads(path.read_text())
+    config.pop("backend", None)
+    config["tokenizer_class"] = "PreTrainedTokenizerFast"
+    path.write_text(json.dumps(config, indent=2))
