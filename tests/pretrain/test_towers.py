@@ -233,12 +233,26 @@ def test_a_preset_builds_its_own_towers_by_default():
 def test_smolvlm2_whole_model_with_the_pretrained_vision_tower_loads_through_the_policys_encoders(tmp_path):
     from tvfdit.encoders import HFTokenizer, VisionLanguageEncoders
     from tvfdit.encoders.smolvlm2 import IMAGE_TOKEN
-    from tvfdit.pretrain.smolvlm import build_smolvlm, pretrain_smolvlm_vision, save_smolvlm, vision_of
+    from tvfdit.pretrain.smolvlm import (
+        build_smolvlm,
+        pretrain_smolvlm_vision,
+        save_smolvlm,
+        tile_frames,
+        vision_of,
+    )
     from tvfdit.pretrain.vision import VisionPretrainConfig
 
     vlm = get_preset("smolvlm2-tiny").encoder.smolvlm2
     frames = {**_frames(4), "depth": np.full((4, 112, 112), 800, np.uint16)}
-    model, tok, _ = pretrain_smolvlm_vision(vlm, VisionPretrainConfig(steps=2, batch_size=2), frames,
+    tiles = tile_frames(vlm, frames)
+    # the tiles are the transform's own pixels, before its normalisation
+    rgb = torch.from_numpy(frames["rgb"]).permute(0, 3, 1, 2)
+    tf = VisionLanguageEncoders(get_preset("smolvlm2-tiny").encoder).smolvlm2.transform
+    assert tiles["rgb"].shape == (4, 192, 192, 3) and tiles["kinds"].shape == (4, 192, 192)
+    assert torch.allclose(
+        torch.from_numpy(tiles["rgb"]).permute(0, 3, 1, 2).float() / 127.5 - 1, tf(rgb), atol=1e-5
+    )
+    model, tok, _ = pretrain_smolvlm_vision(vlm, VisionPretrainConfig(steps=2, batch_size=2), tiles,
                                                   corpus(), progress=False)  # fmt: skip
     start, _ = build_smolvlm(vlm, 0, corpus())
     trained, initial = model.state_dict(), start.state_dict()

@@ -340,36 +340,37 @@ def _smolvlm_stage(cfg: PretrainConfig, frames: dict, progress: bool, log) -> tu
     """Train SmolVLM2's vision tower with the dense objective, probe it as the ViT (random against
     trained, on the held-out frames' labels at its tile size); returns the whole model's writer and
     its manifest record."""
-    import torch
-
     from tvfdit.pretrain.probe import probe, summary
     from tvfdit.pretrain.smolvlm import (
         build_smolvlm,
         pretrain_smolvlm_vision,
         save_smolvlm,
         smolvlm_patch_tokens,
+        tile_frames,
     )
     from tvfdit.pretrain.text import corpus
-    from tvfdit.pretrain.vision import resize_labels
 
     vlm = cfg.tower("smolvlm2")
     texts = corpus(cfg.tasks)
+    t0 = time.perf_counter()
+    tiles = {k: tile_frames(vlm, f) for k, f in frames.items()}  # SmolVLM2's transform, once per frame
+    tile_s = round(time.perf_counter() - t0, 1)
     t1 = time.perf_counter()
-    model, tok, history = pretrain_smolvlm_vision(vlm, cfg.smolvlm, frames["train"], texts, progress, log)
+    model, tok, history = pretrain_smolvlm_vision(vlm, cfg.smolvlm, tiles["train"], texts, progress, log)
     train_s = round(time.perf_counter() - t1, 1)
     t2 = time.perf_counter()
     train_set, _ = cfg.frame_sets()
-    tile = {k: {**f, "kinds": resize_labels(torch.from_numpy(f["kinds"]), vlm.image_size).numpy()}
-            for k, f in frames.items()}  # fmt: skip
     figures = {}
     for name, m in (("random", build_smolvlm(vlm, cfg.smolvlm.seed, texts)[0].eval()), ("pretrained", model)):
-        tr = smolvlm_patch_tokens(m, vlm.image_size, frames["train"]["rgb"])
-        he = smolvlm_patch_tokens(m, vlm.image_size, frames["heldout"]["rgb"])
-        res = probe(tile["train"], tile["heldout"], tr, he, train_set.tasks, train_set.cameras)
+        tr, he = (
+            smolvlm_patch_tokens(m, tiles["train"]["rgb"]),
+            smolvlm_patch_tokens(m, tiles["heldout"]["rgb"]),
+        )
+        res = probe(tiles["train"], tiles["heldout"], tr, he, train_set.tasks, train_set.cameras)
         figures[name] = {"mean": summary(res), "per_target": res}
         log(f"probe R^2 smolvlm2 vision ({name}): {summary(res)}")
     record = {
-        "wall_seconds": {"train": train_s, "probe": round(time.perf_counter() - t2, 1)},
+        "wall_seconds": {"tile": tile_s, "train": train_s, "probe": round(time.perf_counter() - t2, 1)},
         "machine": _machine(),
         "loss_history": history,
         "probe": figures,

@@ -2,8 +2,9 @@
 
 The tower is the SigLIP-shaped ``SmolVLMVisionTransformer`` inside the preset's
 ``SmolVLMForConditionalGeneration``; it sees the frames through SmolVLM2's own image transform (the
-112 px frames upsampled to its 192 px tile), and its patch tokens (``last_hidden_state``, 16 px
-patches of the tile) predict the kinds and depth of the frame's labels resized to the tile.
+112 px frames upsampled to its 192 px tile, once per frame: :func:`tile_frames`; crops and jitter
+then act on the tile), and its patch tokens (``last_hidden_state``, 16 px patches of the tile)
+predict the kinds and depth of the frame's labels resized to the tile.
 
 SmolVLM2's loading path (``SmolVLMForConditionalGeneration.from_pretrained``) takes a whole model, so
 the folder holds the whole model: the pretrained vision tower and the rest (connector, decoder) at
@@ -57,37 +58,67 @@ def vision_of(model):
     return model.model.vision_model
 
 
-def pretrain_smolvlm_vision(cfg: SmolVLM2Config, train: VisionPretrainConfig, frames: dict[str, np.ndarray],
+@torch.no_grad()
+def tile_frames(cfg: SmolVLM2Config, frames: dict[str, np.ndarray], batch: int = 32) -> dict[str, np.ndarray]:
+    """The frames as SmolVLM2's transform makes its tile, before normalising: ``rgb`` uint8 (F, T, T, 3)
+    (exactly the transform's resized pixels: they lie on the uint8 grid), ``kinds`` and ``depth``
+    resized to T by nearest neighbour; the other keys as they are. The transform (the longer edge to
+    4 x T, then T) is the costly part, so it runs once per frame, not once per training step."""
+    from tvfdit.encoders.preprocess import smolvlm_transform
+    from tvfdit.pretrain.vision import resize_labels
+
+    t = cfg.image_size
+    transform = smolvlm_transform(processor_config(t), t)
+    mean, std = torch.tensor(transform.mean).view(1, 3, 1, 1), torch.tensor(transform.std).view(1, 3, 1, 1)
+    rgb = []
+    for i in range(0, len(frames["rgb"]), batch):
+        x = transform(torch.from_numpy(frames["rgb"][i : i + batch]).permute(0, 3, 1, 2))
+        rgb.append(((x * std + mean) * 255).round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).numpy())
+    kinds = resize_labels(torch.from_numpy(frames["kinds"]), t).numpy()
+    depth = resize_labels(torch.from_numpy(frames["depth"].astype(np.int32)), t).numpy().astype(np.uint16)
+    return {**frames, "rgb": np.concatenate(rgb), "kinds": kinds, "depth": depth}
+
+
+def _normalise(transform, x: torch.Tensor) -> torch.Tensor:
+    """uint8 (B, 3, T, T) tile pixels -> the transform's output (its normalisation alone)."""
+    from tvfdit.encoders.preprocess import normalize_image
+
+    return normalize_image(x.float().div_(255.0), transform.mean, transform.std)
+
+
+def pretrain_smolvlm_vision(cfg: SmolVLM2Config, train: VisionPretrainConfig, tiles: dict[str, np.ndarray],
                             texts: list[str], progress: bool = True, log=print):  # fmt: skip
     """Build the model (:func:`build_smolvlm`) and train its vision tower with the dense objective on
-    ``frames``; returns ``(model, tokenizer, loss history)``, the model frozen in eval mode."""
+    ``tiles`` (:func:`tile_frames`; crops and jitter at the tile); returns ``(model, tokenizer, loss
+    history)``, the model frozen in eval mode."""
     from tvfdit.encoders.preprocess import smolvlm_transform
 
     model, tok = build_smolvlm(cfg, train.seed, texts)
     vision = vision_of(model)
     transform = smolvlm_transform(processor_config(cfg.image_size), cfg.image_size)
 
-    def tokens_of(x: torch.Tensor) -> torch.Tensor:  # uint8 (B, 3, s, s) -> (B, P, D) at the tile
-        return vision(pixel_values=transform(x)).last_hidden_state
+    def tokens_of(x: torch.Tensor) -> torch.Tensor:  # uint8 (B, 3, T, T) -> (B, P, D)
+        return vision(pixel_values=_normalise(transform, x)).last_hidden_state
 
     vision.requires_grad_(True)
-    history = train_dense(vision, tokens_of, cfg.vision_width, cfg.image_size, train, frames, "smolvlm2 vision",
+    history = train_dense(vision, tokens_of, cfg.vision_width, cfg.image_size, train, tiles, "smolvlm2 vision",
                           progress, log)  # fmt: skip
     model.eval().requires_grad_(False)
     return model, tok, history
 
 
 @torch.no_grad()
-def smolvlm_patch_tokens(model, size: int, rgb: np.ndarray, batch: int = 64) -> np.ndarray:
-    """uint8 (F, S, S, 3) -> float32 (F, P, D): the vision tower's patch tokens at the ``size`` px tile."""
+def smolvlm_patch_tokens(model, tiles: np.ndarray, batch: int = 64) -> np.ndarray:
+    """uint8 (F, T, T, 3) tiles (:func:`tile_frames`) -> float32 (F, P, D): the vision tower's patch tokens."""
     from tvfdit.encoders.preprocess import smolvlm_transform
 
-    transform = smolvlm_transform(processor_config(size), size)
+    t = int(model.config.vision_config.image_size)
+    transform = smolvlm_transform(processor_config(t), t)
     vision = vision_of(model)
     out = []
-    for i in range(0, len(rgb), batch):
-        x = torch.from_numpy(rgb[i : i + batch]).permute(0, 3, 1, 2)
-        out.append(vision(pixel_values=transform(x)).last_hidden_state.float().numpy())
+    for i in range(0, len(tiles), batch):
+        x = torch.from_numpy(tiles[i : i + batch]).permute(0, 3, 1, 2)
+        out.append(vision(pixel_values=_normalise(transform, x)).last_hidden_state.float().numpy())
     return np.concatenate(out)
 
 
