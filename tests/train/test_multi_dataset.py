@@ -139,12 +139,10 @@ def test_cli_trains_one_policy_on_two_datasets_with_their_own_prompts_then_guard
     other = make_dataset(tmp_path / "peg", lengths=(8, 8, 8), seed=3, task=PEG)  # same size, other pixels
     _with_prompts(other, PEG)
     for datasets, message in [
-        (["--dataset", str(cube)], "datasets: the run trained on 2"),
-        (["--dataset", str(peg), "--dataset", str(cube)], "dataset 1 (the run's"),
-        (
-            ["--dataset", str(cube), "--dataset", str(other)],
-            f"dataset 2 (the run's {peg}): its files are not",
-        ),
+        (["--dataset", str(cube)], "--resume: --dataset: run ["),
+        # the run's saved options catch another list, another order or another folder first
+        (["--dataset", str(peg), "--dataset", str(cube)], "--resume: --dataset: run ["),
+        (["--dataset", str(cube), "--dataset", str(other)], "--resume: --dataset: run ["),
     ]:
         assert main([*resume, *datasets]) == 2
         err = capsys.readouterr().err
@@ -161,7 +159,7 @@ def test_cli_refuses_a_cache_count_or_a_joint_space_that_does_not_fit(
     assert main([*base, "--dataset", str(cube), "--dataset", str(peg), "--cache", str(tmp_path / "c")]) == 2
     assert "--cache is given 1 times for 2 --dataset" in capsys.readouterr().err
     assert main([*base, "--dataset", str(cube), "--dataset", str(narrow), "--no-cache"]) == 2
-    assert "differ in 'action'" in capsys.readouterr().err
+    assert "predicts 14-dim actions, but the action of" in capsys.readouterr().err  # before anything is built
 
 
 @pytest.mark.slow

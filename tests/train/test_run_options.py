@@ -44,7 +44,7 @@ def test_the_command_line_overrides_the_file_even_with_a_default_value(tmp_path)
     ("text", "message"),
     [
         ("batch_sise = 4", r"unknown option 'batch_sise'\. Did you mean 'batch_size'\?"),
-        ("weights = 'random-ish'", r"weights = 'random-ish' is not one of \['pretrained', 'random'\]"),
+        ("prompt_variant = 'terse'", r"prompt_variant = 'terse' is not one of \['irrelevant', 'concise', 'detailed'\]"),
         ("cpu = 1", r"cpu = 1 is a flag; write cpu = true or false"),
         ("steps = 'many'", r"steps = 'many' is not a int"),
     ],
