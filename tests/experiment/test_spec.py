@@ -217,7 +217,7 @@ def test_the_cpu_lab_spec_runs_the_papers_protocol_on_the_lab_tasks():
     assert presets == {
         "TVF-DiT": ("tiny", "sim"),
         "DINOv3 + SmolLM2": ("dinov3-smollm2-tiny", "sim"),
-        "SmolVLM2": ("smolvlm2-tiny", "random"),  # tvfdit pretrain cannot build SmolVLM2's tower yet
+        "SmolVLM2": ("smolvlm2-tiny", "sim"),  # its vision tower pretrained, the rest random
     }
     assert [m.name for m in spec.methods if m.playback] == ["Playback"]
     cells = plan_cells(spec)
@@ -243,7 +243,7 @@ def test_the_cpu_lab_spec_runs_the_papers_protocol_on_the_lab_tasks():
     assert len(cells) == 24 and len({c.train.slug for c in cells if c.train}) == 13
     # the budget arithmetic sits at the top of the spec, marked as an estimate
     head = (ROOT / "experiments" / "cpu-lab.toml").read_text().split("[experiment]")[0]
-    assert "ESTIMATE" in head and "= 6949 s" in head
+    assert "ESTIMATE" in head and "= 9079 s" in head
 
 
 @pytest.mark.parametrize(
@@ -255,7 +255,6 @@ def test_the_cpu_lab_spec_runs_the_papers_protocol_on_the_lab_tasks():
         ),
         ("smolvlm2", r"method\[0\]\.weights = \"sim\" with preset 'smolvlm2', which has real"),
         ("dinov3-smollm2", r"method\[0\]\.weights = \"sim\" with preset 'dinov3-smollm2', which has real"),
-        ("smolvlm2-tiny", r"method\[0\]\.weights = \"sim\": .*SmolVLM2's.*use weights = \"random\""),
     ],
 )
 def test_sim_weights_are_refused_where_tvfdit_pretrain_builds_none(preset, message):
