@@ -100,27 +100,19 @@ def pretrain_language(lm: SmolLM2Config, cfg: LanguagePretrainConfig, texts: lis
     """Train the LM on ``texts``; returns it in eval mode and the loss history."""
     from tqdm.auto import tqdm
 
-    from tvfdit.pretrain.vision import _lr_factor
+    from tvfdit.pretrain.vision import adamw_warmup_cosine, optimizer_step
 
     model = build_language_model(lm, tokenizer, cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     params = list(model.parameters())
-    opt = torch.optim.AdamW(
-        [{"params": [p for p in params if p.ndim >= 2], "weight_decay": cfg.weight_decay},
-         {"params": [p for p in params if p.ndim < 2], "weight_decay": 0.0}], lr=cfg.lr,
-    )  # fmt: skip
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: _lr_factor(k, cfg))
+    opt, sched = adamw_warmup_cosine(params, cfg)
     model.train()
     history, start = [], time.perf_counter()
     bar = tqdm(range(cfg.steps), desc="pretrain smollm2", unit="step", disable=not progress)
     for step in bar:
         batch = [texts[i] for i in rng.integers(0, len(texts), cfg.batch_size)]
         loss = next_token_loss(model, *encode(tokenizer, batch, cfg.max_tokens))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, 1.0)
-        opt.step()
-        sched.step()
+        optimizer_step(loss, params, opt, sched)
         if step % 50 == 0 or step == cfg.steps - 1:
             history.append(
                 {"step": step, "loss": loss.item(), "seconds": round(time.perf_counter() - start, 1)}

@@ -165,7 +165,7 @@ def pretrain_siglip(sig: Siglip2Config, cfg: SiglipPretrainConfig, frames: dict[
     from tqdm.auto import tqdm
 
     from tvfdit.encoders.preprocess import siglip_transform
-    from tvfdit.pretrain.vision import _lr_factor, augment
+    from tvfdit.pretrain.vision import adamw_warmup_cosine, augment, optimizer_step
 
     s = sig.image_size
     if frames["rgb"].shape[1:3] != (s, s):
@@ -179,11 +179,7 @@ def pretrain_siglip(sig: Siglip2Config, cfg: SiglipPretrainConfig, frames: dict[
     rgb = torch.from_numpy(frames["rgb"]).permute(0, 3, 1, 2)  # (F, 3, S, S) uint8
     kinds, depth = torch.from_numpy(frames["kinds"]), torch.zeros(frames["kinds"].shape, dtype=torch.int32)
     params = list(model.parameters())
-    opt = torch.optim.AdamW(
-        [{"params": [p for p in params if p.ndim >= 2], "weight_decay": cfg.weight_decay},
-         {"params": [p for p in params if p.ndim < 2], "weight_decay": 0.0}], lr=cfg.lr,
-    )  # fmt: skip
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: _lr_factor(k, cfg))
+    opt, sched = adamw_warmup_cosine(params, cfg)
     model.train()
     history, start = [], time.perf_counter()
     bar = tqdm(range(cfg.steps), desc="pretrain siglip2", unit="step", disable=not progress)
@@ -192,11 +188,7 @@ def pretrain_siglip(sig: Siglip2Config, cfg: SiglipPretrainConfig, frames: dict[
         x, k, _ = augment(rgb[idx], kinds[idx], depth[idx], cfg, gen)
         loss, parts = siglip_step_loss(model, tokenizer, transform, x, k, frames["task"][idx.numpy()],
                                        task_names, cfg.regions, rng)  # fmt: skip
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, 1.0)
-        opt.step()
-        sched.step()
+        optimizer_step(loss, params, opt, sched)
         if step % 50 == 0 or step == cfg.steps - 1:
             history.append({"step": step, "loss": loss.item(), **parts,
                             "seconds": round(time.perf_counter() - start, 1)})  # fmt: skip

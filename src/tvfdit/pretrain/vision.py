@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -197,13 +198,7 @@ def train_dense(model: nn.Module, tokens_of, dim: int, label_size: int, cfg: Vis
     rgb = torch.from_numpy(frames["rgb"]).permute(0, 3, 1, 2)  # (F, 3, S, S) uint8
     kinds, depth = torch.from_numpy(frames["kinds"]), torch.from_numpy(frames["depth"].astype(np.int32))
     params = [*model.parameters(), *head.parameters()]
-    decay = [p for p in params if p.ndim >= 2]
-    no_decay = [p for p in params if p.ndim < 2]
-    opt = torch.optim.AdamW(
-        [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
-        lr=cfg.lr,
-    )
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: _lr_factor(k, cfg))
+    opt, sched = adamw_warmup_cosine(params, cfg)
     model.train()
     history, start = [], time.perf_counter()
     bar = tqdm(range(cfg.steps), desc=f"pretrain {name}", unit="step", disable=not progress)
@@ -213,11 +208,7 @@ def train_dense(model: nn.Module, tokens_of, dim: int, label_size: int, cfg: Vis
         if k.shape[-1] != label_size:  # labels at the tower's input size (SmolVLM2 upsamples frames)
             k, d = resize_labels(k, label_size), resize_labels(d, label_size)
         loss, parts = dense_loss(head, tokens_of(x), dense_targets(k, d, cfg.grid), weights, cfg.depth_weight)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, 1.0)
-        opt.step()
-        sched.step()
+        optimizer_step(loss, params, opt, sched)
         if step % 50 == 0 or step == cfg.steps - 1:
             rec = {
                 "step": step,
@@ -239,7 +230,26 @@ def resize_labels(labels: torch.Tensor, size: int) -> torch.Tensor:
     return out.round().to(labels.dtype)
 
 
-def _lr_factor(step: int, cfg: VisionPretrainConfig) -> float:
+def adamw_warmup_cosine(params: list[torch.Tensor], cfg: Any) -> tuple[torch.optim.Optimizer, Any]:
+    """The pretraining stages' optimiser: AdamW at ``cfg.lr`` with ``cfg.weight_decay`` on matrices
+    only, and a schedule of ``cfg.warmup`` linear steps then a cosine to 0 at ``cfg.steps``."""
+    opt = torch.optim.AdamW(
+        [{"params": [p for p in params if p.ndim >= 2], "weight_decay": cfg.weight_decay},
+         {"params": [p for p in params if p.ndim < 2], "weight_decay": 0.0}], lr=cfg.lr,
+    )  # fmt: skip
+    return opt, torch.optim.lr_scheduler.LambdaLR(opt, lambda k: _lr_factor(k, cfg))
+
+
+def optimizer_step(loss: torch.Tensor, params: list[torch.Tensor], opt: torch.optim.Optimizer, sched: Any) -> None:
+    """Backward, clip the gradient norm to 1, step the optimiser and the schedule."""
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(params, 1.0)
+    opt.step()
+    sched.step()
+
+
+def _lr_factor(step: int, cfg: Any) -> float:
     if step < cfg.warmup:
         return (step + 1) / cfg.warmup
     t = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
